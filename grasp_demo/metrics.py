@@ -1,0 +1,64 @@
+"""§5 of the spec: valid rate, canonical rate, edit distance, NLL and final-primitive accuracy."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+
+def levenshtein(a: Sequence[str], b: Sequence[str]) -> int:
+    """Token-level edit distance (insert, delete, substitute all cost 1)."""
+    prev = list(range(len(b) + 1))
+    for i, ta in enumerate(a, 1):
+        cur = [i]
+        for j, tb in enumerate(b, 1):
+            cur.append(min(prev[j] + 1, cur[j - 1] + 1, prev[j - 1] + (ta != tb)))
+        prev = cur
+    return prev[-1]
+
+
+def normalised_edit(pred: Sequence[str], valid: dict[str, float]) -> float:
+    """Least distance from pred to any valid sequence, divided by the longer of the two lengths."""
+    best = math.inf
+    for key in valid:
+        ref = key.split()
+        longest = max(len(pred), len(ref)) or 1
+        best = min(best, levenshtein(pred, ref) / longest)
+    return best
+
+
+def canonical_key(valid: dict[str, float]) -> str:
+    """The canonical sequence: greatest p; ties go to the first listed (the manifest keeps §1 order)."""
+    return max(valid, key=lambda k: (valid[k], -list(valid).index(k)))
+
+
+def compute_metrics(preds: Sequence[Sequence[str]], valids: Sequence[dict[str, float]],
+                    nlls: Sequence[float] | None = None) -> dict[str, float]:
+    """All §5 metrics for one predicted sequence per scene.
+
+    Args:
+        preds: predicted primitive tokens per scene (no special tokens).
+        valids: each scene's valid set, {"tok tok": p}, in §1 order (as the manifest writes it).
+        nlls: per-scene negative log-likelihood (nats) of the drawn label, or None.
+    Returns:
+        {"n", "valid_rate", "canonical_rate", "edit_distance", "nll", "final_accuracy"}; nll is
+        NaN when not given.
+    """
+    if len(preds) != len(valids):
+        raise ValueError(f"{len(preds)} predictions for {len(valids)} scenes")
+    n = len(preds)
+    if n == 0:
+        raise ValueError("no scenes to score")
+    keys = [" ".join(p) for p in preds]
+    valid = sum(k in v for k, v in zip(keys, valids))
+    canon = sum(k == canonical_key(v) for k, v in zip(keys, valids))
+    edit = sum(normalised_edit(list(p), v) for p, v in zip(preds, valids))
+    final = sum(bool(p) and p[-1] in {k.split()[-1] for k in v} for p, v in zip(preds, valids))
+    return {
+        "n": n,
+        "valid_rate": valid / n,
+        "canonical_rate": canon / n,
+        "edit_distance": edit / n,
+        "nll": (sum(nlls) / len(nlls)) if nlls else float("nan"),
+        "final_accuracy": final / n,
+    }
