@@ -1,0 +1,72 @@
+"""Configuration of the grasp-strategy captioner, as data."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+
+from .vocab import DEFAULT_VOCAB
+
+BACKBONES = ("compact", "tiny", "vgg11_bn", "vgg16_bn")
+COLOR_MODES = ("learned", "replicate", "gray1")
+POOL_MODES = ("max", "mean")
+SEED_MODES = ("input", "state")
+
+# ImageNet statistics: the pseudo-coloured image is normalised with them so a pretrained VGG sees
+# inputs at its operating point; the 1-channel variant uses their channel mean.
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class ConfigError(ValueError):
+    """A configuration value outside its valid choices."""
+
+
+@dataclass
+class GraspNetConfig:
+    """Everything that defines a GraspNet; saved in every checkpoint and run folder."""
+
+    backbone: str = "compact"        # one of BACKBONES
+    color: str = "learned"           # pseudo-colouring: one of COLOR_MODES
+    color_hidden: int = 10           # hidden channels of the 1x1 pseudo-colouring net
+    image_size: int = 128            # views are resized to this square size
+    pool: str = "max"                # view pooling: one of POOL_MODES
+    head_grid: int = 2               # pooled map -> head_grid x head_grid average pool -> vector
+    embed_dim: int = 128             # token embedding and image feature size
+    hidden_dim: int = 256            # LSTM hidden size
+    seed_mode: str = "input"         # "input": Show and Tell; "state": image sets (h0, c0)
+    dropout: float = 0.1
+    freeze_backbone: bool = False
+    max_views: int = 12
+    vocab: tuple[str, ...] = field(default_factory=lambda: DEFAULT_VOCAB)
+
+    def __post_init__(self) -> None:
+        self.vocab = tuple(self.vocab)
+        for name, choices in (("backbone", BACKBONES), ("color", COLOR_MODES),
+                              ("pool", POOL_MODES), ("seed_mode", SEED_MODES)):
+            if getattr(self, name) not in choices:
+                raise ConfigError(f"{name}={getattr(self, name)!r}; choose one of {choices}")
+        if self.vocab[:3] != DEFAULT_VOCAB[:3]:
+            raise ConfigError(f"the vocabulary must start with {DEFAULT_VOCAB[:3]}")
+
+    @property
+    def in_channels(self) -> int:
+        return 1 if self.color == "gray1" else 3
+
+    def preprocessing(self) -> dict:
+        """How raw views become model input; stored in checkpoints for the app and the CLIs."""
+        if self.color == "gray1":
+            mean, std = [sum(IMAGENET_MEAN) / 3], [sum(IMAGENET_STD) / 3]
+        else:
+            mean, std = list(IMAGENET_MEAN), list(IMAGENET_STD)
+        return {"image_size": self.image_size, "input": "8-bit gray, resized bilinear, / 255",
+                "mean": mean, "std": std}
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["vocab"] = list(self.vocab)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GraspNetConfig":
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in known})

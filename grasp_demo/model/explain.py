@@ -1,0 +1,56 @@
+"""Why the model said what it said: Grad-CAM through the view pool, and each view's share."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .net import GraspNet
+
+
+@dataclass
+class Explanation:
+    """heat (V, H, W) in [0, 1], one map per view at the input size; share (V,) sums to 1."""
+
+    heat: torch.Tensor
+    share: torch.Tensor
+    score: float
+
+
+def grad_cam(model: GraspNet, views: torch.Tensor, tokens: torch.Tensor,
+             token_index: int | None = None) -> Explanation:
+    """Grad-CAM per view for one scene's sequence, or for one of its tokens.
+
+    Args:
+        views: (1, V, 1, H, W) float in [0, 1] (one scene, every view real).
+        tokens: (T,) ids ``<bos> t1 .. tn <eos>``; the explained score is the sum of the chosen
+            tokens' logits (the class score of Grad-CAM, pre-softmax so it does not saturate), or the
+            logit of output ``token_index`` (0 = first primitive; n = <eos>) alone.
+    Returns:
+        An Explanation. The gradient reaches a view only through the pooled elements it won (max
+        pooling), so a view that won nothing has an all-zero map. Maps share one scale (divided by
+        the largest value over all views), so they compare across views.
+    """
+    _, V, _, H, W = views.shape
+    mask = torch.ones(1, V, dtype=torch.bool)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.enable_grad():
+            maps = model.view_features(views, mask).detach().requires_grad_(True)  # (1, V, C, h, w)
+            feat = model.embed_maps(maps, mask)  # (1, E)
+            logits = model.decoder(feat, tokens[None, :-1])[0]  # (T-1, Vocab)
+            chosen = logits.gather(1, tokens[1:, None]).squeeze(1)  # (T-1,)
+            score = chosen.sum() if token_index is None else chosen[token_index]
+            (grad,) = torch.autograd.grad(score, maps)  # (1, V, C, h, w)
+        alpha = grad[0].mean(dim=(2, 3), keepdim=True)  # (V, C, 1, 1)
+        cam = torch.relu((alpha * maps[0].detach()).sum(dim=1))  # (V, h, w)
+        cam = F.interpolate(cam[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+        top = cam.max()
+        heat = cam / top if top > 0 else cam  # (V, H, W) in [0, 1]
+        share = model.pool.share(maps.detach(), mask)[0]  # (V,)
+    finally:
+        model.train(was_training)
+    return Explanation(heat=heat.clamp(0, 1), share=share, score=float(score.detach()))

@@ -1,0 +1,130 @@
+"""GraspNet: pseudo-colouring -> shared VGG-style backbone -> view pooling -> LSTM decoder."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .backbone import build_backbone, make_color, out_channels
+from .config import GraspNetConfig
+from .pooling import ViewPool
+from .vocab import PAD_ID, constrain
+
+
+class Decoder(nn.Module):
+    """An LSTM over token embeddings, seeded by the image feature (Show and Tell)."""
+
+    def __init__(self, config: GraspNetConfig) -> None:
+        super().__init__()
+        E, Hd = config.embed_dim, config.hidden_dim
+        self.seed_mode = config.seed_mode
+        self.embed = nn.Embedding(len(config.vocab), E, padding_idx=PAD_ID)
+        self.lstm = nn.LSTM(E, Hd, batch_first=True)
+        if self.seed_mode == "state":
+            self.init_h = nn.Linear(E, Hd)
+            self.init_c = nn.Linear(E, Hd)
+        self.drop = nn.Dropout(config.dropout)
+        self.out = nn.Linear(Hd, len(config.vocab))
+
+    def seed(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """LSTM state after seeing the image: feat (N, E) -> (h, c), each (1, N, Hd)."""
+        if self.seed_mode == "state":
+            return torch.tanh(self.init_h(feat)).unsqueeze(0), self.init_c(feat).unsqueeze(0)
+        _, state = self.lstm(feat.unsqueeze(1))  # the image is the LSTM's first input
+        return state
+
+    def forward(self, feat: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
+        """Teacher forcing: feat (N, E), inputs (N, T) ids starting with <bos> -> logits (N, T, V)."""
+        out, _ = self.lstm(self.embed(inputs), self.seed(feat))  # (N, T, Hd)
+        return constrain(self.out(self.drop(out)))  # (N, T, V), disallowed tokens at -inf
+
+    def step(self, prev: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor], t: int
+             ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+        """One decoding step: prev (N,) ids -> log-probs (N, V) of output step t, new state."""
+        out, state = self.lstm(self.embed(prev).unsqueeze(1), state)  # (N, 1, Hd)
+        logits = constrain(self.out(out[:, 0]), step=t)  # (N, V)
+        return F.log_softmax(logits, dim=-1), state
+
+
+class GraspNet(nn.Module):
+    """Reads 1..12 gray views of one object and writes its grasp strategy as tokens.
+
+    Views are float in [0, 1], shape (B, V, 1, H, W), with a (B, V) bool mask of real views.
+    """
+
+    def __init__(self, config: GraspNetConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.color = make_color(config.color, config.color_hidden)
+        self.backbone = build_backbone(config.backbone, config.in_channels)
+        pre = config.preprocessing()
+        self.register_buffer("mean", torch.tensor(pre["mean"]).view(1, -1, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(pre["std"]).view(1, -1, 1, 1), persistent=False)
+        self.pool = ViewPool(config.pool)
+        C, g = out_channels(self.backbone), config.head_grid
+        self.head = nn.Sequential(nn.AdaptiveAvgPool2d(g), nn.Flatten(),
+                                  nn.Linear(C * g * g, config.embed_dim), nn.ReLU(inplace=True),
+                                  nn.Dropout(config.dropout))
+        self.decoder = Decoder(config)
+        if config.freeze_backbone:
+            self.backbone.requires_grad_(False)
+
+    def train(self, mode: bool = True) -> "GraspNet":
+        super().train(mode)
+        if self.config.freeze_backbone:
+            self.backbone.eval()  # frozen means frozen BatchNorm statistics too
+        return self
+
+    def view_features(self, views: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Backbone maps of the real views: (B, V, 1, H, W) -> (B, V, C, h, w), zeros where padded.
+
+        Only real views go through the backbone, so padding never touches BatchNorm statistics.
+        """
+        B, V = mask.shape
+        x = views[mask]  # (N, 1, H, W), N real views
+        x = (self.color(x) - self.mean) / self.std  # (N, 3 or 1, H, W)
+        f = self.backbone(x)  # (N, C, h, w)
+        out = f.new_zeros((B, V) + f.shape[1:])
+        out[mask] = f
+        return out  # (B, V, C, h, w)
+
+    def embed_maps(self, maps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Pooled image feature: maps (B, V, C, h, w) -> (B, E)."""
+        return self.head(self.pool(maps, mask))
+
+    def encode(self, views: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """views (B, V, 1, H, W), mask (B, V) -> image feature (B, E)."""
+        return self.embed_maps(self.view_features(views, mask), mask)
+
+    def forward(self, views: torch.Tensor, mask: torch.Tensor, tokens: torch.Tensor,
+                scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Teacher-forced logits and the loss.
+
+        Args:
+            views: (B, V, 1, H, W) float in [0, 1]; mask: (B, V) bool.
+            tokens: (R, T) ids ``<bos> ... <eos> <pad>*``; R == B unless scene_index says otherwise.
+            scene_index: (R,) scene of each row (several valid sequences per scene), default arange.
+            weights: (R,) weight of each row within its scene (p of the valid sequence), default 1.
+        Returns:
+            logits (R, T-1, V) predicting tokens[:, 1:]; loss = sum over rows of weight x sequence
+            NLL (nats, padding ignored), divided by B: the expected NLL per scene.
+        """
+        B = mask.shape[0]
+        feat = self.encode(views, mask)  # (B, E)
+        if scene_index is not None:
+            feat = feat[scene_index]  # (R, E)
+        logits = self.decoder(feat, tokens[:, :-1])  # (R, T-1, V)
+        nll = sequence_nll(logits, tokens[:, 1:])  # (R,)
+        if weights is not None:
+            nll = nll * weights
+        return logits, nll.sum() / B
+
+
+def sequence_nll(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+    """Per-row NLL in nats: logits (R, T, V), targets (R, T) with <pad> ignored -> (R,)."""
+    R, T, V = logits.shape
+    tok = F.cross_entropy(logits.reshape(R * T, V), targets.reshape(R * T),
+                          ignore_index=PAD_ID, reduction="none")
+    return tok.view(R, T).sum(dim=1)
