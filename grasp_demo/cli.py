@@ -1,0 +1,181 @@
+"""``python -m grasp_demo``: generate datasets, and train, evaluate and predict with a model.
+
+``generate`` lives here. ``train``, ``evaluate`` and ``predict`` live in ``grasp_demo.train``,
+``grasp_demo.evaluate`` and ``grasp_demo.predict``, each exposing ``add_arguments(parser)`` and
+``main(args) -> int``; a module is imported only when its command runs (or its ``--help`` is asked
+for), so a missing or slow one never gets in the way of the others.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Callable, Sequence
+from types import ModuleType
+
+PROG = "python -m grasp_demo"
+
+# Commands implemented in other modules: name -> (module, one-line help).
+LAZY_COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("grasp_demo.train", "train a grasp-strategy model on a dataset"),
+    "evaluate": ("grasp_demo.evaluate", "score a trained model on a labelled dataset (§5 metrics)"),
+    "predict": ("grasp_demo.predict", "predict the grasp strategy for a scene's views"),
+}
+
+
+class CommandUnavailable(Exception):
+    """A command whose module is missing or does not offer add_arguments/main."""
+
+
+def _int_in(lo: int, hi: int | None = None) -> Callable[[str], int]:
+    """An argparse type: an integer in [lo, hi] (hi None: no upper bound)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo or (hi is not None and value > hi):
+            bound = f"from {lo} to {hi}" if hi is not None else f"at least {lo}"
+            raise argparse.ArgumentTypeError(f"must be {bound}, got {value}")
+        return value
+    return parse
+
+
+def _add_generate(sub: argparse._SubParsersAction) -> None:
+    from .data import generate as gen
+    from .world.sampler import family_names
+
+    p = sub.add_parser(
+        "generate", help="generate a labelled dataset of rendered scenes (spec §6 format)",
+        description="Sample scenes, render their views and draw their labels; write manifest.jsonl "
+                    "and PNGs to --out. The same arguments give byte-identical output, whatever "
+                    "--workers.")
+    p.add_argument("--out", required=True, metavar="DIR", help="dataset folder to create")
+    p.add_argument("--n", required=True, type=_int_in(1), metavar="N", help="number of scenes")
+    p.add_argument("--views", type=_int_in(1, gen.MAX_VIEWS), default=6, metavar="V",
+                   help=f"views per scene, 1..{gen.MAX_VIEWS} (default 6)")
+    p.add_argument("--size", type=_int_in(gen.MIN_SIZE, gen.MAX_SIZE), default=128, metavar="S",
+                   help=f"view size in pixels, {gen.MIN_SIZE}..{gen.MAX_SIZE} (default 128)")
+    p.add_argument("--seed", type=_int_in(0), default=0, metavar="K", help="seed (default 0)")
+    p.add_argument("--balanced", action="store_true",
+                   help="balance canonical strategies (each of the seven at least 8%%)")
+    p.add_argument("--margins", action="store_true",
+                   help="leave out scenes in the evaluation margins of §4")
+    p.add_argument("--families", metavar="a,b,...",
+                   help="shape families to use, comma-separated (default all): "
+                        + ", ".join(family_names()))
+    p.add_argument("--jitter", action="store_true", help="jitter the cameras as §3 allows")
+    p.add_argument("--workers", type=_int_in(1, gen.MAX_WORKERS), default=2, metavar="W",
+                   help="worker processes (default 2); the output does not depend on it")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace --out if it already holds a dataset")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_generate, parser=p)
+
+
+def _parse_families(text: str | None, parser: argparse.ArgumentParser) -> tuple[str, ...] | None:
+    """``a,b`` -> ("a", "b"), checked against the known families (order kept, repeats dropped)."""
+    from .world.sampler import family_names
+
+    if text is None:
+        return None
+    names = tuple(dict.fromkeys(s.strip() for s in text.split(",") if s.strip()))
+    known = family_names()
+    unknown = [f for f in names if f not in known]
+    if not names:
+        parser.error(f"argument --families: no family given; choose from: {', '.join(known)}")
+    if unknown:
+        parser.error(f"argument --families: unknown famil{'y' if len(unknown) == 1 else 'ies'} "
+                     f"{', '.join(unknown)}; choose from: {', '.join(known)}")
+    return names
+
+
+def _run_generate(args: argparse.Namespace) -> int:
+    from .data.dataset_io import DatasetError
+    from .data.generate import generate_dataset
+    from .world.sampler import SamplerOptions
+
+    options = SamplerOptions(balanced=args.balanced, margins=args.margins,
+                             families=_parse_families(args.families, args.parser),
+                             jitter=args.jitter)
+    try:
+        records = generate_dataset(args.out, args.n, seed=args.seed, n_views=args.views,
+                                   size=args.size, options=options, workers=args.workers,
+                                   progress=not args.quiet, overwrite=args.overwrite)
+    except (DatasetError, ValueError) as exc:
+        print(f"{PROG} generate: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {len(records)} scenes to {args.out}", file=sys.stderr)
+    return 0
+
+
+def _load_command(name: str) -> ModuleType:
+    """Import the module of a lazy command; CommandUnavailable if it is missing or incomplete."""
+    module_name = LAZY_COMMANDS[name][0]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:  # the module exists but something it imports does not
+            raise
+        raise CommandUnavailable(f"command {name!r} is not available: {module_name} is not "
+                                 "installed in this version of grasp_demo") from None
+    missing = [f for f in ("add_arguments", "main") if not callable(getattr(module, f, None))]
+    if missing:
+        raise CommandUnavailable(f"command {name!r} is not available: {module_name} does not "
+                                 f"define {' and '.join(missing)}()")
+    return module
+
+
+def _command_in(argv: Sequence[str]) -> str | None:
+    """The command named in argv (the first argument that is not an option), if any."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
+    """The top-level parser; the lazy command named in ``argv`` (if any) gets its full arguments.
+
+    Raises:
+        CommandUnavailable: when argv names a lazy command whose module is missing.
+    """
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="GraspWorld: multi-view grasp-strategy prediction for a soft hand.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _add_generate(sub)
+    wanted = _command_in(argv)
+    for name, (_, help_text) in LAZY_COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        if name == wanted:
+            module = _load_command(name)
+            module.add_arguments(p)
+            p.set_defaults(func=module.main)
+    return parser
+
+
+def _exit_code(exc: SystemExit) -> int:
+    if exc.code is None or isinstance(exc.code, int):
+        return int(exc.code or 0)
+    print(exc.code, file=sys.stderr)  # sys.exit("message") means: print it, status 1
+    return 1
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit status (0 ok, 1 failed, 2 bad arguments)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        parser = build_parser(argv)
+    except CommandUnavailable as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse exits on --help (0) and on bad arguments (2)
+        return _exit_code(exc)
+    try:
+        status = args.func(args)
+    except SystemExit as exc:  # a command's own parser.error() or sys.exit()
+        return _exit_code(exc)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    return int(status or 0)

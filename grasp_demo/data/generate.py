@@ -1,0 +1,152 @@
+"""Generate labelled GraspWorld datasets: sample scenes, render their views, draw their labels.
+
+Every scene depends only on (seed, index) and the options, so the output is the same, byte for byte,
+whatever the number of worker processes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from collections.abc import Iterator
+from dataclasses import asdict
+from functools import partial
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .. import __version__
+from ..world.camera import nominal_azimuths
+from ..world.labeler import valid_sequences
+from ..world.render import render_views
+from ..world.sampler import SamplerOptions, family_names, sample_scene
+from .dataset_io import Record, write_dataset
+
+# What the generator accepts (the CLI checks the same bounds).
+MAX_VIEWS = 12          # §3: every component accepts 1..12 views
+MIN_SIZE = 16           # the renderer takes any S; below this a view shows next to nothing
+MAX_SIZE = 1024         # a guard against typos (6 views at 1024 px are 6 MB a scene)
+MAX_WORKERS = 64
+LABEL_STREAM = 1        # the label's random stream is default_rng([seed, index, LABEL_STREAM])
+
+
+def scene_id(index: int) -> str:
+    """The id of scene ``index``: s000042 (more digits past a million)."""
+    return f"s{index:06d}"
+
+
+def draw_label(valid: dict[str, float], seed: int, index: int) -> list[str]:
+    """Draw scene ``index``'s label from its valid distribution; deterministic in (seed, index)."""
+    keys = list(valid)
+    p = np.array([valid[k] for k in keys], dtype=np.float64)
+    rng = np.random.default_rng([seed, index, LABEL_STREAM])
+    return keys[int(rng.choice(len(keys), p=p / p.sum()))].split(" ")
+
+
+def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptions,
+               workers: int) -> None:
+    """Raise ValueError, with a message a user can act on, for any argument out of bounds."""
+    if n < 1:
+        raise ValueError(f"the number of scenes must be at least 1, got {n}")
+    if seed < 0:
+        raise ValueError(f"the seed must be a non-negative integer, got {seed}")
+    if not 1 <= n_views <= MAX_VIEWS:
+        raise ValueError(f"the number of views must be from 1 to {MAX_VIEWS}, got {n_views}")
+    if not MIN_SIZE <= size <= MAX_SIZE:
+        raise ValueError(f"the view size must be from {MIN_SIZE} to {MAX_SIZE} pixels, got {size}")
+    if not 1 <= workers <= MAX_WORKERS:
+        raise ValueError(f"the number of workers must be from 1 to {MAX_WORKERS}, got {workers}")
+    if options.families is not None:
+        known = family_names()
+        unknown = [f for f in options.families if f not in known]
+        if unknown or not options.families:
+            raise ValueError(f"unknown shape famil{'y' if len(unknown) == 1 else 'ies'} "
+                             f"{', '.join(unknown) or '(none given)'}; choose from: "
+                             f"{', '.join(known)}")
+
+
+def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,
+               options: SamplerOptions = SamplerOptions()) -> tuple[Record, np.ndarray]:
+    """Scene ``index`` of the set made with ``seed``: its record and its (V, S, S) uint8 views."""
+    scene = sample_scene(seed, index, options)
+    views = render_views(scene, n_views=n_views, size=size, jitter=options.jitter)
+    valid = valid_sequences(scene.dims)
+    sid = scene_id(index)
+    record = Record(id=sid, views=[f"{sid}/v{k:02d}.png" for k in range(n_views)],
+                    azimuth_deg=[float(a) for a in nominal_azimuths(n_views)],
+                    label=draw_label(valid, seed, index), valid=valid, scene=scene.to_manifest())
+    return record, views
+
+
+def _make_indexed(seed: int, n_views: int, size: int, options: SamplerOptions,
+                  index: int) -> tuple[Record, np.ndarray]:
+    """``make_scene`` with the index last, for ``Pool.imap`` over indices."""
+    return make_scene(seed, index, n_views, size, options)
+
+
+def _mp_context() -> mp.context.BaseContext:
+    """forkserver where there is one: workers start clean (no threads or locks inherited from a
+    parent that imported torch or runs a web server), and only once."""
+    methods = mp.get_all_start_methods()
+    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+
+
+def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
+             options: SamplerOptions = SamplerOptions(), workers: int = 2,
+             progress: bool = True) -> Iterator[tuple[Record, np.ndarray]]:
+    """Yield (record, views) for scenes 0..n-1, in index order.
+
+    Args:
+        n: number of scenes.
+        seed: the set's seed; scene ``i`` depends only on (seed, i) and the options.
+        n_views: views per scene (1..12), at the nominal azimuths of §3.
+        size: view size in pixels.
+        options: sampler options (balanced, margins, families, jitter).
+        workers: processes rendering in parallel (1: render in this process).
+        progress: show a tqdm progress bar on stderr.
+    Raises:
+        ValueError: for an argument out of bounds (checked before any work starts).
+    """
+    check_args(n, seed, n_views, size, options, workers)
+    job = partial(_make_indexed, seed, n_views, size, options)
+    bar = tqdm(total=n, desc="generate", unit="scene", disable=not progress, dynamic_ncols=True)
+    pool = None
+    try:
+        if workers == 1 or n == 1:
+            results: Iterator[tuple[Record, np.ndarray]] = map(job, range(n))
+        else:
+            pool = _mp_context().Pool(min(workers, n))
+            chunk = max(1, min(16, n // (workers * 8)))
+            results = pool.imap(job, range(n), chunksize=chunk)
+        for item in results:
+            yield item
+            bar.update(1)
+        if pool is not None:
+            pool.close()
+            pool.join()
+            pool = None
+    finally:
+        bar.close()
+        if pool is not None:  # stopped early or failed: do not leave workers running
+            pool.terminate()
+            pool.join()
+
+
+def generate_dataset(out: str | os.PathLike, n: int, seed: int = 0, n_views: int = 6,
+                     size: int = 128, options: SamplerOptions = SamplerOptions(),
+                     workers: int = 2, progress: bool = True,
+                     overwrite: bool = False) -> list[Record]:
+    """Generate ``n`` scenes and write them as a §6 dataset at ``out`` (atomically).
+
+    ``info.json`` beside the manifest records the arguments, so a set can be made again.
+    Returns the records written. See :func:`generate` and
+    :func:`grasp_demo.data.dataset_io.write_dataset` (which raises DatasetError for a target that
+    must not be replaced).
+    """
+    check_args(n, seed, n_views, size, options, workers)
+    info = {"generator": f"grasp_demo {__version__}", "n": n, "seed": seed, "views": n_views,
+            "size": size, "options": {k: (list(v) if isinstance(v, tuple) else v)
+                                      for k, v in asdict(options).items()}}
+    return write_dataset(Path(out), generate(n, seed, n_views, size, options, workers, progress),
+                         overwrite=overwrite, info=info)
