@@ -1,0 +1,319 @@
+"""Ray-casting primitives (convex polytopes, ellipsoids, frusta) and footprint geometry.
+
+All primitives work in the world frame on batches of rays: ``hit(o, d)`` takes origins and unit
+directions of shape (N, 3) and returns the nearest positive distance ``t`` (N,) (``inf`` where the
+ray misses) and the unit outward normal (N, 3) there.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+EPS = 1e-7
+
+
+def yaw_matrix(deg: float) -> np.ndarray:
+    """Rotation about world z, counter-clockwise seen from above."""
+    a = np.deg2rad(deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def lying_matrix() -> np.ndarray:
+    """Turns a local z axis onto world +y (a cylinder or prism lying along y)."""
+    return np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+class Primitive:
+    """Base: a bounding sphere for culling, a rigid transform, extremal points for extents."""
+
+    center: np.ndarray
+    radius: float
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError  # each subclass implements its own intersection
+
+    def moved(self, rot: np.ndarray, shift: np.ndarray) -> "Primitive":
+        raise NotImplementedError
+
+    def points(self) -> np.ndarray:
+        """(M, 3) points of the surface that include its extremes in x, y, z and its outline."""
+        raise NotImplementedError
+
+
+@dataclass
+class Polytope(Primitive):
+    """Convex polytope: the intersection of half-spaces n_k·x <= off_k; ``verts`` are its corners."""
+
+    normals: np.ndarray  # (K, 3) unit outward normals
+    offsets: np.ndarray  # (K,)
+    verts: np.ndarray    # (M, 3)
+
+    def __post_init__(self) -> None:
+        self.center = self.verts.mean(axis=0)
+        self.radius = float(np.linalg.norm(self.verts - self.center, axis=1).max())
+
+    @classmethod
+    def box(cls, lo, hi) -> "Polytope":
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        eye = np.eye(3)
+        normals = np.concatenate([eye, -eye])
+        offsets = np.concatenate([hi, -lo])
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                            for z in (lo[2], hi[2])])
+        return cls(normals, offsets, corners)
+
+    @classmethod
+    def prism(cls, polygon: np.ndarray, z0: float, z1: float) -> "Polytope":
+        """A right prism over a convex polygon (P, 2) given counter-clockwise, from z0 to z1."""
+        edges = np.roll(polygon, -1, axis=0) - polygon
+        side = np.stack([edges[:, 1], -edges[:, 0], np.zeros(len(edges))], axis=1)
+        side /= np.linalg.norm(side, axis=1, keepdims=True)
+        offs = np.einsum("kj,kj->k", side[:, :2], polygon)
+        normals = np.concatenate([side, [[0, 0, 1.0], [0, 0, -1.0]]])
+        offsets = np.concatenate([offs, [z1, -z0]])
+        verts = np.concatenate([np.c_[polygon, np.full(len(polygon), z0)],
+                                np.c_[polygon, np.full(len(polygon), z1)]])
+        return cls(normals, offsets, verts)
+
+    def moved(self, rot: np.ndarray, shift: np.ndarray) -> "Polytope":
+        n = self.normals @ rot.T
+        return Polytope(n, self.offsets + n @ shift, self.verts @ rot.T + shift)
+
+    def points(self) -> np.ndarray:
+        return self.verts
+
+    def hit(self, o, d):
+        denom = d @ self.normals.T                        # (N, K)
+        num = self.offsets[None, :] - o @ self.normals.T  # (N, K): > 0 inside that half-space
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / denom
+        entering = denom < 0
+        t_in = np.where(entering, t, -np.inf)
+        t_out = np.where(denom > 0, t, np.inf)
+        # A ray parallel to a face and outside it misses.
+        outside_parallel = ((denom == 0) & (num < 0)).any(axis=1)
+        k_in = t_in.argmax(axis=1)
+        t_enter = t_in[np.arange(len(o)), k_in]
+        t_exit = t_out.min(axis=1)
+        ok = (t_enter <= t_exit) & (t_enter > EPS) & ~outside_parallel
+        return np.where(ok, t_enter, np.inf), self.normals[k_in]
+
+
+@dataclass
+class AABox(Primitive):
+    """Axis-aligned box (the wall): the slab test, cheaper than a general polytope."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.lo, self.hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
+        self.center = (self.lo + self.hi) / 2
+        self.radius = float(np.linalg.norm(self.hi - self.lo) / 2)
+
+    def moved(self, rot, shift):
+        raise TypeError("an AABox stays axis-aligned: use Polytope.box for objects")
+
+    def points(self) -> np.ndarray:
+        return np.array([[x, y, z] for x in (self.lo[0], self.hi[0])
+                         for y in (self.lo[1], self.hi[1]) for z in (self.lo[2], self.hi[2])])
+
+    def hit(self, o, d):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / d
+            t1, t2 = (self.lo - o) * inv, (self.hi - o) * inv
+        t_near = np.fmin(t1, t2)
+        axis = t_near.argmax(axis=1)
+        rows = np.arange(len(o))
+        t_enter = t_near[rows, axis]
+        t_exit = np.fmax(t1, t2).min(axis=1)
+        ok = (t_enter <= t_exit) & (t_enter > EPS)
+        n = np.zeros_like(o)
+        n[rows, axis] = -np.sign(d[rows, axis])
+        return np.where(ok, t_enter, np.inf), n
+
+
+@dataclass
+class TableSlab(Primitive):
+    """The table (§2): its top z = 0 for y >= y_edge and its front face y = y_edge down to
+    z = -thickness, as seen from above (every camera and every light is above the table)."""
+
+    y_edge: float
+    thickness: float
+    half_width: float
+    depth: float
+
+    def __post_init__(self) -> None:
+        self.center = np.array([0.0, self.y_edge + self.depth / 2, 0.0])
+        self.radius = float(np.hypot(self.half_width, self.depth / 2))
+
+    def moved(self, rot, shift):
+        raise TypeError("the table does not move")
+
+    def points(self) -> np.ndarray:
+        return np.array([[-self.half_width, self.y_edge, 0.0], [self.half_width,
+                        self.y_edge + self.depth, -self.thickness]])
+
+    def hit(self, o, d):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_top = -o[:, 2] / d[:, 2]
+            t_front = (self.y_edge - o[:, 1]) / d[:, 1]
+        x, y = o[:, 0] + t_top * d[:, 0], o[:, 1] + t_top * d[:, 1]
+        top = (t_top > EPS) & (y >= self.y_edge) & (y <= self.y_edge + self.depth) & \
+            (np.abs(x) <= self.half_width)
+        z = o[:, 2] + t_front * d[:, 2]
+        front = ~top & (t_front > EPS) & (z <= 0) & (z >= -self.thickness) & (d[:, 1] > 0)
+        t = np.where(top, t_top, np.where(front, t_front, np.inf))
+        n = np.zeros_like(o)
+        n[:, 2] = top
+        n[:, 1] = -front.astype(float)
+        return t, n
+
+
+@dataclass
+class FloorPlane(Primitive):
+    """The floor, z = z0, infinite."""
+
+    z0: float
+
+    def __post_init__(self) -> None:
+        self.center = np.array([0.0, 0.0, self.z0])
+        self.radius = np.inf
+
+    def moved(self, rot, shift):
+        raise TypeError("the floor does not move")
+
+    def points(self) -> np.ndarray:
+        return np.array([[0.0, 0.0, self.z0]])
+
+    def hit(self, o, d):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (self.z0 - o[:, 2]) / d[:, 2]
+        n = np.zeros_like(o)
+        n[:, 2] = 1.0
+        return np.where(t > EPS, t, np.inf), n
+
+
+@dataclass
+class Ellipsoid(Primitive):
+    """Ellipsoid with semi-axes ``radii`` along the columns of ``rot``, centred at ``c``."""
+
+    c: np.ndarray
+    rot: np.ndarray
+    radii: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.center = np.asarray(self.c, float)
+        self.radius = float(np.max(self.radii))
+
+    def moved(self, rot, shift):
+        return Ellipsoid(rot @ self.c + shift, rot @ self.rot, self.radii)
+
+    def points(self) -> np.ndarray:
+        a = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+        ring = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], 1)  # equator, exact outline
+        poles = np.array([[0, 0, 1.0], [0, 0, -1.0]])
+        local = np.concatenate([ring, poles]) * self.radii
+        return local @ self.rot.T + self.c
+
+    def hit(self, o, d):
+        ol = ((o - self.c) @ self.rot) / self.radii
+        dl = (d @ self.rot) / self.radii
+        a = (dl * dl).sum(1)
+        b = 2 * (ol * dl).sum(1)
+        c = (ol * ol).sum(1) - 1
+        disc = b * b - 4 * a * c
+        sq = np.sqrt(np.maximum(disc, 0))
+        t0, t1 = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
+        t = np.where(t0 > EPS, t0, np.where(t1 > EPS, t1, np.inf))
+        t = np.where(disc >= 0, t, np.inf)
+        p = ol + np.where(np.isfinite(t), t, 0)[:, None] * dl
+        n = (p / self.radii) @ self.rot.T
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        return t, n
+
+
+@dataclass
+class Frustum(Primitive):
+    """Closed truncated cone (a cylinder when r0 == r1) along the local z axis of ``rot``.
+
+    Local z runs from -hz (radius r0) to +hz (radius r1); ``c`` is its centre.
+    """
+
+    c: np.ndarray
+    rot: np.ndarray
+    r0: float
+    r1: float
+    hz: float
+
+    def __post_init__(self) -> None:
+        self.center = np.asarray(self.c, float)
+        self.radius = float(np.hypot(max(self.r0, self.r1), self.hz))
+
+    def moved(self, rot, shift):
+        return Frustum(rot @ self.c + shift, rot @ self.rot, self.r0, self.r1, self.hz)
+
+    def points(self) -> np.ndarray:
+        a = np.linspace(0, 2 * np.pi, 180, endpoint=False)
+        rims = [np.stack([r * np.cos(a), r * np.sin(a), np.full_like(a, z)], 1)
+                for r, z in ((self.r0, -self.hz), (self.r1, self.hz))]
+        return np.concatenate(rims) @ self.rot.T + self.c
+
+    def hit(self, o, d):
+        ol, dl = (o - self.c) @ self.rot, d @ self.rot
+        rm, k = (self.r0 + self.r1) / 2, (self.r1 - self.r0) / (2 * self.hz)
+        q = rm + k * ol[:, 2]
+        a = dl[:, 0] ** 2 + dl[:, 1] ** 2 - (k * dl[:, 2]) ** 2
+        a = np.where(np.abs(a) < 1e-12, 1e-12, a)
+        b = 2 * (ol[:, 0] * dl[:, 0] + ol[:, 1] * dl[:, 1] - q * k * dl[:, 2])
+        cc = ol[:, 0] ** 2 + ol[:, 1] ** 2 - q * q
+        disc = b * b - 4 * a * cc
+        sq = np.sqrt(np.maximum(disc, 0))
+        best = np.full(len(o), np.inf)
+        for root in ((-b - sq) / (2 * a), (-b + sq) / (2 * a)):
+            z = ol[:, 2] + root * dl[:, 2]
+            ok = (disc >= 0) & (root > EPS) & (np.abs(z) <= self.hz) & (rm + k * z >= 0)
+            best = np.where(ok & (root < best), root, best)
+        side = np.isfinite(best)
+        for zc, rc in ((-self.hz, self.r0), (self.hz, self.r1)):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                tc = (zc - ol[:, 2]) / dl[:, 2]
+            px, py = ol[:, 0] + tc * dl[:, 0], ol[:, 1] + tc * dl[:, 1]
+            ok = (tc > EPS) & (px * px + py * py <= rc * rc) & (tc < best)
+            best = np.where(ok, tc, best)
+            side &= ~ok
+        p = ol + np.where(np.isfinite(best), best, 0)[:, None] * dl
+        rho = np.hypot(p[:, 0], p[:, 1]) + 1e-12
+        n_side = np.stack([p[:, 0] / rho, p[:, 1] / rho, np.full(len(o), -k)], 1)
+        n_cap = np.zeros_like(p)
+        n_cap[:, 2] = np.sign(p[:, 2])
+        n = np.where(side[:, None], n_side, n_cap) @ self.rot.T
+        n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+        return best, n
+
+
+def convex_hull(pts: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull vertices of (N, 2) points (Qhull, via scipy)."""
+    from scipy.spatial import ConvexHull
+    return pts[ConvexHull(pts).vertices]
+
+
+def min_area_rect(pts: np.ndarray) -> tuple[float, float, float, np.ndarray]:
+    """Least-area rectangle enclosing (N, 2) points: (short side, long side, angle of the short
+    side's direction in radians, centre (2,)). One side of the optimum lies on a hull edge."""
+    hull = convex_hull(pts)
+    edges = np.roll(hull, -1, axis=0) - hull
+    angles = np.arctan2(edges[:, 1], edges[:, 0])
+    c, s = np.cos(angles), np.sin(angles)
+    u = hull @ np.stack([c, s])          # (H, A): coordinate along each edge direction
+    v = hull @ np.stack([-s, c])         # (H, A): coordinate across it
+    du, dv = u.max(0) - u.min(0), v.max(0) - v.min(0)
+    i = int(np.argmin(du * dv))
+    uc, vc = (u[:, i].max() + u[:, i].min()) / 2, (v[:, i].max() + v[:, i].min()) / 2
+    centre = uc * np.array([c[i], s[i]]) + vc * np.array([-s[i], c[i]])
+    if du[i] <= dv[i]:
+        return float(du[i]), float(dv[i]), float(angles[i]), centre
+    return float(dv[i]), float(du[i]), float(angles[i] + np.pi / 2), centre

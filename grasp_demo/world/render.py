@@ -1,0 +1,226 @@
+"""Numpy ray caster for §2–3: table with its front edge, floor, optional wall, the object, one
+directional light with ambient term and cast shadows, faint texture, noise and blur.
+
+``render_views(scene)`` is a pure function of the scene: the same scene gives the same bytes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Camera, ring
+from .geometry import Primitive, yaw_matrix
+from .scene import Appearance, Scene
+from .shapes import build_object
+
+FLOOR_Z = -0.75
+TABLE_HALF_WIDTH = 4.0   # the spec asks for at least 2 either side in x ...
+TABLE_DEPTH = 4.0        # ... and at least 2 deep; more keeps every jittered view on the table
+WALL_HEIGHT, WALL_THICKNESS = 0.15, 0.02
+SHADOW_BIAS = 1e-4
+
+OBJECT, TABLE, WALL, FLOOR = 0, 1, 2, 3  # surface roles, for albedo and texture
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The world-frame geometry of a scene."""
+
+    object_prims: list[Primitive]
+    y_edge: float
+    y_wall: float | None
+    thickness: float
+
+
+def object_extents(prims: list[Primitive]) -> tuple[float, float]:
+    """(r_front, r_back): the footprint's greatest extents towards -y and +y."""
+    pts = np.concatenate([p.points() for p in prims])
+    return float(-pts[:, 1].min()), float(pts[:, 1].max())
+
+
+def layout(scene: Scene) -> Layout:
+    obj = build_object(scene.shape, scene.params)
+    rot = yaw_matrix(scene.yaw_deg)
+    prims = [p.moved(rot, np.zeros(3)) for p in obj.primitives]
+    r_front, r_back = object_extents(prims)
+    y_edge = -(r_front + scene.e)
+    t = scene.appearance.table_thickness
+    y_wall = None if scene.g is None else r_back + scene.g
+    return Layout(prims, y_edge, y_wall, scene.appearance.table_thickness)
+
+
+# Environment faces: (role, outward normal). Planes are handled analytically in structure-of-
+# arrays form, where an origin or a direction may be a scalar per component (camera centre, light).
+FACES = [(TABLE, (0, 0, 1)), (TABLE, (0, -1, 0)), (FLOOR, (0, 0, 1)),
+         (WALL, (0, -1, 0)), (WALL, (0, 1, 0)), (WALL, (0, 0, 1))]
+FACE_ROLE = np.array([r for r, _ in FACES] + [OBJECT], dtype=np.int8)
+FACE_NORMAL = np.array([n for _, n in FACES] + [(0, 0, 0)], dtype=float)
+OBJ_FACE = len(FACES)
+
+
+def _plane(o_axis, d_axis, value):
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (value - o_axis) / d_axis
+    return np.where(t > 1e-7, t, np.inf)
+
+
+def env_hit(o, d, lay: Layout, want_floor: bool = True):
+    """Nearest environment face along rays o + t d: (t, face index), ``inf``/-1 for none.
+
+    ``o`` and ``d`` are 3-tuples whose items are arrays or scalars (broadcast together).
+    """
+    ox, oy, oz = o
+    dx, dy, dz = d
+    ye, th = lay.y_edge, lay.thickness
+    best = face = None
+
+    def keep(t, k):
+        nonlocal best, face
+        if best is None:
+            best, face = t, np.where(np.isfinite(t), k, -1)
+            return
+        closer = t < best
+        best, face = np.where(closer, t, best), np.where(closer, k, face)
+
+    t = _plane(oz, dz, 0.0)
+    y, x = oy + t * dy, ox + t * dx
+    keep(np.where((y >= ye) & (y <= ye + TABLE_DEPTH) & (np.abs(x) <= TABLE_HALF_WIDTH), t, np.inf), 0)
+    t = _plane(oy, dy, ye)
+    z = oz + t * dz
+    keep(np.where((dy > 0) & (z <= 0) & (z >= -th), t, np.inf), 1)
+    if want_floor:
+        keep(_plane(oz, dz, FLOOR_Z), 2)
+    if lay.y_wall is not None:
+        yw, yb = lay.y_wall, lay.y_wall + WALL_THICKNESS
+        for k, value, facing in ((3, yw, dy > 0), (4, yb, dy < 0)):
+            t = _plane(oy, dy, value)
+            z, x = oz + t * dz, ox + t * dx
+            keep(np.where(facing & (z >= 0) & (z <= WALL_HEIGHT) & (np.abs(x) <= TABLE_HALF_WIDTH), t, np.inf), k)
+        t = _plane(oz, dz, WALL_HEIGHT)
+        y = oy + t * dy
+        keep(np.where((dz < 0) & (y >= yw) & (y <= yb), t, np.inf), 5)
+    return best, face
+
+
+def _near_sphere(o: np.ndarray, d: np.ndarray, prim: Primitive) -> np.ndarray:
+    """Rays that pass within the primitive's bounding sphere and not wholly behind it. ``o`` and
+    ``d`` are (N, 3) arrays, or one of them a (3,) vector shared by all rays."""
+    rel = prim.center - o
+    if rel.ndim == 1:            # one origin (a camera), many directions
+        along, rel2 = d @ rel, rel @ rel
+    elif d.ndim == 1:            # many origins, one direction (the light)
+        along, rel2 = rel @ d, np.einsum("ij,ij->i", rel, rel)
+    else:
+        along, rel2 = np.einsum("ij,ij->i", rel, d), np.einsum("ij,ij->i", rel, rel)
+    return (rel2 - along ** 2 <= prim.radius ** 2 * 1.0001) & (along > -prim.radius)
+
+
+def object_hit(o: np.ndarray, d: np.ndarray, prims: list[Primitive], any_hit: bool = False):
+    """Nearest object hit of rays: distance (N,) and normal (N, 3). ``o`` and ``d`` are (N, 3)
+    arrays, or one of them a (3,) vector shared by all rays."""
+    n = len(d) if d.ndim == 2 else len(o)
+    best = np.full(n, np.inf)
+    normal = np.zeros((n, 3))
+    for prim in prims:
+        idx = np.nonzero(_near_sphere(o, d, prim) & ~(any_hit & np.isfinite(best)))[0]
+        if len(idx) == 0:
+            continue
+        oi = o[idx] if o.ndim == 2 else np.broadcast_to(o, (len(idx), 3))
+        di = d[idx] if d.ndim == 2 else np.broadcast_to(d, (len(idx), 3))
+        oi, di = oi.astype(np.float64), di.astype(np.float64)
+        t, nrm = prim.hit(oi, di)
+        closer = t < best[idx]
+        best[idx[closer]], normal[idx[closer]] = t[closer], nrm[closer]
+    return best, normal
+
+
+def _texture(x: np.ndarray, y: np.ndarray, app: Appearance) -> np.ndarray:
+    """A faint multiplicative texture in world x, y: 1 + amplitude * (mean of sinusoids)."""
+    rng = np.random.default_rng(app.texture_seed)
+    k = rng.normal(size=(3, 2)) * rng.uniform(15, 90, size=(3, 1))
+    phase = rng.uniform(0, 2 * np.pi, size=3)
+    field = sum(np.sin(float(k[i, 0]) * x + float(k[i, 1]) * y + float(phase[i]))
+                for i in range(3)) / 3
+    return 1 + app.texture * field
+
+
+def light_direction(app: Appearance) -> np.ndarray:
+    el, az = np.deg2rad(app.light_elevation_deg), np.deg2rad(app.light_azimuth_deg)
+    return np.array([np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
+
+
+def in_shadow(p: np.ndarray, light: np.ndarray, lay: Layout) -> np.ndarray:
+    """True where the ray from surface points p (N, 3) towards the light meets the object, the
+    wall or the table (the floor is below everything and casts nothing)."""
+    p = p + SHADOW_BIAS * light  # step off the surface towards the light
+    t, _ = env_hit((p[:, 0], p[:, 1], p[:, 2]), tuple(map(float, light)), lay, want_floor=False)
+    blocked = np.isfinite(t)
+    rest = np.nonzero(~blocked)[0]
+    if len(rest):
+        t_obj, _ = object_hit(p[rest], light, lay.object_prims, any_hit=True)
+        blocked[rest[np.isfinite(t_obj)]] = True
+    return blocked
+
+
+def shade(cam: Camera, lay: Layout, app: Appearance) -> np.ndarray:
+    """Brightness in [0, 1] of every pixel of one view (§3 Lambertian model, shadows)."""
+    d = cam.rays().astype(np.float32)  # float32 for the planes; objects are hit in float64
+    o = cam.centre
+    light = light_direction(app)
+    t, face = env_hit(tuple(map(float, o)), (d[:, 0], d[:, 1], d[:, 2]), lay)
+    t_obj, n_obj = object_hit(o, d, lay.object_prims)
+    obj = np.nonzero(t_obj < t)[0]
+    t[obj], face[obj] = t_obj[obj], OBJ_FACE
+    ndotl = np.maximum(0.0, FACE_NORMAL @ light).astype(np.float32)[face]
+    ndotl[obj] = np.maximum(0.0, n_obj[obj] @ light)
+    hit = face >= 0
+    p = o.astype(np.float32) + np.where(hit, t, 0).astype(np.float32)[:, None] * d
+    if app.shadows:
+        lit = np.nonzero(ndotl > 0)[0]
+        ndotl[lit[in_shadow(p[lit], light, lay)]] = 0.0
+    role = FACE_ROLE[face]
+    albedo = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
+                       app.albedo_floor], dtype=np.float32)[role]
+    if app.texture > 0:
+        env = np.nonzero(hit & (role != OBJECT))[0]
+        albedo[env] *= _texture(p[env, 0], p[env, 1] + p[env, 2], app)
+    out = albedo * (app.ambient + (1 - app.ambient) * ndotl)
+    out[~hit] = app.albedo_background
+    return out.reshape(cam.size, cam.size)
+
+
+def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    """Separable Gaussian blur of (..., H, W) with edge padding."""
+    if sigma <= 0:
+        return img
+    rad = max(1, int(np.ceil(3 * sigma)))
+    x = np.arange(-rad, rad + 1)
+    k = np.exp(-0.5 * (x / sigma) ** 2)
+    k /= k.sum()
+    h, w = img.shape[-2:]
+    padded = np.pad(img, [(0, 0)] * (img.ndim - 2) + [(0, 0), (rad, rad)], mode="edge")
+    img = sum(float(wt) * padded[..., :, i:i + w] for i, wt in enumerate(k))
+    padded = np.pad(img, [(0, 0)] * (img.ndim - 2) + [(rad, rad), (0, 0)], mode="edge")
+    return sum(float(wt) * padded[..., i:i + h, :] for i, wt in enumerate(k))
+
+
+def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool = False,
+                 cameras: list[Camera] | None = None) -> np.ndarray:
+    """Render the scene's V views as 8-bit grayscale, shape (V, S, S).
+
+    Jitter, noise and texture are drawn from ``scene.seed``, so the output is deterministic.
+    """
+    if size < 1:
+        raise ValueError(f"size must be positive, got {size}")
+    rng = np.random.default_rng([scene.seed, 2])
+    if cameras is None:
+        cameras = ring(n_views, size, rng if jitter else None)
+    lay = layout(scene)
+    app = scene.appearance
+    img = np.stack([shade(cam, lay, app) for cam in cameras])
+    img = gaussian_blur(img, app.blur_sigma)
+    if app.noise_sigma > 0:
+        img = img + app.noise_sigma * rng.standard_normal(size=img.shape, dtype=np.float32)
+    return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)

@@ -1,0 +1,154 @@
+"""Scene sampler: shape, dimensions, gaps and appearance within the spec's ranges.
+
+Every scene is a pure function of (seed, index, options), so a dataset can be regenerated, cut
+into parts or made by several workers and come out byte-identical.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..spec import RANGES, STRATEGY_ORDER, K
+from .labeler import Dims, canonical, in_margin, strategy_probs
+from .scene import Appearance, Scene
+from .shapes import FAMILIES, build_object
+
+MAX_TRIES = 400
+
+
+@dataclass(frozen=True)
+class SamplerOptions:
+    """balanced: cycle the canonical strategy through the seven (each 1/7 of a set);
+    margins: leave out scenes in the §4 margins; families: allowed shape families (None: all);
+    jitter: jitter the cameras when rendering (§3)."""
+
+    balanced: bool = False
+    margins: bool = False
+    families: tuple[str, ...] | None = None
+    jitter: bool = False
+
+    def family_list(self) -> tuple[str, ...]:
+        if self.families is None:
+            return tuple(FAMILIES)
+        unknown = [f for f in self.families if f not in FAMILIES]
+        if unknown or not self.families:
+            raise ValueError(f"unknown shape families {unknown or '(none given)'}; "
+                             f"choose from: {', '.join(FAMILIES)}")
+        return tuple(self.families)
+
+
+def family_names() -> list[str]:
+    return list(FAMILIES)
+
+
+def _logu(rng: np.random.Generator, lo: float, hi: float) -> float:
+    return float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+
+
+def _gaps(rng, e=(0.02, 0.30), g=(0.02, 0.30), wall_p=0.5):
+    gap = rng.uniform(*g) if rng.random() < wall_p else None
+    return float(rng.uniform(*e)), None if gap is None else float(gap)
+
+
+def _target_dims(rng: np.random.Generator, target: str | None):
+    """Proposed (w, l, h, e, g) for a target canonical strategy (None: the natural mix)."""
+    flat = (0.003, K.H)
+    wide = (K.A, 0.35)
+    far = (K.D, 0.30)
+    near = (0.02, K.D)
+    if target is None:
+        w, l = sorted((_logu(rng, 0.01, 0.35), _logu(rng, 0.025, 0.35)))
+        return (w, l, _logu(rng, 0.003, 0.35), *_gaps(rng))
+    if target == "TOP":
+        w = _logu(rng, 0.02, K.A)
+        return (w, _logu(rng, max(w, 0.025), 0.35), _logu(rng, K.H, 0.35), *_gaps(rng))
+    if target == "PINCH":
+        l = rng.uniform(0.025, K.SMALL)
+        return (rng.uniform(0.01, l), l, rng.uniform(K.H, K.SMALL), *_gaps(rng))
+    if target == "SIDE":
+        w = _logu(rng, 0.01, K.A)
+        h = _logu(rng, max(K.TALL, K.RATIO * w), 0.35)
+        return (w, _logu(rng, max(w, 0.025), 0.35), h, *_gaps(rng))
+    if target == "EDGE":
+        e = rng.uniform(*near)
+        if rng.random() < 0.5:  # wide and low
+            w = rng.uniform(*wide)
+            return (w, rng.uniform(w, 0.35), rng.uniform(K.H, K.LOW), e, _gaps(rng)[1])
+        w, l = sorted((_logu(rng, 0.01, 0.35), _logu(rng, 0.025, 0.35)))
+        g = rng.uniform(e, 0.30) if rng.random() < 0.5 else None
+        return (w, l, _logu(rng, *flat), e, g)
+    w, l = sorted((_logu(rng, 0.01, 0.35), _logu(rng, 0.025, 0.35)))
+    if target == "WALL":
+        g = rng.uniform(*near)
+        return (w, l, _logu(rng, *flat), rng.uniform(g, 0.30), g)
+    if target == "FLIP":
+        l = rng.uniform(K.FLIP_L, 0.35)
+        return (min(w, l), l, _logu(rng, *flat), rng.uniform(*far),
+                rng.uniform(*far) if rng.random() < 0.5 else None)
+    if target == "FAIL":
+        kind = rng.integers(3)
+        g = rng.uniform(*far) if rng.random() < 0.5 else None
+        if kind == 0:
+            w = rng.uniform(*wide)
+            return (w, rng.uniform(w, 0.35), _logu(rng, K.LOW, 0.35), *_gaps(rng))
+        if kind == 1:
+            w = rng.uniform(*wide)
+            return (w, rng.uniform(w, 0.35), rng.uniform(K.H, K.LOW), rng.uniform(*far), g)
+        l = rng.uniform(0.025, K.FLIP_L)
+        return (rng.uniform(0.01, l), l, _logu(rng, *flat), rng.uniform(*far), g)
+    raise ValueError(f"unknown strategy {target!r}; choose from {', '.join(STRATEGY_ORDER)}")
+
+
+def sample_appearance(rng: np.random.Generator) -> Appearance:
+    """Appearance drawn across the whole of the spec's bounds (§3)."""
+    table = rng.uniform(0.35, 0.65)
+    while True:
+        obj = rng.uniform(0.15, 0.95)
+        if abs(obj - table) >= 0.15:
+            break
+    return Appearance(
+        light_elevation_deg=float(rng.uniform(30, 80)), light_azimuth_deg=float(rng.uniform(0, 360)),
+        ambient=float(rng.uniform(0.2, 0.5)), albedo_table=float(table),
+        albedo_wall=float(rng.uniform(0.5, 0.9)), albedo_floor=float(rng.uniform(0.05, 0.25)),
+        albedo_object=float(obj), albedo_background=float(rng.uniform(0.0, 0.3)),
+        shadows=bool(rng.random() < 0.85),
+        texture=float(0.0 if rng.random() < 0.4 else rng.uniform(0.0, 0.08)),
+        texture_seed=int(rng.integers(2**31)), noise_sigma=float(rng.uniform(0.0, 0.03)),
+        blur_sigma=float(rng.uniform(0.0, 1.0)), table_thickness=float(rng.uniform(0.04, 0.06)))
+
+
+def _within_ranges(d: Dims) -> bool:
+    vals = {"w": d.w, "l": d.l, "h": d.h, "e": d.e, "g": d.g}
+    return all(v is None or lo <= v <= hi for k, (lo, hi) in RANGES.items()
+               for v in [vals[k]])
+
+
+def sample_scene(seed: int, index: int, options: SamplerOptions = SamplerOptions()) -> Scene:
+    """Scene number ``index`` of the set with ``seed``; deterministic in (seed, index, options)."""
+    families = options.family_list()
+    target = STRATEGY_ORDER[index % len(STRATEGY_ORDER)] if options.balanced else None
+    rng = np.random.default_rng([seed, index])
+    for _ in range(MAX_TRIES):
+        w, l, h, e, g = _target_dims(rng, target)
+        name = families[int(rng.integers(len(families)))]
+        params = FAMILIES[name].params(float(w), float(l), float(h), rng)
+        if params is None:
+            continue
+        obj = build_object(name, params)
+        dims = Dims(w=round(obj.w, 6), l=round(obj.l, 6), h=round(obj.h, 6),
+                    e=round(float(e), 6), g=None if g is None else round(float(g), 6))
+        if not _within_ranges(dims) or not strategy_probs(dims):
+            continue
+        if target is not None and canonical(dims) != target:
+            continue
+        if options.margins and in_margin(dims):
+            continue
+        return Scene(shape=name, params=params, w=dims.w, l=dims.l, h=dims.h,
+                     yaw_deg=round(float(rng.uniform(0, 360)), 4), e=dims.e, g=dims.g,
+                     seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
+                     appearance=sample_appearance(rng))
+    what = f"strategy {target}" if target else "a scene"
+    raise ValueError(f"could not sample {what} within the spec's ranges from families "
+                     f"{', '.join(families)} in {MAX_TRIES} tries; add families or drop --balanced")
