@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -30,16 +31,10 @@ class Camera:
         return (self.size / 2) / np.tan(np.deg2rad(self.vfov_deg) / 2)
 
     def rays(self) -> np.ndarray:
-        """Unit directions (S*S, 3) through pixel centres, row-major from the top-left pixel."""
-        s = self.size
-        coords = (np.arange(s) + 0.5 - s / 2) / self.focal_px
-        # Rows (v, downwards) then columns (u): d = forward + u right - v up, as an outer sum.
-        col = coords[:, None] * self.right            # (S, 3)
-        row = self.forward - coords[:, None] * self.up  # (S, 3)
-        d = (row[:, None, :] + col[None, :, :]).reshape(-1, 3)
-        # |d|^2 = 1 + u^2 + v^2 since forward, right and up are orthonormal.
-        uu, vv = np.meshgrid(coords, coords)
-        return d / np.sqrt(1 + uu * uu + vv * vv).reshape(-1, 1)
+        """Unit directions (S*S, 3) float32 through pixel centres, row-major from the top-left."""
+        a, u, v = _pixel_grid(self.size, self.vfov_deg)
+        basis = np.stack([self.forward, self.right, -self.up]).astype(np.float32)  # (3, 3)
+        return np.stack([a, u, v], axis=1) @ basis
 
     def project(self, pts: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) as (column, row) of world points (N, 3), continuous, with
@@ -49,6 +44,15 @@ class Camera:
         u = (rel @ self.right) / z * self.focal_px + self.size / 2
         v = -(rel @ self.up) / z * self.focal_px + self.size / 2
         return np.stack([u, v], axis=1)
+
+
+@lru_cache(maxsize=16)
+def _pixel_grid(size: int, vfov_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per pixel, the unit ray's components along (forward, right, -up) in camera axes."""
+    coords = (np.arange(size) + 0.5 - size / 2) / ((size / 2) / np.tan(np.deg2rad(vfov_deg) / 2))
+    u, v = np.meshgrid(coords, coords)  # u: columns, v: rows (downwards)
+    inv = 1 / np.sqrt(1 + u * u + v * v)
+    return tuple(x.reshape(-1).astype(np.float32) for x in (inv, u * inv, v * inv))
 
 
 def nominal_azimuths(n_views: int) -> list[float]:

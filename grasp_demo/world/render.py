@@ -71,6 +71,11 @@ def env_hit(o, d, lay: Layout, want_floor: bool = True):
 
     ``o`` and ``d`` are 3-tuples whose items are arrays or scalars (broadcast together).
     """
+    with np.errstate(invalid="ignore"):  # inf * 0 where a ray is parallel to a plane
+        return _env_hit(o, d, lay, want_floor)
+
+
+def _env_hit(o, d, lay: Layout, want_floor: bool):
     ox, oy, oz = o
     dx, dy, dz = d
     ye, th = lay.y_edge, lay.thickness
@@ -123,17 +128,35 @@ def object_hit(o: np.ndarray, d: np.ndarray, prims: list[Primitive], any_hit: bo
     n = len(d) if d.ndim == 2 else len(o)
     best = np.full(n, np.inf)
     normal = np.zeros((n, 3))
+    near = np.nonzero(_near_sphere(o, d, lay_bound(prims)))[0]  # one test for the whole object
+    if len(near) == 0:
+        return best, normal
+    o_n = (o[near] if o.ndim == 2 else np.broadcast_to(o, (len(near), 3))).astype(np.float64)
+    d_n = (d[near] if d.ndim == 2 else np.broadcast_to(d, (len(near), 3))).astype(np.float64)
+    sub_best = np.full(len(near), np.inf)
     for prim in prims:
-        idx = np.nonzero(_near_sphere(o, d, prim) & ~(any_hit & np.isfinite(best)))[0]
+        idx = np.nonzero(_near_sphere(o_n, d_n, prim) & ~(any_hit & np.isfinite(sub_best)))[0]
         if len(idx) == 0:
             continue
-        oi = o[idx] if o.ndim == 2 else np.broadcast_to(o, (len(idx), 3))
-        di = d[idx] if d.ndim == 2 else np.broadcast_to(d, (len(idx), 3))
-        oi, di = oi.astype(np.float64), di.astype(np.float64)
-        t, nrm = prim.hit(oi, di)
-        closer = t < best[idx]
-        best[idx[closer]], normal[idx[closer]] = t[closer], nrm[closer]
+        t, nrm = prim.hit(o_n[idx], d_n[idx])
+        closer = t < sub_best[idx]
+        sub_best[idx[closer]] = t[closer]
+        normal[near[idx[closer]]] = nrm[closer]
+    best[near] = sub_best
     return best, normal
+
+
+@dataclass
+class _Bound:
+    center: np.ndarray
+    radius: float
+
+
+def lay_bound(prims: list[Primitive]) -> _Bound:
+    """A sphere around all primitives (for culling rays before testing each one)."""
+    centre = np.mean([p.center for p in prims], axis=0)
+    radius = max(np.linalg.norm(p.center - centre) + p.radius for p in prims)
+    return _Bound(centre, float(radius))
 
 
 def _texture(x: np.ndarray, y: np.ndarray, app: Appearance) -> np.ndarray:

@@ -1,0 +1,158 @@
+"""``python -m grasp_demo evaluate``: the spec's §5 metrics of a model (or the Markov baseline).
+
+``evaluate`` and ``evaluate_markov`` are also what training validates with.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import torch
+
+from .metrics import compute_metrics
+from .model.batch import SceneSet
+from .model.decode import LSTMStepper, beam_search, greedy
+from .model.net import sequence_nll
+from .model.vocab import decode
+
+JSON_KEYS = ("n", "valid_rate", "canonical_rate", "edit_distance", "nll", "final_accuracy",
+             "model", "weights")
+
+
+class EvaluationError(ValueError):
+    """A dataset that cannot be scored (no valid sets) or a bad option."""
+
+
+def _decode_best(stepper, B: int, beam: int) -> list:
+    if beam <= 1:
+        return greedy(stepper, B)
+    return [h[0] for h in beam_search(stepper, B, beam=beam, n_best=1)]
+
+
+@torch.no_grad()
+def predict_scenes(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1,
+                   batch_size: int = 64, device: str | torch.device = "cpu"
+                   ) -> tuple[list[list[str]], list[float]]:
+    """Best sequence per scene and the NLL (nats) of each labelled scene's drawn label."""
+    net = getattr(model, "module", model)
+    was_training = net.training
+    net.eval()
+    preds, nlls = [], []
+    for start in range(0, len(scenes), batch_size):
+        idx = torch.arange(start, min(start + batch_size, len(scenes)))
+        b = scenes.batch(idx, targets=False)
+        feat = net.encode(b.views.to(device), b.mask.to(device))  # (B, E)
+        hyps = _decode_best(LSTMStepper(net.decoder, feat), len(idx), beam)
+        preds += [decode(h.ids, scenes.vocab) for h in hyps]
+        have = [i for i in idx.tolist() if scenes.labels[i] is not None]
+        if have:
+            lb = scenes.label_batch(torch.tensor(have))
+            rows = torch.tensor([i - start for i in have])[lb.scene_index]
+            logits = net.decoder(feat[rows.to(device)], lb.tokens[:, :-1].to(device))
+            nlls += sequence_nll(logits, lb.tokens[:, 1:].to(device)).cpu().tolist()
+    net.train(was_training)
+    return preds, nlls
+
+
+def _metrics(valids: list[dict | None], preds: list[list[str]], nlls: list[float]) -> dict:
+    if any(v is None for v in valids):
+        raise EvaluationError("§5 metrics need each scene's valid set; this dataset lacks some")
+    return compute_metrics(preds, valids, nlls or None)
+
+
+def evaluate(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1, batch_size: int = 64,
+             device: str | torch.device = "cpu") -> dict:
+    """§5 metrics of a GraspNet on a scene set: {"n", "valid_rate", ..., "nll", ...}."""
+    preds, nlls = predict_scenes(model, scenes, beam=beam, batch_size=batch_size, device=device)
+    return _metrics(scenes.valids, preds, nlls)
+
+
+def evaluate_markov(markov, labels: list[list[str] | None], valids: list[dict | None], *,
+                    beam: int = 1) -> dict:
+    """§5 metrics of the image-blind Markov baseline (the same answer for every scene)."""
+    hyp = _decode_best(markov.stepper(), 1, beam)[0]
+    pred = decode(hyp.ids, markov.vocab)
+    nlls = [-markov.sequence_logprob(lab) for lab in labels if lab is not None]
+    return _metrics(valids, [pred] * len(valids), nlls)
+
+
+def load_markov(path: str | Path):
+    """A Markov baseline from its JSON file, or from the checkpoint that embeds it."""
+    from .checkpoint import read_checkpoint
+    from .model.markov import MarkovModel
+
+    path = Path(path)
+    if path.suffix == ".json":
+        try:
+            return MarkovModel.from_dict(json.loads(path.read_text()))
+        except (OSError, ValueError, KeyError) as exc:
+            raise EvaluationError(f"{path}: cannot read a Markov model: {exc}") from exc
+    ckpt = read_checkpoint(path)
+    if not ckpt.get("markov"):
+        raise EvaluationError(f"{path}: this checkpoint holds no Markov baseline")
+    return MarkovModel.from_dict(ckpt["markov"])
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, metavar="DIR", help="labelled dataset folder (§6)")
+    parser.add_argument("--weights", metavar="PATH", default=None,
+                        help="checkpoint (.pt), or for --model markov its .json "
+                             "(default: the shipped weights/grasp_net.pt or weights/markov.json)")
+    parser.add_argument("--model", choices=("lstm", "markov"), default="lstm",
+                        help="the LSTM captioner or the image-blind Markov baseline (default lstm)")
+    parser.add_argument("--views", type=int, default=None, metavar="K",
+                        help="keep only the first K views of each scene (1..12; default all)")
+    parser.add_argument("--beam", type=int, default=3, metavar="K",
+                        help="beam width; 1 = greedy (default 3)")
+    parser.add_argument("--batch-size", type=int, default=64, help="scenes per batch (default 64)")
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Evaluate as the CLI does; returns the JSON object."""
+    from .checkpoint import DEFAULT_MARKOV, DEFAULT_WEIGHTS, load_checkpoint
+    from .train import load_scene_set
+
+    if args.views is not None and not 1 <= args.views <= 12:
+        raise EvaluationError(f"--views must be from 1 to 12, got {args.views}")
+    if args.beam < 1:
+        raise EvaluationError(f"--beam must be at least 1, got {args.beam}")
+    if args.model == "markov":  # image-blind: the manifest is all it needs
+        from .data.dataset_io import read_manifest
+        weights = Path(args.weights or DEFAULT_MARKOV)
+        records = read_manifest(args.data)
+        m = evaluate_markov(load_markov(weights), [r.label for r in records],
+                            [r.valid for r in records], beam=args.beam)
+    else:
+        weights = Path(args.weights or DEFAULT_WEIGHTS)
+        ckpt = load_checkpoint(weights)
+        scenes = load_scene_set(args.data, ckpt.config.image_size)
+        if args.views:
+            scenes = scenes.first_views(args.views)
+        m = evaluate(ckpt.model, scenes, beam=args.beam, batch_size=args.batch_size)
+    m = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.items()}
+    return {**{k: m[k] for k in JSON_KEYS[:6]}, "model": args.model, "weights": str(weights)}
+
+
+def main(args: argparse.Namespace) -> int:
+    from .checkpoint import CheckpointError
+    from .data.dataset_io import DatasetError
+
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        out = run(args)
+    except (EvaluationError, CheckpointError, DatasetError) as exc:
+        print(f"python -m grasp_demo evaluate: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k in JSON_KEYS:
+            v = out[k]
+            print(f"{k:>15}: {v:.4f}" if isinstance(v, float) else f"{k:>15}: {v}")
+    return 0

@@ -1,0 +1,114 @@
+"""A labelled scene set held in memory as uint8, and the batches the model trains on."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .vocab import DEFAULT_VOCAB, pack_targets, scene_targets
+
+
+@dataclass
+class Batch:
+    """views (B, V, 1, S, S) float in [0, 1]; mask (B, V); target rows (R, T), (R,), (R,)."""
+
+    views: torch.Tensor
+    mask: torch.Tensor
+    tokens: torch.Tensor | None = None
+    scene_index: torch.Tensor | None = None
+    weights: torch.Tensor | None = None
+
+
+def to_uint8_views(views: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
+    """(V, H, W) uint8 gray -> (V, size, size) uint8, resized (antialiased bilinear) if needed."""
+    x = torch.as_tensor(np.asarray(views))
+    if x.ndim != 3 or x.dtype != torch.uint8:
+        raise ValueError(f"views must be a (V, H, W) uint8 array, got {tuple(x.shape)} {x.dtype}")
+    if x.shape[1:] == (size, size):
+        return x
+    y = F.interpolate(x[:, None].float(), size=(size, size), mode="bilinear",
+                      antialias=True, align_corners=False)[:, 0]
+    return y.round().clamp(0, 255).to(torch.uint8)
+
+
+def to_input(views_u8: torch.Tensor) -> torch.Tensor:
+    """(B, V, S, S) uint8 -> (B, V, 1, S, S) float in [0, 1]: what GraspNet reads."""
+    return views_u8.unsqueeze(2).float().div_(255.0)
+
+
+class SceneSet:
+    """Scenes with their views (N, Vmax, S, S) uint8 and a (N, Vmax) mask of real views.
+
+    ``labels`` are the drawn labels (None when unlabelled), ``valids`` the valid distributions
+    (None when unknown); ``targets`` what each scene is trained on (see ``scene_targets``).
+    """
+
+    def __init__(self, views: torch.Tensor, mask: torch.Tensor,
+                 labels: Sequence[list[str] | None], valids: Sequence[dict | None],
+                 vocab: Sequence[str] = DEFAULT_VOCAB) -> None:
+        self.views, self.mask = views, mask
+        self.labels, self.valids, self.vocab = list(labels), list(valids), tuple(vocab)
+
+    @classmethod
+    def from_items(cls, items: Iterable[tuple[np.ndarray, list[str] | None, dict | None]],
+                   size: int, max_views: int = 12,
+                   vocab: Sequence[str] = DEFAULT_VOCAB) -> "SceneSet":
+        """From (views (V, H, W) uint8, label, valid) triples; views are resized to ``size``."""
+        views, labels, valids = [], [], []
+        for v, label, valid in items:
+            v = to_uint8_views(v, size)
+            if not 1 <= v.shape[0] <= max_views:
+                raise ValueError(f"a scene has {v.shape[0]} views; 1..{max_views} are accepted")
+            views.append(v)
+            labels.append(list(label) if label else None)
+            valids.append(dict(valid) if valid else None)
+        if not views:
+            raise ValueError("no scenes")
+        V = max(v.shape[0] for v in views)
+        out = torch.zeros(len(views), V, size, size, dtype=torch.uint8)
+        mask = torch.zeros(len(views), V, dtype=torch.bool)
+        for i, v in enumerate(views):
+            out[i, :v.shape[0]] = v
+            mask[i, :v.shape[0]] = True
+        return cls(out, mask, labels, valids, vocab)
+
+    def __len__(self) -> int:
+        return self.views.shape[0]
+
+    @property
+    def labelled(self) -> bool:
+        return all(lab is not None or val is not None for lab, val in zip(self.labels, self.valids))
+
+    def subset(self, index: Sequence[int]) -> "SceneSet":
+        ix = torch.as_tensor(list(index), dtype=torch.long)
+        return SceneSet(self.views[ix], self.mask[ix], [self.labels[i] for i in ix.tolist()],
+                        [self.valids[i] for i in ix.tolist()], self.vocab)
+
+    def first_views(self, k: int) -> "SceneSet":
+        """The same scenes with only their first k views."""
+        return SceneSet(self.views[:, :k], self.mask[:, :k], self.labels, self.valids, self.vocab)
+
+    def batch(self, index: torch.Tensor, targets: bool = True) -> Batch:
+        """A batch of the scenes at ``index`` (B,)."""
+        ix = index.tolist()
+        views = to_input(self.views[index])  # (B, V, 1, S, S)
+        mask = self.mask[index]  # (B, V)
+        if not targets:
+            return Batch(views, mask)
+        tokens, scene_index, weights = pack_targets(
+            [scene_targets(self.labels[i], self.valids[i]) for i in ix], self.vocab)
+        return Batch(views, mask, tokens, scene_index, weights)
+
+    def label_batch(self, index: torch.Tensor) -> Batch:
+        """Like ``batch`` but with each scene's drawn label only (for the §5 NLL)."""
+        ix = index.tolist()
+        tokens, scene_index, weights = pack_targets(
+            [scene_targets(self.labels[i], None) for i in ix], self.vocab)
+        return Batch(to_input(self.views[index]), self.mask[index], tokens, scene_index, weights)
+
+    def all_targets(self) -> list[list[tuple[tuple[str, ...], float]]]:
+        return [scene_targets(lab, val) for lab, val in zip(self.labels, self.valids)]

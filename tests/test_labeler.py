@@ -1,0 +1,58 @@
+"""§4 labeler and §5 metrics against the spec's labelled cases."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from grasp_demo.metrics import compute_metrics, levenshtein, normalised_edit
+from grasp_demo.spec import STRATEGIES, seq_key
+from grasp_demo.world.labeler import Dims, canonical, in_margin, valid_sequences
+
+# shared/ lies beside the repository, here and in CI.
+CASES_PATH = Path(__file__).resolve().parents[2] / "shared" / "spec" / "label_cases.json"
+DATA = json.loads(CASES_PATH.read_text())
+CASES = DATA["cases"]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c["note"] for c in CASES])
+def test_label_cases(case):
+    d = Dims(**case["scene"])
+    got = valid_sequences(d)
+    assert set(got) == set(case["p"])
+    for key, p in case["p"].items():
+        assert got[key] == pytest.approx(p, abs=DATA["tolerance"])
+    assert seq_key(STRATEGIES[canonical(d)]) == case["canonical"]
+    assert in_margin(d) == case["in_margin"]
+
+
+def test_cases_cover_every_strategy():
+    seen = {c["canonical"] for c in CASES}
+    assert seen == {seq_key(s) for s in STRATEGIES.values()}
+
+
+def test_valid_probabilities_sum_to_one():
+    for case in CASES:
+        assert sum(valid_sequences(Dims(**case["scene"])).values()) == pytest.approx(1.0)
+
+
+def test_levenshtein():
+    assert levenshtein(["a", "b", "c"], ["a", "c"]) == 1
+    assert levenshtein([], ["a", "b"]) == 2
+    assert levenshtein(["x"], ["y"]) == 1
+
+
+def test_metrics_on_known_predictions():
+    valid = [{"reach:top close:power": 1.0},
+             {"reach:top slide:edge edge-grasp": 0.75, "reach:top flip close:pinch": 0.25}]
+    preds = [["reach:top", "close:power"], ["reach:top", "flip", "close:pinch"]]
+    m = compute_metrics(preds, valid, nlls=[0.1, 0.3])
+    assert m["valid_rate"] == 1.0
+    assert m["canonical_rate"] == 0.5
+    assert m["edit_distance"] == 0.0
+    assert m["nll"] == pytest.approx(0.2)
+    assert m["final_accuracy"] == 1.0
+    wrong = compute_metrics([["reach:side", "close:pinch"]], valid[:1])
+    assert wrong["valid_rate"] == 0.0 and wrong["edit_distance"] == 1.0
+    assert wrong["final_accuracy"] == 0.0
+    assert normalised_edit(["reach:top"], valid[0]) == 0.5

@@ -1,0 +1,182 @@
+"""GraspWorld geometry, renderer and sampler (§2–3)."""
+
+import os
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from grasp_demo.spec import RANGES, STRATEGY_ORDER
+from grasp_demo.world.camera import look_at_camera, nominal_azimuths, ring
+from grasp_demo.world.labeler import canonical, in_margin
+from grasp_demo.world.render import layout, render_views
+from grasp_demo.world.sampler import SamplerOptions, family_names, sample_scene
+from grasp_demo.world.scene import Appearance, Scene
+from grasp_demo.world.shapes import FAMILIES, build_object
+
+GOLDEN = Path(__file__).parent / "golden"
+# Plain appearance for geometry tests: no noise, blur, texture or shadows; an object brighter
+# than any table pixel can be (0.95 * ambient 0.5 > 0.35 * 1).
+PLAIN = Appearance(light_elevation_deg=60, light_azimuth_deg=20, ambient=0.5, albedo_table=0.35,
+                   albedo_wall=0.9, albedo_floor=0.05, albedo_object=0.95, albedo_background=0.0,
+                   shadows=False)
+
+
+def box_scene(w=0.06, l=0.12, h=0.08, yaw=0.0, e=0.1, g=None, app=PLAIN, seed=1) -> Scene:
+    params = FAMILIES["box"].params(w, l, h, None)
+    return Scene("box", params, w, l, h, yaw, e, g, seed, app)
+
+
+def test_at_least_eight_families_with_the_required_ones():
+    assert len(FAMILIES) >= 8
+    assert {"box", "cylinder", "lying_cylinder", "sphere"} <= set(FAMILIES)
+
+
+@pytest.mark.parametrize("name", list(FAMILIES))
+def test_family_dimensions_are_exact(name):
+    """After placement the footprint rectangle is axis-aligned and centred, and w, l, h are the
+    extents of the object's own points."""
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        w, l = sorted(rng.uniform(0.02, 0.3, size=2))
+        params = FAMILIES[name].params(w, l, rng.uniform(0.005, 0.3), rng)
+        if params is None:
+            continue
+        obj = build_object(name, params)
+        pts = np.concatenate([p.points() for p in obj.primitives])
+        assert obj.w <= obj.l + 1e-12
+        assert pts[:, 0].max() - pts[:, 0].min() == pytest.approx(obj.w, abs=1e-6)
+        assert pts[:, 1].max() - pts[:, 1].min() == pytest.approx(obj.l, abs=1e-6)
+        assert pts[:, :2].max(0) + pts[:, :2].min(0) == pytest.approx([0, 0], abs=1e-6)
+        assert pts[:, 2].min() == pytest.approx(0, abs=1e-9)
+        assert pts[:, 2].max() == pytest.approx(obj.h, abs=1e-9)
+
+
+def test_camera_ring_follows_the_spec():
+    assert nominal_azimuths(6) == [0, 60, 120, 180, 240, 300]
+    cam = look_at_camera(0.0, 128)
+    expected = np.array([0.0, -0.6 * np.cos(np.pi / 4), 0.04 + 0.6 * np.sin(np.pi / 4)])
+    assert cam.centre == pytest.approx(expected)
+    # The look-at point projects onto the principal point (the image centre).
+    assert cam.project(np.array([[0, 0, 0.04]]))[0] == pytest.approx([64, 64])
+    # +x is to the right in the front view.
+    assert cam.project(np.array([[0.1, 0, 0.04]]))[0, 0] > 64
+    with pytest.raises(ValueError):
+        ring(13, 64)
+
+
+def test_box_silhouette_matches_the_pinhole_projection():
+    scene = box_scene(yaw=25.0)
+    img = render_views(scene, n_views=6, size=128)[0].astype(float) / 255
+    mask = img > 0.42
+    rows, cols = np.nonzero(mask)
+    lay = layout(scene)
+    corners = lay.object_prims[0].points()
+    uv = look_at_camera(0.0, 128).project(corners)
+    assert cols.min() == pytest.approx(np.floor(uv[:, 0].min()), abs=1)
+    assert cols.max() == pytest.approx(np.floor(uv[:, 0].max()), abs=1)
+    assert rows.min() == pytest.approx(np.floor(uv[:, 1].min()), abs=1)
+    assert rows.max() == pytest.approx(np.floor(uv[:, 1].max()), abs=1)
+
+
+def test_wall_is_seen_where_the_geometry_puts_it():
+    with_wall = render_views(box_scene(g=0.1), n_views=6, size=128)[0].astype(float) / 255
+    no_wall = render_views(box_scene(g=None), n_views=6, size=128)[0].astype(float) / 255
+    lay = layout(box_scene(g=0.1))
+    cam = look_at_camera(0.0, 128)
+    top = cam.project(np.array([[0.0, lay.y_wall, 0.15]]))[0]
+    foot = cam.project(np.array([[0.0, lay.y_wall, 0.0]]))[0]
+    band = slice(int(np.ceil(top[1])) + 1, int(np.floor(foot[1])) - 1)
+    assert band.stop > band.start
+    # The wall's front face (albedo 0.9) is brighter than any table pixel (at most 0.35).
+    assert (with_wall[band, 10:-10] > 0.4).all()
+    assert (no_wall[band, 10:-10] <= 0.36).all()
+
+
+def test_floor_beyond_the_edge_is_seen_from_behind_when_e_is_large():
+    scene = box_scene(e=0.3, w=0.03, l=0.03, h=0.03)
+    img = render_views(scene, n_views=6, size=128)[3].astype(float) / 255  # azimuth 180
+    lay = layout(scene)
+    edge_row = look_at_camera(180.0, 128).project(np.array([[0.0, lay.y_edge, 0.0]]))[0, 1]
+    assert 5 < edge_row < 123
+    above, below = int(edge_row) - 3, int(edge_row) + 3
+    assert img[:above, 50:78].max() <= 0.06          # floor, albedo 0.05
+    assert img[below:below + 5, 50:78].min() >= 0.15  # table top
+
+
+def test_shadow_falls_away_from_the_light():
+    app = replace(PLAIN, shadows=True, light_azimuth_deg=0.0, light_elevation_deg=35.0)
+    scene = box_scene(w=0.05, l=0.05, h=0.15, app=app)
+    top_down = [look_at_camera(0.0, 128, elevation_deg=89.0, radius=0.6)]
+    img = render_views(scene, cameras=top_down)[0].astype(float) / 255
+    lit_table = 0.35 * (0.5 + 0.5 * np.sin(np.deg2rad(35.0)))
+    shadow = np.abs(img - 0.35 * 0.5) < 0.01   # table at ambient light only
+    rows, cols = np.nonzero(shadow)
+    centre = look_at_camera(0.0, 128, elevation_deg=89.0).project(np.array([[0, 0, 0]]))[0]
+    assert len(rows) > 50
+    # The light is towards -y (the front); the shadow lies behind (+y: up in this image).
+    assert rows.mean() < centre[1] - 5
+    front = int(centre[1]) + 12  # table in front of the object, towards the light: lit
+    assert abs(img[front, int(centre[0])] - lit_table) < 0.01
+
+
+def test_render_is_deterministic_and_seeded():
+    s = sample_scene(5, 3, SamplerOptions())
+    a = render_views(s, 4, 48, jitter=True)
+    b = render_views(s, 4, 48, jitter=True)
+    assert a.dtype == np.uint8 and a.shape == (4, 48, 48)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, render_views(s, 4, 48, jitter=False))
+    assert not np.array_equal(a, render_views(sample_scene(5, 4, SamplerOptions()), 4, 48, True))
+
+
+@pytest.mark.parametrize("views,size", [(1, 16), (12, 24), (3, 97)])
+def test_any_view_count_and_size(views, size):
+    out = render_views(sample_scene(0, 0, SamplerOptions()), views, size)
+    assert out.shape == (views, size, size)
+
+
+def test_golden_render():
+    """The renderer's output is pinned; refresh with GRASP_REFRESH_GOLDEN=1 after a deliberate
+    change."""
+    out = render_views(sample_scene(123, 4, SamplerOptions(balanced=True)), 3, 48, jitter=True)
+    path = GOLDEN / "render_123_4.png"
+    sheet = np.concatenate(list(out), axis=1)
+    if os.environ.get("GRASP_REFRESH_GOLDEN"):
+        Image.fromarray(sheet).save(path)
+    golden = np.asarray(Image.open(path))
+    diff = np.abs(golden.astype(int) - sheet.astype(int))
+    assert (diff <= 1).mean() > 0.999
+
+
+def test_sampler_ranges_and_determinism():
+    opts = SamplerOptions()
+    for i in range(60):
+        s = sample_scene(9, i, opts)
+        for key, (lo, hi) in RANGES.items():
+            v = getattr(s, key)
+            assert v is None or lo <= v <= hi, (key, v)
+        a = s.appearance
+        assert 30 <= a.light_elevation_deg <= 80 and 0.2 <= a.ambient <= 0.5
+        assert abs(a.albedo_object - a.albedo_table) >= 0.15
+        assert a.noise_sigma <= 0.03 and a.blur_sigma <= 1.0
+    assert sample_scene(9, 7, opts) == sample_scene(9, 7, opts)
+
+
+def test_balanced_margins_and_families():
+    opts = SamplerOptions(balanced=True, margins=True, families=("box", "cylinder", "plate"))
+    scenes = [sample_scene(1, i, opts) for i in range(70)]
+    counts = {n: sum(canonical(s.dims) == n for s in scenes) for n in STRATEGY_ORDER}
+    assert min(counts.values()) >= 0.08 * 70
+    assert not any(in_margin(s.dims) for s in scenes)
+    assert {s.shape for s in scenes} <= {"box", "cylinder", "plate"}
+
+
+def test_unknown_family_and_impossible_balance_are_clear_errors():
+    with pytest.raises(ValueError, match="choose from"):
+        sample_scene(0, 0, SamplerOptions(families=("teapot",)))
+    with pytest.raises(ValueError, match="FLIP"):
+        sample_scene(0, 5, SamplerOptions(balanced=True, families=("sphere",)))
+    assert "box" in family_names()
