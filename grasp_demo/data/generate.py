@@ -8,7 +8,9 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
 from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import asdict
 from functools import partial
 from pathlib import Path
@@ -85,6 +87,12 @@ def _make_indexed(seed: int, n_views: int, size: int, options: SamplerOptions,
     return make_scene(seed, index, n_views, size, options)
 
 
+def _worker_init() -> None:
+    """Workers ignore Ctrl-C: the parent gets it, stops the pool and cleans up, so one interrupt
+    gives one message instead of a traceback per worker."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def _mp_context() -> mp.context.BaseContext:
     """forkserver where there is one: workers start clean (no threads or locks inherited from a
     parent that imported torch or runs a web server), and only once."""
@@ -116,7 +124,7 @@ def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
         if workers == 1 or n == 1:
             results: Iterator[tuple[Record, np.ndarray]] = map(job, range(n))
         else:
-            pool = _mp_context().Pool(min(workers, n))
+            pool = _mp_context().Pool(min(workers, n), initializer=_worker_init)
             chunk = max(1, min(16, n // (workers * 8)))
             results = pool.imap(job, range(n), chunksize=chunk)
         for item in results:
@@ -148,5 +156,6 @@ def generate_dataset(out: str | os.PathLike, n: int, seed: int = 0, n_views: int
     info = {"generator": f"grasp_demo {__version__}", "n": n, "seed": seed, "views": n_views,
             "size": size, "options": {k: (list(v) if isinstance(v, tuple) else v)
                                       for k, v in asdict(options).items()}}
-    return write_dataset(Path(out), generate(n, seed, n_views, size, options, workers, progress),
-                         overwrite=overwrite, info=info)
+    # closing(): if writing fails, stop the workers now rather than when the generator is collected
+    with closing(generate(n, seed, n_views, size, options, workers, progress)) as scenes:
+        return write_dataset(Path(out), scenes, overwrite=overwrite, info=info)
