@@ -118,8 +118,8 @@ def _load_command(name: str) -> ModuleType:
     except ModuleNotFoundError as exc:
         if exc.name != module_name:  # the module exists but something it imports does not
             raise
-        raise CommandUnavailable(f"command {name!r} is not available: {module_name} is not "
-                                 "installed in this version of grasp_demo") from None
+        raise CommandUnavailable(f"command {name!r} is not available: {module_name} does not "
+                                 "exist in this version of grasp_demo") from None
     missing = [f for f in ("add_arguments", "main") if not callable(getattr(module, f, None))]
     if missing:
         raise CommandUnavailable(f"command {name!r} is not available: {module_name} does not "
