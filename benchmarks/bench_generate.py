@@ -1,0 +1,51 @@
+"""Scenes per second of the GraspWorld generator (6 views, 128 px), in memory and to disk.
+
+    python -m benchmarks.bench_generate [--n 400]
+
+Prints one line per setup and the ratio to the issue's target of 100 scenes/s on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+from grasp_demo.data.generate import generate, generate_dataset
+from grasp_demo.world.sampler import SamplerOptions
+
+TARGET = 100.0
+
+
+def rate(fn, n: int) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=400, help="scenes per measurement")
+    ap.add_argument("--size", type=int, default=128)
+    ap.add_argument("--views", type=int, default=6)
+    args = ap.parse_args()
+    opts = SamplerOptions(balanced=True, jitter=True)
+    list(generate(8, seed=99, n_views=args.views, size=args.size, options=opts, workers=2,
+                  progress=False))  # warm the worker start-up path once
+    rows = []
+    for workers in (1, 2):
+        r = rate(lambda: list(generate(args.n, 0, args.views, args.size, opts, workers, False)),
+                 args.n)
+        rows.append((f"in memory, {workers} worker(s)", r))
+    with tempfile.TemporaryDirectory() as tmp:
+        r = rate(lambda: generate_dataset(f"{tmp}/ds", args.n, 0, args.views, args.size, opts,
+                                          workers=2, progress=False), args.n)
+        rows.append(("to disk (PNG + manifest), 2 workers", r))
+    print(f"GraspWorld generator: {args.views} views, {args.size} px, balanced, jitter, "
+          f"{args.n} scenes per row")
+    for name, r in rows:
+        print(f"  {name:40s} {r:7.1f} scenes/s   ({r / TARGET:.2f}x the target of {TARGET:.0f})")
+
+
+if __name__ == "__main__":
+    main()
