@@ -16,8 +16,6 @@ from .scene import Appearance, Scene
 from .shapes import build_object
 
 FLOOR_Z = -0.75
-TABLE_HALF_WIDTH = 4.0   # the spec asks for at least 2 either side in x ...
-TABLE_DEPTH = 4.0        # ... and at least 2 deep; more keeps every jittered view on the table
 WALL_HEIGHT, WALL_THICKNESS = 0.15, 0.02
 SHADOW_BIAS = 1e-4
 
@@ -60,52 +58,44 @@ FACE_NORMAL = np.array([n for _, n in FACES] + [(0, 0, 0)], dtype=float)
 OBJ_FACE = len(FACES)
 
 
-def _plane(o_axis, d_axis, value):
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (value - o_axis) / d_axis
-    return np.where(t > 1e-7, t, np.inf)
-
-
 def env_hit(o, d, lay: Layout, want_floor: bool = True):
     """Nearest environment face along rays o + t d: (t, face index), ``inf``/-1 for none.
 
-    ``o`` and ``d`` are 3-tuples whose items are arrays or scalars (broadcast together).
+    ``o`` and ``d`` are 3-tuples whose items are arrays or scalars (broadcast together). The
+    table top and the wall extend without bound in x and the table backwards in y (the spec asks
+    for at least 2 either side and 2 deep); the floor lies under everything.
     """
-    with np.errstate(invalid="ignore"):  # inf * 0 where a ray is parallel to a plane
+    with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a plane
         return _env_hit(o, d, lay, want_floor)
 
 
 def _env_hit(o, d, lay: Layout, want_floor: bool):
     ox, oy, oz = o
     dx, dy, dz = d
-    ye, th = lay.y_edge, lay.thickness
-    best = face = None
-
-    def keep(t, k):
-        nonlocal best, face
-        if best is None:
-            best, face = t, np.where(np.isfinite(t), k, -1)
-            return
-        closer = t < best
-        best, face = np.where(closer, t, best), np.where(closer, k, face)
-
-    t = _plane(oz, dz, 0.0)
-    y, x = oy + t * dy, ox + t * dx
-    keep(np.where((y >= ye) & (y <= ye + TABLE_DEPTH) & (np.abs(x) <= TABLE_HALF_WIDTH), t, np.inf), 0)
-    t = _plane(oy, dy, ye)
+    ye = lay.y_edge
+    t = -oz / dz                                   # table top, z = 0, y >= y_edge
+    top = (t > 1e-7) & (oy + t * dy >= ye)
+    best = np.where(top, t, np.inf)
+    face = np.where(top, 0, -1).astype(np.int8)
+    t = (ye - oy) / dy                             # front face of the table
     z = oz + t * dz
-    keep(np.where((dy > 0) & (z <= 0) & (z >= -th), t, np.inf), 1)
+    hit = ~top & (t > 1e-7) & (dy > 0) & (z <= 0) & (z >= -lay.thickness)
+    best, face = np.where(hit, t, best), np.where(hit, 1, face)
     if want_floor:
-        keep(_plane(oz, dz, FLOOR_Z), 2)
+        t = (FLOOR_Z - oz) / dz                    # the floor meets only what the table misses
+        hit = ~np.isfinite(best) & (t > 1e-7)
+        best, face = np.where(hit, t, best), np.where(hit, 2, face)
     if lay.y_wall is not None:
         yw, yb = lay.y_wall, lay.y_wall + WALL_THICKNESS
         for k, value, facing in ((3, yw, dy > 0), (4, yb, dy < 0)):
-            t = _plane(oy, dy, value)
-            z, x = oz + t * dz, ox + t * dx
-            keep(np.where(facing & (z >= 0) & (z <= WALL_HEIGHT) & (np.abs(x) <= TABLE_HALF_WIDTH), t, np.inf), k)
-        t = _plane(oz, dz, WALL_HEIGHT)
+            t = (value - oy) / dy                  # front and back faces of the wall
+            z = oz + t * dz
+            hit = facing & (t > 1e-7) & (z >= 0) & (z <= WALL_HEIGHT) & (t < best)
+            best, face = np.where(hit, t, best), np.where(hit, k, face)
+        t = (WALL_HEIGHT - oz) / dz                # its top
         y = oy + t * dy
-        keep(np.where((dz < 0) & (y >= yw) & (y <= yb), t, np.inf), 5)
+        hit = (t > 1e-7) & (y >= yw) & (y <= yb) & (t < best)
+        best, face = np.where(hit, t, best), np.where(hit, 5, face)
     return best, face
 
 
