@@ -36,6 +36,12 @@ class Camera:
         basis = np.stack([self.forward, self.right, -self.up]).astype(np.float32)  # (3, 3)
         return np.stack([a, u, v], axis=1) @ basis
 
+    def rays_soa(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The same directions as three contiguous float32 arrays (x, y, z components)."""
+        a, u, v = _pixel_grid(self.size, self.vfov_deg)
+        f, r, dn = self.forward, self.right, -self.up
+        return tuple(float(f[k]) * a + float(r[k]) * u + float(dn[k]) * v for k in range(3))
+
     def project(self, pts: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) as (column, row) of world points (N, 3), continuous, with
         pixel centres at integer + 0.5."""

@@ -164,41 +164,59 @@ def light_direction(app: Appearance) -> np.ndarray:
     return np.array([np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
 
 
-def in_shadow(p: np.ndarray, light: np.ndarray, lay: Layout) -> np.ndarray:
-    """True where the ray from surface points p (N, 3) towards the light meets the object, the
-    wall or the table (the floor is below everything and casts nothing)."""
-    p = p + SHADOW_BIAS * light  # step off the surface towards the light
-    t, _ = env_hit((p[:, 0], p[:, 1], p[:, 2]), tuple(map(float, light)), lay, want_floor=False)
+def _near_bound_soa(px, py, pz, direction, bound: "_Bound") -> np.ndarray:
+    """Structure-of-arrays bounding-sphere test for rays from many origins in one direction, or
+    from one origin (scalars px, py, pz) in many directions (arrays in ``direction``)."""
+    rx, ry, rz = bound.center[0] - px, bound.center[1] - py, bound.center[2] - pz
+    dx, dy, dz = direction
+    along = rx * dx + ry * dy + rz * dz
+    return (rx * rx + ry * ry + rz * rz - along * along <= bound.radius ** 2 * 1.0001) & \
+        (along > -bound.radius)
+
+
+def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
+    """True where the ray from surface points (px, py, pz) towards the light meets the object,
+    the wall or the table (the floor is below everything and casts nothing)."""
+    L = tuple(map(float, light))
+    # Step off the surface towards the light, so a surface does not shadow itself.
+    px, py, pz = px + SHADOW_BIAS * L[0], py + SHADOW_BIAS * L[1], pz + SHADOW_BIAS * L[2]
+    t, _ = env_hit((px, py, pz), L, lay, want_floor=False)
     blocked = np.isfinite(t)
-    rest = np.nonzero(~blocked)[0]
-    if len(rest):
-        t_obj, _ = object_hit(p[rest], light, lay.object_prims, any_hit=True)
-        blocked[rest[np.isfinite(t_obj)]] = True
+    cand = np.nonzero(~blocked & _near_bound_soa(px, py, pz, L, lay_bound(lay.object_prims)))[0]
+    if len(cand):
+        origins = np.stack([px[cand], py[cand], pz[cand]], axis=1).astype(np.float64)
+        t_obj, _ = object_hit(origins, light, lay.object_prims, any_hit=True)
+        blocked[cand[np.isfinite(t_obj)]] = True
     return blocked
 
 
 def shade(cam: Camera, lay: Layout, app: Appearance) -> np.ndarray:
     """Brightness in [0, 1] of every pixel of one view (§3 Lambertian model, shadows)."""
-    d = cam.rays().astype(np.float32)  # float32 for the planes; objects are hit in float64
-    o = cam.centre
+    dx, dy, dz = cam.rays_soa()  # float32 for the planes; objects are hit in float64
+    ox, oy, oz = map(float, cam.centre)
     light = light_direction(app)
-    t, face = env_hit(tuple(map(float, o)), (d[:, 0], d[:, 1], d[:, 2]), lay)
-    t_obj, n_obj = object_hit(o, d, lay.object_prims)
-    obj = np.nonzero(t_obj < t)[0]
-    t[obj], face[obj] = t_obj[obj], OBJ_FACE
+    t, face = env_hit((ox, oy, oz), (dx, dy, dz), lay)
+    near = np.nonzero(_near_bound_soa(ox, oy, oz, (dx, dy, dz), lay_bound(lay.object_prims)))[0]
     ndotl = np.maximum(0.0, FACE_NORMAL @ light).astype(np.float32)[face]
-    ndotl[obj] = np.maximum(0.0, n_obj[obj] @ light)
+    if len(near):
+        d_near = np.stack([dx[near], dy[near], dz[near]], axis=1).astype(np.float64)
+        t_obj, n_obj = object_hit(cam.centre, d_near, lay.object_prims)
+        closer = t_obj < t[near]
+        obj = near[closer]
+        t[obj], face[obj] = t_obj[closer], OBJ_FACE
+        ndotl[obj] = np.maximum(0.0, n_obj[closer] @ light)
     hit = face >= 0
-    p = o.astype(np.float32) + np.where(hit, t, 0).astype(np.float32)[:, None] * d
+    t = np.where(hit, t, 0.0).astype(np.float32)
+    px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
     if app.shadows:
         lit = np.nonzero(ndotl > 0)[0]
-        ndotl[lit[in_shadow(p[lit], light, lay)]] = 0.0
+        ndotl[lit[in_shadow(px[lit], py[lit], pz[lit], light, lay)]] = 0.0
     role = FACE_ROLE[face]
     albedo = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
                        app.albedo_floor], dtype=np.float32)[role]
     if app.texture > 0:
         env = np.nonzero(hit & (role != OBJECT))[0]
-        albedo[env] *= _texture(p[env, 0], p[env, 1] + p[env, 2], app)
+        albedo[env] *= _texture(px[env], py[env] + pz[env], app)
     out = albedo * (app.ambient + (1 - app.ambient) * ndotl)
     out[~hit] = app.albedo_background
     return out.reshape(cam.size, cam.size)
