@@ -1,42 +1,66 @@
-"""GraspWorld demo app (placeholder).
+"""GraspWorld app: ``python app.py [--host 127.0.0.1] [--port 7860] [--data-dir data] [--auth FILE]``.
 
-The model and the real app are not ready yet; this page says so and predicts nothing. Run it with
-``python app.py``; tests import ``build_demo()`` without launching it.
+Thin by design: it parses the arguments, refuses to listen beyond this machine without auth, and
+launches ``grasp_demo.app.build_demo``. Tests import ``build_demo`` without launching anything.
 """
 
 from __future__ import annotations
 
+import argparse
+import ipaddress
 import os
+import sys
 
 os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"  # before gradio is imported: stay offline
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import gradio as gr  # noqa: E402
-
-NOTICE = """
-# GraspWorld — grasp-strategy prediction for a soft hand
-
-**Not ready yet.** The model that reads a scene's views and names a grasp strategy has not been
-trained, so this page cannot predict anything, and it does not pretend to.
-
-What works today is the dataset generator:
-
-```
-python -m grasp_demo generate --out data/train --n 1000 --balanced
-```
-
-It renders scenes of one object on a table (with its front edge and an optional wall) from a ring of
-cameras and labels each with the strategies a soft hand would use: `TOP`, `PINCH`, `SIDE`, `EDGE`,
-`WALL`, `FLIP` or `FAIL`. Example scenes, one per strategy, are in `examples/`.
-"""
+from grasp_demo.app import build_demo, launch_kwargs  # noqa: E402,F401
+from grasp_demo.checkpoint import DEFAULT_WEIGHTS  # noqa: E402
 
 
-def build_demo() -> gr.Blocks:
-    """The placeholder page: a notice only, no inputs, no prediction."""
-    with gr.Blocks(title="GraspWorld (not ready yet)") as demo:
-        gr.Markdown(NOTICE, elem_id="notice")
-    return demo
+def get_args_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description="The GraspWorld demo and annotation app.")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; any other needs --auth)")
+    p.add_argument("--port", type=int, default=7860, help="port (default 7860)")
+    p.add_argument("--data-dir", default="data",
+                   help="folder for the database, stored views, models, exports (default data)")
+    p.add_argument("--auth", metavar="FILE",
+                   help="users file, one 'name:password[:admin|annotator]' per line")
+    p.add_argument("--weights", default=str(DEFAULT_WEIGHTS),
+                   help=f"shipped model weights = version 1 (default {DEFAULT_WEIGHTS})")
+    return p
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = get_args_parser().parse_args(argv)
+    if not is_loopback(args.host) and not args.auth:
+        print(f"refusing to listen on {args.host} without --auth: anyone on the network could "
+              "use and change the app. Pass --auth FILE, or use --host 127.0.0.1.",
+              file=sys.stderr)
+        return 2
+    users = None
+    if args.auth:
+        from grasp_demo.app.context import AuthFileError, read_auth_file
+        try:
+            users = read_auth_file(args.auth)
+        except (OSError, AuthFileError) as exc:
+            print(f"cannot use --auth {args.auth}: {exc}", file=sys.stderr)
+            return 2
+    demo = build_demo(args.data_dir, weights=args.weights, users=users)
+    demo.queue(default_concurrency_limit=4).launch(
+        server_name=args.host, server_port=args.port, **launch_kwargs(demo))
+    return 0
 
 
 if __name__ == "__main__":
-    build_demo().launch()
+    sys.exit(main())

@@ -1,0 +1,171 @@
+"""Handlers for work queues, retraining and model versions (plain functions of AppContext)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from . import sessions as S
+from .context import AppContext
+from .handlers import engine_of, fail, identify
+from .jobs import RetrainParams, job_row
+from .store import StoreError
+
+METRIC_KEYS = ("valid_rate", "canonical_rate", "edit_distance", "nll", "final_accuracy")
+VERSION_COLUMNS = ["version", "active", "source", "parent", "created", "valid rate (generated)",
+                   "agreement (corrections)", "note"]
+
+
+# --------------------------------------------------------------------------- sessions
+
+
+def import_session(ctx: AppContext, request, annotator: str, folder: str, name: str = "",
+                   progress=None) -> dict:
+    """Admin: import a dataset folder on the server as a work queue."""
+    user = identify(ctx, request, annotator, admin=True)
+    path = Path((folder or "").strip()).expanduser()
+    if not str(folder or "").strip() or not path.is_dir():
+        raise fail(f"{folder!r} is not a folder on the server; give the path of a dataset "
+                   "folder (one holding manifest.jsonl)")
+    cb = None if progress is None else (lambda i, n: progress((i, n), desc="scoring scenes"))
+    try:
+        sid = S.import_dataset(ctx.store, path, engine_of(ctx), user=user, name=name or "",
+                               progress=cb)
+    except StoreError as exc:
+        raise fail(exc) from exc
+    done, total = S.progress(ctx.store, sid)
+    return {"id": sid, "message": f"Imported session {sid} with {total} item(s).",
+            "choices": session_choices(ctx)}
+
+
+def session_choices(ctx: AppContext) -> list[tuple[str, int]]:
+    return [(f"{s['id']}: {s['name']} ({s['done']} of {s['total']} done)", s["id"])
+            for s in S.list_sessions(ctx.store)]
+
+
+def next_item(ctx: AppContext, request, annotator: str, session_id) -> dict:
+    """The least-confident undone item of a session, its views and the progress line."""
+    user = identify(ctx, request, annotator)
+    if session_id in (None, ""):
+        raise fail("choose a correction session first (an admin imports one)")
+    try:
+        done, total = S.progress(ctx.store, int(session_id))
+        item = S.next_item(ctx.store, int(session_id), user)
+    except StoreError as exc:
+        raise fail(exc) from exc
+    if item is None:
+        return {"item": None, "files": None,
+                "progress": f"{done} of {total} done: nothing left in this session."}
+    conf = "" if item.confidence is None else f"; model confidence {item.confidence:.0%}"
+    return {"item": item.id, "files": [str(p) for p in item.view_paths],
+            "progress": f"{done} of {total} done. Now: scene {item.scene_id}{conf}."}
+
+
+# --------------------------------------------------------------------------- retraining
+
+
+def retrain(ctx: AppContext, request, annotator: str, epochs=2, n_generated=96,
+            accepted_only=False, lr=3e-4) -> dict:
+    """Admin: start a background retraining job on the saved corrections."""
+    user = identify(ctx, request, annotator, admin=True)
+    try:
+        params = RetrainParams(epochs=int(epochs), n_generated=int(n_generated),
+                               accepted_only=bool(accepted_only), lr=float(lr))
+        job_id = ctx.retrainer.start(user, params)
+    except (StoreError, ValueError, TypeError) as exc:
+        raise fail(exc) from exc
+    return {"job": job_id, "message": f"Retraining job {job_id} started by {user}; the app "
+                                      "stays usable while it runs."}
+
+
+def _fmt(m: dict | None, key: str) -> str:
+    v = (m or {}).get(key)
+    return "-" if v is None else f"{v:.3f}"
+
+
+def comparison(result: dict) -> list[list]:
+    """Old vs new model, side by side, on each held-out set."""
+    rows = []
+    for where, pair in (result.get("metrics") or {}).items():
+        for key in METRIC_KEYS:
+            rows.append([where, key, _fmt(pair.get("old"), key), _fmt(pair.get("new"), key)])
+    return rows
+
+
+def retrain_status(ctx: AppContext, job_id=None) -> dict:
+    """The latest (or a given) job: state, progress line, comparison rows; 'running' flag."""
+    job = job_row(ctx.store, int(job_id) if job_id not in (None, "", 0) else None)
+    if job is None:
+        return {"state": "none", "running": False, "line": "No retraining job yet.",
+                "comparison": [], "job": {}}
+    p = job["progress"]
+    line = f"Job {job['id']} ({job['started_by']}): {job['state']}"
+    if p.get("step") is not None:
+        loss = "-" if p.get("loss") is None else f"{p['loss']:.3f}"
+        line += f" · epoch {p.get('epoch')}/{p.get('epochs')} · step {p['step']}/{p.get('total')}"\
+                f" · loss {loss}"
+    if job["message"]:
+        line += f" · {job['message']}"
+    return {"state": job["state"], "running": job["state"] in ("queued", "running",
+                                                               "cancelling"),
+            "line": line, "comparison": comparison(job["result"]), "job": job}
+
+
+def cancel_retrain(ctx: AppContext, request, annotator: str) -> str:
+    identify(ctx, request, annotator, admin=True)
+    job = job_row(ctx.store)
+    if job is None or job["state"] not in ("queued", "running"):
+        raise fail("no retraining job is running")
+    ctx.retrainer.cancel(job["id"])
+    return f"Asked job {job['id']} to stop."
+
+
+# --------------------------------------------------------------------------- versions
+
+
+def versions_table(ctx: AppContext) -> list[list]:
+    active = ctx.registry.active_id()
+    rows = []
+    for v in ctx.registry.all():
+        gen = ((v.metrics.get("generated") or {}).get("new") or {}).get("valid_rate")
+        cor = ((v.metrics.get("corrections") or {}).get("new") or {}).get("valid_rate")
+        rows.append([v.id, "yes" if v.id == active else "", v.source,
+                     "" if v.parent is None else v.parent,
+                     time.strftime("%Y-%m-%d %H:%M", time.localtime(v.created)),
+                     "-" if gen is None else f"{gen:.3f}", "-" if cor is None else f"{cor:.3f}",
+                     v.note])
+    return rows
+
+
+def _activate(ctx: AppContext, version) -> str:
+    try:
+        v = ctx.registry.activate(int(version))
+    except (StoreError, ValueError, TypeError) as exc:
+        raise fail(exc) from exc
+    return f"Model version {v.id} ({v.source}) is now answering."
+
+
+def promote(ctx: AppContext, request, annotator: str, version) -> str:
+    """Admin: make a version the active model, in the running app."""
+    identify(ctx, request, annotator, admin=True)
+    if version in (None, ""):
+        raise fail("give the version number to promote (see the versions table)")
+    return _activate(ctx, version)
+
+
+def rollback(ctx: AppContext, request, annotator: str, version=None) -> str:
+    """Admin: return to an earlier version (default: the active version's parent)."""
+    identify(ctx, request, annotator, admin=True)
+    active = ctx.registry.get(ctx.registry.active_id())
+    target = active.parent if version in (None, "", 0) else int(version)
+    if target is None:
+        raise fail(f"version {active.id} has no parent; give the version to roll back to")
+    if int(target) >= active.id:
+        raise fail(f"rollback goes to an earlier version than {active.id}; use promote for "
+                   f"version {target}")
+    return _activate(ctx, target)
+
+
+def job_json(ctx: AppContext) -> str:
+    return json.dumps(retrain_status(ctx)["job"], default=str)

@@ -1,0 +1,215 @@
+"""Saved corrections: save, list and filter, undo, delete, review, and export.
+
+Every write is one store transaction; a save writes its view files first (content-addressed, atomic)
+and then the rows, so a save that was acknowledged is wholly in the database and one that was cut
+short leaves at most an unreferenced view file.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from ..data.dataset_io import Record, to_gray, write_dataset
+from ..spec import MAX_PRIMITIVES, PRIMITIVES, seq_key, strategy_name
+from .images import View, common_size
+from .store import Store, StoreError
+
+REVIEWS = ("pending", "accepted", "rejected")
+EXPORT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+COLUMNS = ["id", "created", "annotator", "model_version", "predicted", "corrected", "strategy",
+           "accepted_prediction", "review", "reviewer", "note", "views"]
+
+
+class PermissionDenied(StoreError):
+    """The user may not do this (not their record, or not an admin)."""
+
+
+@dataclass
+class Filters:
+    """What the corrections table and the export show; empty fields match everything."""
+
+    annotator: str = ""
+    model_version: int | None = None
+    strategy: str = ""
+    review: str = ""
+
+    def where(self) -> tuple[str, list]:
+        clauses, params = ["1 = 1"], []
+        if self.annotator:
+            clauses.append("annotator = ?")
+            params.append(self.annotator)
+        if self.model_version is not None:
+            clauses.append("model_version = ?")
+            params.append(int(self.model_version))
+        if self.strategy:
+            clauses.append("COALESCE(strategy, 'other') = ?")
+            params.append(self.strategy)
+        if self.review:
+            clauses.append("review = ?")
+            params.append(self.review)
+        return " AND ".join(clauses), params
+
+
+def check_tokens(tokens: list[str], what: str = "the corrected sequence") -> list[str]:
+    """Only vocabulary tokens, 1..MAX_PRIMITIVES of them; raises ValueError saying what to fix."""
+    if not tokens:
+        raise ValueError(f"{what} is empty: add at least one step (or accept the prediction)")
+    bad = [t for t in tokens if t not in PRIMITIVES]
+    if bad:
+        raise ValueError(f"{what} has unknown token(s) {bad}; use only: {', '.join(PRIMITIVES)}")
+    if len(tokens) > MAX_PRIMITIVES:
+        raise ValueError(f"{what} has {len(tokens)} steps; at most {MAX_PRIMITIVES} are allowed")
+    return list(tokens)
+
+
+def save(store: Store, views: list[View], *, predicted: list[str], corrected: list[str],
+         annotator: str, note: str = "", model_version: int | None = None,
+         session_item: int | None = None) -> int:
+    """Store the views and one correction in one transaction; returns the correction id."""
+    check_tokens(corrected)
+    with store.transaction() as con:
+        shas = [store.put_view(con, v.data, ext=v.ext, width=v.width, height=v.height,
+                               mode=v.mode) for v in views]
+        cur = con.execute(
+            "INSERT INTO corrections (created, annotator, model_version, predicted, corrected, "
+            "strategy, accepted_prediction, note, session_item) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (time.time(), annotator, model_version, seq_key(predicted), seq_key(corrected),
+             strategy_name(corrected), int(list(predicted) == list(corrected)), note,
+             session_item))
+        cid = int(cur.lastrowid)
+        con.executemany("INSERT INTO correction_views (correction_id, position, sha256) "
+                        "VALUES (?, ?, ?)", [(cid, i, s) for i, s in enumerate(shas)])
+        if session_item is not None:
+            con.execute("UPDATE session_items SET done_by = ?, done = ?, correction_id = ? "
+                        "WHERE id = ?", (annotator, time.time(), cid, session_item))
+    return cid
+
+
+def rows(store: Store, filters: Filters | None = None, limit: int = 500) -> list[dict]:
+    """Corrections matching ``filters``, newest first, as plain dicts (see COLUMNS)."""
+    where, params = (filters or Filters()).where()
+    out = store.query(
+        f"SELECT c.*, (SELECT COUNT(*) FROM correction_views v WHERE v.correction_id = c.id) "
+        f"AS views FROM corrections c WHERE {where} ORDER BY c.id DESC LIMIT ?",
+        (*params, int(limit)))
+    result = []
+    for r in out:
+        d = {k: r[k] for k in COLUMNS}
+        d["created"] = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(r["created"]))
+        d["strategy"] = d["strategy"] or "other"
+        d["accepted_prediction"] = bool(d["accepted_prediction"])
+        result.append(d)
+    return result
+
+
+def _owner(store: Store, cid: int) -> str:
+    found = store.query("SELECT annotator FROM corrections WHERE id = ?", (int(cid),))
+    if not found:
+        raise StoreError(f"there is no correction {cid}; pick an id from the table")
+    return found[0]["annotator"]
+
+
+def delete(store: Store, cid: int, user: str, *, admin: bool = False) -> None:
+    """Delete one correction: your own, or anyone's for an admin."""
+    owner = _owner(store, cid)
+    if owner != user and not admin:
+        raise PermissionDenied(f"correction {cid} was saved by {owner!r}; only they or an admin "
+                               "can delete it")
+    with store.transaction() as con:
+        con.execute("UPDATE session_items SET done = NULL, done_by = NULL, correction_id = NULL "
+                    "WHERE correction_id = ?", (int(cid),))
+        con.execute("DELETE FROM corrections WHERE id = ?", (int(cid),))
+
+
+def undo_last(store: Store, user: str) -> int:
+    """Delete the user's most recent correction; returns its id."""
+    found = store.query("SELECT MAX(id) AS id FROM corrections WHERE annotator = ?", (user,))
+    if not found or found[0]["id"] is None:
+        raise StoreError(f"{user!r} has no saved correction to undo")
+    cid = int(found[0]["id"])
+    delete(store, cid, user)
+    return cid
+
+
+def review(store: Store, cid: int, reviewer: str, decision: str, *, admin: bool = False) -> None:
+    """A reviewer accepts or rejects someone else's correction (admins may review any)."""
+    if decision not in REVIEWS:
+        raise ValueError(f"review must be one of {', '.join(REVIEWS)}, not {decision!r}")
+    if _owner(store, cid) == reviewer and not admin:
+        raise PermissionDenied("you cannot review your own correction; ask another reviewer")
+    with store.transaction() as con:
+        con.execute("UPDATE corrections SET review = ?, reviewer = ?, reviewed = ? WHERE id = ?",
+                    (decision, reviewer, time.time(), int(cid)))
+
+
+def view_shas(store: Store, cid: int) -> list[str]:
+    return [r["sha256"] for r in store.query(
+        "SELECT sha256 FROM correction_views WHERE correction_id = ? ORDER BY position",
+        (int(cid),))]
+
+
+def load_gray(store: Store, sha: str) -> np.ndarray:
+    """A stored view as an 8-bit gray array."""
+    with Image.open(store.view_path(sha)) as img:
+        img.load()
+        return to_gray(img)
+
+
+def training_items(store: Store, accepted_only: bool = False) -> list[tuple[list[np.ndarray],
+                                                                           list[str], int]]:
+    """(gray views, corrected tokens, id) of every correction (or only reviewed-accepted ones)."""
+    where = "review = 'accepted'" if accepted_only else "review != 'rejected'"
+    out = []
+    for r in store.query(f"SELECT id, corrected FROM corrections WHERE {where} ORDER BY id"):
+        grays = [load_gray(store, s) for s in view_shas(store, r["id"])]
+        out.append((grays, r["corrected"].split(" "), int(r["id"])))
+    return out
+
+
+def export_dir(store: Store, name: str) -> Path:
+    """Where an export called ``name`` goes: always inside ``<data dir>/exports``."""
+    if not EXPORT_NAME.match(name or "") or ".." in name:
+        raise ValueError(f"export name {name!r}: use 1-64 letters, digits, '.', '_' or '-' "
+                         "(it names a folder inside the data folder)")
+    base = (store.data_dir / "exports").resolve()
+    out = (base / name).resolve()
+    if base not in out.parents:
+        raise PermissionDenied("exports can only be written inside the data folder")
+    return out
+
+
+def export(store: Store, name: str, filters: Filters | None = None) -> tuple[Path, Path]:
+    """Write the matching corrections as a §6 dataset folder and a CSV; returns both paths."""
+    out = export_dir(store, name)
+    found = rows(store, filters, limit=1_000_000)
+    if not found:
+        raise StoreError("no corrections match the filter; nothing to export")
+    items = []
+    for r in found[::-1]:
+        grays = [load_gray(store, s) for s in view_shas(store, r["id"])]
+        views = common_size(grays)
+        items.append((Record(id=f"c{r['id']:06d}", views=[], azimuth_deg=[
+            round(360.0 * k / len(grays), 6) for k in range(len(grays))],
+            label=r["corrected"].split(" "), scene={"source": "correction", **{
+                k: r[k] for k in ("annotator", "model_version", "review", "note")}}), views))
+    write_dataset(out, items, overwrite=True,
+                  info={"made_by": "grasp_demo app export", "filters": (filters or Filters()).__dict__,
+                        "n": len(items)})
+    csv_path = out.with_suffix(".csv")
+    with open(csv_path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(found[::-1])
+    return out, csv_path
+
+
+def as_json(row: dict) -> str:
+    return json.dumps(row, ensure_ascii=False)

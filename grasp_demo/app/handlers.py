@@ -1,0 +1,299 @@
+"""The app's handlers as plain functions of an :class:`AppContext` (unit-testable by import).
+
+Each returns plain data (dicts keyed by output name); ``ui.py`` maps them onto components. User
+mistakes raise ``gr.Error`` with a message saying what was wrong and what to do.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import gradio as gr
+import numpy as np
+
+from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_name
+from . import corrections as C
+from . import render
+from .context import AppContext
+from .engine import Engine, Prediction
+from .images import UploadError, View, read_views
+from .store import StoreError
+
+WHOLE = "whole sequence"
+EDIT_OPS = ("replace", "insert before", "append", "remove", "move up", "move down")
+STEP_COLUMNS = ["step", "token", "meaning", "probability"]
+ALT_COLUMNS = ["rank", "strategy", "sequence", "probability"]
+
+
+def fail(exc: Exception | str) -> gr.Error:
+    """A gr.Error carrying a plain message (never a traceback)."""
+    return gr.Error(str(exc), print_exception=False)
+
+
+def parse_tokens(text: str | list | None) -> list[str]:
+    """A sequence given as "tok tok" (or a list) -> checked tokens; raises gr.Error."""
+    toks = text if isinstance(text, list) else (text or "").split()
+    try:
+        return C.check_tokens([str(t) for t in toks])
+    except ValueError as exc:
+        raise fail(exc) from exc
+
+
+def load_views(files) -> list[View]:
+    try:
+        return read_views(files)
+    except UploadError as exc:
+        raise fail(exc) from exc
+
+
+def engine_of(ctx: AppContext) -> Engine:
+    ctx.registry.refresh()
+    engine = ctx.registry.engine
+    if engine is None:
+        raise fail(f"no model is loaded ({ctx.registry.load_error}); an admin must install the "
+                   "weights or roll back to a version that loads")
+    return engine
+
+
+def identify(ctx: AppContext, request, typed: str | None, admin: bool = False) -> str:
+    try:
+        name, is_admin = ctx.identify(request, typed)
+    except ValueError as exc:
+        raise fail(exc) from exc
+    if admin and not is_admin:
+        raise fail(f"{name} is not an admin; ask an admin to do this")
+    return name
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def preview(files) -> list[tuple[np.ndarray, str]]:
+    """The uploaded views as a gallery, in upload order, captioned with what they are."""
+    if not files:
+        return []
+    views = load_views(files)
+    return [(render.gray_rgb(v.gray), f"view {k + 1}: {v.name} ({v.width}x{v.height} {v.mode})")
+            for k, v in enumerate(views)]
+
+
+def _steps(pred: Prediction) -> list[list]:
+    best = pred.best
+    rows = [[k + 1, t, MEANINGS[t], f"{p:.1%}"]
+            for k, (t, p) in enumerate(zip(best.tokens, best.token_probs))]
+    rows.append([len(best.tokens) + 1, "<eos>", "stop: the strategy is complete",
+                 f"{best.token_probs[-1]:.1%}"])
+    return rows
+
+
+def _alternatives(pred: Prediction) -> list[list]:
+    return [[k + 1, strategy_name(a.tokens) or "other", " ".join(a.tokens), f"{a.prob:.1%}"]
+            for k, a in enumerate(pred.alternatives)]
+
+
+def _saliency(grays: list[np.ndarray], heat: np.ndarray, label: str) -> list:
+    return [(render.overlay(g, h), f"view {k + 1}: {label}") for k, (g, h) in
+            enumerate(zip(grays, heat))]
+
+
+def token_choices(tokens: list[str]) -> list[str]:
+    """What the 'explain' selector offers: the whole sequence or one of its steps."""
+    return [WHOLE] + [f"{k + 1}. {t}" for k, t in enumerate(tokens)] + \
+        [f"{len(tokens) + 1}. <eos> (stop)"]
+
+
+def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
+    """Run the model on 1..12 views: sequence, alternatives, baseline, pseudo-colour, saliency."""
+    t0 = time.perf_counter()
+    views = load_views(files)
+    engine = engine_of(ctx)
+    grays = [v.gray for v in views]
+    pred = engine.predict(grays, beam=int(beam or 3), n_best=int(n_best or 3))
+    inputs = list(pred.inputs)
+    heat, share = engine.explain(grays, pred.best.tokens)
+    best = pred.best
+    base = pred.markov
+    total_ms = (time.perf_counter() - t0) * 1000
+    result = {
+        "sequence": best.tokens, "strategy": strategy_name(best.tokens),
+        "token_probs": best.token_probs[:-1], "eos_prob": best.token_probs[-1],
+        "prob": best.prob,
+        "alternatives": [{"sequence": a.tokens, "strategy": strategy_name(a.tokens),
+                          "prob": a.prob} for a in pred.alternatives],
+        "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
+        "share": [float(s) for s in share], "model_version": pred.version,
+        "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views)}
+    base_txt = ("no baseline is stored with this model" if base is None else
+                f"**{' '.join(base.tokens)}** ({strategy_name(base.tokens) or 'other'}, "
+                f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
+                "is using them")
+    return {
+        "pseudo": [(render._upscale(p), f"view {k + 1}") for k, p in enumerate(pred.pseudo)],
+        "saliency": _saliency(inputs, heat, "whole sequence"),
+        "share": render.share_plot(share), "steps": _steps(pred),
+        "alternatives": _alternatives(pred), "markov": f"Image-blind baseline: {base_txt}",
+        "info": (f"Answered by **model version {pred.version}** in {pred.ms:.0f} ms of model "
+                 f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."),
+        "result": result, "predicted": " ".join(best.tokens),
+        "version": pred.version, "choices": token_choices(best.tokens)}
+
+
+def explain(ctx: AppContext, files, sequence: str, choice: str | None) -> dict:
+    """Saliency for the whole sequence or one selected token, and the view shares."""
+    tokens = parse_tokens(sequence)
+    views = load_views(files)
+    choices = token_choices(tokens)
+    choice = choice or WHOLE
+    if choice not in choices:
+        raise fail(f"{choice!r} is not a step of {' '.join(tokens)}; pick one from the list")
+    index = None if choice == WHOLE else choices.index(choice) - 1
+    engine = engine_of(ctx)
+    grays = [v.gray for v in views]
+    heat, share = engine.explain(grays, tokens, index)
+    label = WHOLE if index is None else f"token {choice}"
+    inputs = list(engine.prepare(grays).numpy())
+    return {"saliency": _saliency(inputs, heat, label),
+            "share": render.share_plot(share, f"Each view's share of the pooled features "
+                                              f"({label})")}
+
+
+def examples(ctx: AppContext) -> list[str]:
+    """Names of the example sets (folders of ``examples/`` holding a manifest)."""
+    root = ctx.examples_dir
+    return sorted(p.parent.name for p in root.glob("*/manifest.jsonl")) if root.is_dir() else []
+
+
+def example_files(ctx: AppContext, name: str) -> list[str]:
+    """The view files of an example set, in manifest order."""
+    from ..data.dataset_io import DatasetError, read_manifest
+    if name not in examples(ctx):
+        raise fail(f"no example set {name!r}; choose one of {', '.join(examples(ctx))}")
+    folder = ctx.examples_dir / name
+    try:
+        rec = read_manifest(folder)[0]
+    except DatasetError as exc:
+        raise fail(exc) from exc
+    return [str(folder / v) for v in rec.views]
+
+
+# --------------------------------------------------------------------------- correcting
+
+
+def edit_sequence(sequence: str, op: str, step: int | float | None, token: str | None) -> str:
+    """Apply one edit to a sequence of vocabulary tokens; step is 1-based."""
+    toks = (sequence or "").split()
+    if op not in EDIT_OPS:
+        raise fail(f"unknown edit {op!r}; choose one of {', '.join(EDIT_OPS)}")
+    if op in ("replace", "insert before", "append") and token not in PRIMITIVES:
+        raise fail(f"choose a token from the list ({', '.join(PRIMITIVES)})")
+    if op == "append":
+        toks.append(token)
+    else:
+        i = int(step or 0) - 1
+        if not 0 <= i < len(toks):
+            raise fail(f"step {int(step or 0)} does not exist; choose 1 to {len(toks)}"
+                       if toks else "the sequence is empty; use 'append' to add a step")
+        if op == "replace":
+            toks[i] = token
+        elif op == "insert before":
+            toks.insert(i, token)
+        elif op == "remove":
+            toks.pop(i)
+        elif op == "move up" and i > 0:
+            toks[i - 1], toks[i] = toks[i], toks[i - 1]
+        elif op == "move down" and i < len(toks) - 1:
+            toks[i + 1], toks[i] = toks[i], toks[i + 1]
+    if len(toks) > MAX_PRIMITIVES:
+        raise fail(f"a sequence has at most {MAX_PRIMITIVES} steps; remove one first")
+    return " ".join(toks)
+
+
+def set_strategy(name: str) -> str:
+    """The tokens of a known strategy (a quick way to replace the whole sequence)."""
+    if name not in STRATEGIES:
+        raise fail(f"unknown strategy {name!r}; choose one of {', '.join(STRATEGIES)}")
+    return " ".join(STRATEGIES[name])
+
+
+def save_correction(ctx: AppContext, request, files, predicted: str, corrected: str,
+                    annotator: str, note: str = "", model_version=None,
+                    session_item: int | None = None) -> dict:
+    """Store the views and the correction in one transaction; returns its id and a message."""
+    user = identify(ctx, request, annotator)
+    pred = parse_tokens(predicted) if predicted else []
+    if not pred:
+        raise fail("there is no prediction to correct; press Predict first")
+    corr = parse_tokens(corrected)
+    views = load_views(files)
+    note = (note or "").strip()
+    if len(note) > 2000:
+        raise fail("the note is longer than 2000 characters; shorten it")
+    version = int(model_version) if model_version not in (None, "") else None
+    cid = C.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user, note=note,
+                 model_version=version, session_item=session_item)
+    verb = "accepted the prediction" if pred == corr else "saved a correction"
+    return {"id": cid, "message": f"{user} {verb} as record {cid}."}
+
+
+def filters(annotator: str = "", version=None, strategy: str = "", review: str = "") -> C.Filters:
+    try:
+        v = None if version in (None, "", "any") else int(version)
+    except (TypeError, ValueError) as exc:
+        raise fail(f"model version {version!r} must be a whole number") from exc
+    if strategy and strategy not in (*STRATEGIES, "other"):
+        raise fail(f"strategy {strategy!r}: choose one of {', '.join(STRATEGIES)} or other")
+    if review and review not in C.REVIEWS:
+        raise fail(f"review {review!r}: choose one of {', '.join(C.REVIEWS)}")
+    return C.Filters(annotator=(annotator or "").strip(), model_version=v,
+                     strategy=strategy or "", review=review or "")
+
+
+def list_corrections(ctx: AppContext, annotator: str = "", version=None, strategy: str = "",
+                     review: str = "") -> list[list]:
+    """The corrections table (newest first) as rows of C.COLUMNS."""
+    found = C.rows(ctx.store, filters(annotator, version, strategy, review))
+    return [[r[k] for k in C.COLUMNS] for r in found]
+
+
+def undo(ctx: AppContext, request, annotator: str) -> str:
+    user = identify(ctx, request, annotator)
+    try:
+        cid = C.undo_last(ctx.store, user)
+    except StoreError as exc:
+        raise fail(exc) from exc
+    return f"Undid record {cid} (the last one {user} saved)."
+
+
+def delete(ctx: AppContext, request, annotator: str, cid) -> str:
+    user = identify(ctx, request, annotator)
+    try:
+        _, admin = ctx.identify(request, annotator)
+        C.delete(ctx.store, int(cid or 0), user, admin=admin)
+    except (StoreError, ValueError) as exc:
+        raise fail(exc) from exc
+    return f"Deleted record {int(cid)}."
+
+
+def review(ctx: AppContext, request, annotator: str, cid, decision: str) -> str:
+    user = identify(ctx, request, annotator)
+    try:
+        _, admin = ctx.identify(request, annotator)
+        C.review(ctx.store, int(cid or 0), user, decision, admin=admin and ctx.auth_on)
+    except (StoreError, ValueError) as exc:
+        raise fail(exc) from exc
+    return f"Record {int(cid)} marked {decision} by {user}."
+
+
+def export(ctx: AppContext, request, annotator: str, name: str, flt: C.Filters) -> dict:
+    """Export matching corrections as a dataset folder (+ zip) and a CSV inside the data dir."""
+    identify(ctx, request, annotator)
+    try:
+        folder, csv_path = C.export(ctx.store, (name or "").strip(), flt)
+    except (StoreError, ValueError) as exc:
+        raise fail(exc) from exc
+    import shutil
+    zip_path = Path(shutil.make_archive(str(folder), "zip", root_dir=folder))
+    n = sum(1 for _ in open(folder / "manifest.jsonl", encoding="utf-8"))
+    return {"files": [str(zip_path), str(csv_path)], "folder": str(folder),
+            "message": f"Exported {n} correction(s) to {folder} (and {csv_path.name})."}

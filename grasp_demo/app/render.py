@@ -1,0 +1,54 @@
+"""Drawing for the app: heat-map overlays (matplotlib colormaps) and the view-share bar plot."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display; must precede pyplot
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+HEAT_CMAP = "inferno"
+DISPLAY = 256  # px: views are drawn at least this large (nearest-neighbour, no smoothing)
+
+
+def _upscale(img: np.ndarray, size: int = DISPLAY) -> np.ndarray:
+    k = max(1, size // img.shape[0])
+    return np.repeat(np.repeat(img, k, axis=0), k, axis=1)
+
+
+def gray_rgb(gray: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 -> (H', W', 3) uint8, upscaled for display."""
+    return _upscale(np.repeat(gray[..., None], 3, axis=2))
+
+
+def overlay(gray: np.ndarray, heat: np.ndarray, alpha: float = 0.55) -> np.ndarray:
+    """A view with its heat map on top: (H, W) uint8 + (H, W) [0, 1] -> (H', W', 3) uint8.
+
+    The colour's opacity follows the heat, so cold regions show the view itself.
+    """
+    cmap = matplotlib.colormaps[HEAT_CMAP]
+    h = np.clip(heat, 0.0, 1.0)
+    colour = cmap(h)[..., :3]  # (H, W, 3) float
+    base = np.repeat(gray[..., None].astype(np.float64) / 255.0, 3, axis=2)
+    a = (alpha * h)[..., None]
+    out = base * (1 - a) + colour * a
+    return _upscale((out * 255).round().astype(np.uint8))
+
+
+def share_plot(share: np.ndarray, title: str = "Each view's share of the pooled features"
+               ) -> Figure:
+    """Bar plot: one bar per view (in upload order), heights sum to 100 %."""
+    V = len(share)
+    fig, ax = plt.subplots(figsize=(max(3.2, 0.55 * V + 1.6), 2.4), dpi=100)
+    bars = ax.bar([f"view {k + 1}" for k in range(V)], 100 * np.asarray(share), color="#4c72b0")
+    ax.bar_label(bars, fmt="%.0f%%", fontsize=8)
+    ax.set_ylabel("share (%)")
+    ax.set_ylim(0, max(10.0, 100 * float(np.max(share)) * 1.25))
+    ax.set_title(title, fontsize=9)
+    ax.tick_params(axis="x", labelrotation=45 if V > 6 else 0, labelsize=8)
+    fig.tight_layout()
+    plt.close(fig)  # gradio renders the Figure object; keep pyplot's registry empty
+    return fig

@@ -1,0 +1,168 @@
+"""Events of the page: each handler mapped onto components, each event with an ``api_name``."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import gradio as gr
+
+from . import admin as A
+from . import handlers as H
+from .context import AppContext
+
+
+def _wire_demo(ctx: AppContext, w: SimpleNamespace):
+    def predict(files, beam, n_best):
+        o = H.predict(ctx, files, beam, n_best)
+        return (o["result"], o["info"], o["steps"], o["alternatives"], o["markov"], o["pseudo"],
+                o["saliency"], o["share"], o["predicted"], o["predicted"], o["version"],
+                gr.update(choices=o["choices"], value=H.WHOLE))
+
+    def explain(files, predicted, choice):
+        o = H.explain(ctx, files, predicted, choice)
+        return o["saliency"], o["share"]
+
+    outs = [w.result, w.info, w.steps, w.alternatives, w.markov, w.pseudo, w.saliency, w.share,
+            w.predicted, w.corrected, w.version, w.explain_token]
+    w.views.change(H.preview, w.views, w.gallery, api_name="preview")
+    w.example_btn.click(lambda name: H.example_files(ctx, name), w.example, w.views,
+                        api_name="load_example")
+    w.predict_btn.click(predict, [w.views, w.beam, w.n_best], outs, api_name="predict",
+                        concurrency_limit=2)
+    w.explain_token.input(explain, [w.views, w.predicted, w.explain_token],
+                          [w.saliency, w.share], api_name="explain", concurrency_limit=2)
+    return predict, outs
+
+
+def _filters(w: SimpleNamespace) -> list:
+    return [w.f_annotator, w.f_version, w.f_strategy, w.f_review]
+
+
+def _wire_correct(ctx: AppContext, w: SimpleNamespace) -> None:
+    def save(files, predicted, corrected, annotator, note, version, item,
+             request: gr.Request):
+        o = H.save_correction(ctx, request, files, predicted, corrected, annotator, note,
+                              version, item)
+        return o["message"], o["id"], None
+
+    def listing(annotator, version, strategy, review):
+        return H.list_corrections(ctx, annotator, version, strategy, review)
+
+    w.edit_btn.click(H.edit_sequence, [w.corrected, w.op, w.step, w.token], w.corrected,
+                     api_name="edit_step")
+    w.strategy_btn.click(H.set_strategy, w.strategy, w.corrected, api_name="use_strategy")
+    w.accept_btn.click(lambda p: H.parse_tokens(p) and p, w.predicted, w.corrected,
+                       api_name="accept")
+    w.save_btn.click(save, [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version,
+                            w.item], [w.status, w.last_id, w.item], api_name="save_correction",
+                     concurrency_limit=8).success(listing, _filters(w), w.table,
+                                                  api_name="refresh_after_save")
+    def undo(annotator, request: gr.Request):
+        return H.undo(ctx, request, annotator)
+
+    w.undo_btn.click(undo, w.annotator, w.status,
+                     api_name="undo").success(listing, _filters(w), w.table,
+                                              api_name="refresh_after_undo")
+    w.list_btn.click(listing, _filters(w), w.table, api_name="list_corrections")
+
+
+def _wire_table(ctx: AppContext, w: SimpleNamespace) -> None:
+    def listing(annotator, version, strategy, review):
+        return H.list_corrections(ctx, annotator, version, strategy, review)
+
+    def review(decision):
+        def fn(annotator, cid, request: gr.Request):
+            return H.review(ctx, request, annotator, cid, decision)
+        return fn
+
+    def export(annotator, name, fa, fv, fs, fr, request: gr.Request):
+        o = H.export(ctx, request, annotator, name, H.filters(fa, fv, fs, fr))
+        return o["files"], o["message"]
+
+    def delete(annotator, cid, request: gr.Request):
+        return H.delete(ctx, request, annotator, cid)
+
+    w.delete_btn.click(delete, [w.annotator, w.record], w.status, api_name="delete_correction"
+                       ).success(listing, _filters(w), w.table, api_name="refresh_after_delete")
+    w.accept_rec.click(review("accepted"), [w.annotator, w.record], w.status,
+                       api_name="review_accept").success(listing, _filters(w), w.table,
+                                                         api_name="refresh_after_accept")
+    w.reject_rec.click(review("rejected"), [w.annotator, w.record], w.status,
+                       api_name="review_reject").success(listing, _filters(w), w.table,
+                                                         api_name="refresh_after_reject")
+    w.export_btn.click(export, [w.annotator, w.export_name, *_filters(w)],
+                       [w.export_files, w.status], api_name="export")
+
+
+def _wire_queue(ctx: AppContext, w: SimpleNamespace, predict, outs: list) -> None:
+    def next_item(annotator, session_id, request: gr.Request):
+        o = A.next_item(ctx, request, annotator, session_id)
+        return o["files"], o["item"], o["progress"]
+
+    def import_session(annotator, folder, name, request: gr.Request,
+                       progress=gr.Progress()):
+        o = A.import_session(ctx, request, annotator, folder, name, progress)
+        return gr.update(choices=o["choices"], value=o["id"]), o["message"]
+
+    def prefill(files, beam, n_best, item):
+        if item is None:  # the queue is empty: leave the page as it is
+            return tuple(gr.skip() for _ in outs)
+        return predict(files, beam, n_best)
+
+    w.next_btn.click(next_item, [w.annotator, w.session], [w.views, w.item, w.progress],
+                     api_name="next_item").success(prefill, [w.views, w.beam, w.n_best, w.item],
+                                                   outs, api_name="prefill")
+    w.import_btn.click(import_session, [w.annotator, w.folder, w.session_name],
+                       [w.session, w.progress], api_name="import_session")
+
+
+def _status(ctx: AppContext):
+    o = A.retrain_status(ctx)
+    return (o["line"], o["comparison"], A.versions_table(ctx), o["job"],
+            gr.Timer(active=o["running"]))
+
+
+def _wire_retrain(ctx: AppContext, w: SimpleNamespace) -> None:
+    def retrain(annotator, epochs, n_generated, accepted_only, lr, request: gr.Request):
+        A.retrain(ctx, request, annotator, epochs, n_generated, accepted_only, lr)
+        return _status(ctx)
+
+    def activate(fn):
+        def run(annotator, version, request: gr.Request):
+            return fn(ctx, request, annotator, version), A.versions_table(ctx)
+        return run
+
+    status_outs = [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
+    w.retrain_btn.click(retrain, [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr],
+                        status_outs, api_name="retrain")
+    w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
+                 show_progress="hidden")
+    def cancel(annotator, request: gr.Request):
+        return A.cancel_retrain(ctx, request, annotator)
+
+    w.cancel_btn.click(cancel, w.annotator,
+                       w.retrain_line, api_name="cancel_retrain")
+    w.promote_btn.click(activate(A.promote), [w.annotator, w.version_no],
+                        [w.version_msg, w.versions], api_name="promote")
+    w.rollback_btn.click(activate(A.rollback), [w.annotator, w.version_no],
+                         [w.version_msg, w.versions], api_name="rollback")
+    w.versions_btn.click(lambda: A.versions_table(ctx), None, w.versions,
+                         api_name="list_versions")
+
+
+def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
+    """Connect every event of the page."""
+    predict, outs = _wire_demo(ctx, w)
+    _wire_correct(ctx, w)
+    _wire_table(ctx, w)
+    _wire_queue(ctx, w, predict, outs)
+    _wire_retrain(ctx, w)
+
+    def on_load(request: gr.Request):
+        name = getattr(request, "username", None) if ctx.auth_on else None
+        annot = gr.update(value=name, interactive=False) if name else gr.update()
+        return (annot, H.list_corrections(ctx), gr.update(choices=A.session_choices(ctx)),
+                *_status(ctx))
+
+    demo.load(on_load, None, [w.annotator, w.table, w.session, w.retrain_line, w.comparison,
+                              w.versions, w.job, w.timer], api_name="page_load")
