@@ -8,7 +8,6 @@ short leaves at most an unreferenced view file.
 from __future__ import annotations
 
 import csv
-import json
 import re
 import time
 from dataclasses import dataclass
@@ -207,9 +206,12 @@ def export(store: Store, name: str, filters: Filters | None = None) -> tuple[Pat
     with open(csv_path, "w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, fieldnames=COLUMNS)
         w.writeheader()
-        w.writerows(found[::-1])
+        w.writerows({k: _cell(v) for k, v in r.items()} for r in found[::-1])
     return out, csv_path
 
 
-def as_json(row: dict) -> str:
-    return json.dumps(row, ensure_ascii=False)
+def _cell(value):
+    """A CSV cell that a spreadsheet will not run as a formula."""
+    if isinstance(value, str) and value[:1] in ("=", "+", "-", "@", "\t", "\r"):
+        return "'" + value
+    return value

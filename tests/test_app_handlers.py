@@ -1,0 +1,196 @@
+"""The app's handlers, imported and called directly (no server, no UI)."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import gradio as gr
+import numpy as np
+import pytest
+from app_support import EXAMPLE_VIEWS, image_bytes, make_checkpoint, write
+
+from grasp_demo.app import admin as A
+from grasp_demo.app import handlers as H
+from grasp_demo.app.context import AppContext, User
+from grasp_demo.data.dataset_io import read_manifest
+from grasp_demo.spec import MEANINGS, PRIMITIVES
+
+TOP = "reach:top close:power"
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    return make_checkpoint(tmp_path_factory.mktemp("w") / "grasp_net.pt")
+
+
+@pytest.fixture()
+def ctx(tmp_path, weights) -> AppContext:
+    return AppContext.create(tmp_path / "data", weights)
+
+
+class Req:
+    """Stands in for gr.Request: only ``username`` is read."""
+
+    def __init__(self, username):
+        self.username = username
+
+
+def test_predict_returns_consistent_probabilities_and_maps(ctx) -> None:
+    out = H.predict(ctx, EXAMPLE_VIEWS, beam=3, n_best=3)
+    r = out["result"]
+    assert r["views"] == 6 and r["model_version"] == 1
+    assert all(t in PRIMITIVES for t in r["sequence"])
+    assert math.isclose(np.prod(r["token_probs"]) * r["eos_prob"], r["prob"], rel_tol=1e-5)
+    probs = [a["prob"] for a in r["alternatives"]]
+    assert probs == sorted(probs, reverse=True) and len(probs) == 3
+    assert r["markov"] is not None and r["markov"]["sequence"]
+    assert math.isclose(sum(r["share"]), 1.0, rel_tol=1e-5)
+    assert [row[1] for row in out["steps"]] == r["sequence"] + ["<eos>"]
+    assert out["steps"][0][2] == MEANINGS[r["sequence"][0]]
+    assert len(out["saliency"]) == 6 and out["saliency"][0][0].shape[2] == 3
+    assert len(out["pseudo"]) == 6 and out["pseudo"][0][0].dtype == np.uint8
+    assert out["choices"][0] == H.WHOLE and len(out["choices"]) == len(r["sequence"]) + 2
+    assert "model version 1" in out["info"]
+
+
+def test_explain_one_token_gives_other_maps(ctx) -> None:
+    out = H.predict(ctx, EXAMPLE_VIEWS[:2])
+    one = H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], out["choices"][1])
+    assert len(one["saliency"]) == 2 and "token 1." in one["saliency"][0][1]
+    with pytest.raises(gr.Error, match="not a step"):
+        H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], "7. flip")
+
+
+def test_any_mode_and_size_can_be_predicted(ctx, tmp_path) -> None:
+    files = [write(tmp_path / "a.tif", image_bytes("TIFF", "I;16", size=(300, 90))),
+             write(tmp_path / "b.png", image_bytes("PNG", "P", size=(50, 50))),
+             write(tmp_path / "c.webp", image_bytes("WEBP", "RGBA", size=(64, 80)))]
+    assert H.predict(ctx, files)["result"]["views"] == 3
+
+
+def test_edit_sequence_only_allows_vocabulary_tokens() -> None:
+    s = H.edit_sequence(TOP, "replace", 2, "close:pinch")
+    assert s == "reach:top close:pinch"
+    assert H.edit_sequence(s, "insert before", 2, "flip") == "reach:top flip close:pinch"
+    assert H.edit_sequence(s, "append", None, "fail") == "reach:top close:pinch fail"
+    assert H.edit_sequence(s, "remove", 1, None) == "close:pinch"
+    assert H.edit_sequence(s, "move down", 1, None) == "close:pinch reach:top"
+    with pytest.raises(gr.Error, match="choose a token"):
+        H.edit_sequence(s, "replace", 1, "<b>jump</b>")
+    with pytest.raises(gr.Error, match="step 5 does not exist"):
+        H.edit_sequence(s, "remove", 5, None)
+    with pytest.raises(gr.Error, match="unknown token"):
+        H.parse_tokens("reach:top grab")
+
+
+def _save(ctx, who, corrected=TOP, views=EXAMPLE_VIEWS, note="", req=None):
+    return H.save_correction(ctx, req, views, "reach:top close:pinch", corrected, who, note, 1)
+
+
+def test_save_list_filter_undo_delete_review(ctx) -> None:
+    with pytest.raises(gr.Error, match="fill in your name"):
+        _save(ctx, "  ")
+    a = _save(ctx, "ann", note="<script>x</script>")["id"]
+    b = _save(ctx, "bob", corrected="reach:top slide:edge edge-grasp")["id"]
+    assert _save(ctx, "ann", corrected="reach:top close:pinch")["message"].startswith(
+        "ann accepted")
+    rows = H.list_corrections(ctx)
+    assert [r[0] for r in rows] == [b + 1, b, a]
+    assert rows[-1][10] == "<script>x</script>"  # stored and shown verbatim, as text
+    assert [r[0] for r in H.list_corrections(ctx, annotator="bob")] == [b]
+    assert [r[0] for r in H.list_corrections(ctx, strategy="EDGE")] == [b]
+    assert H.list_corrections(ctx, version="2") == []
+    # the same six views were stored once although three corrections use them
+    assert ctx.store.query("SELECT COUNT(*) FROM view_files")[0][0] == 6
+    assert "Undid record 3" in H.undo(ctx, None, "ann")
+    assert f"Undid record {b}" in H.undo(ctx, None, "bob")
+    with pytest.raises(gr.Error, match="'bob' has no saved correction"):
+        H.undo(ctx, None, "bob")
+    H.review(ctx, None, "rev", a, "accepted")
+    assert H.list_corrections(ctx, review="accepted")[0][0] == a
+    with pytest.raises(gr.Error, match="there is no correction 99"):
+        H.delete(ctx, None, "ann", 99)
+
+
+def test_permissions_with_auth(tmp_path, weights) -> None:
+    users = {"ann": User("ann", "pw"), "boss": User("boss", "pw", "admin")}
+    ctx = AppContext.create(tmp_path / "d", weights, users=users)
+    cid = _save(ctx, "typed-name-is-ignored", req=Req("ann"))["id"]
+    assert H.list_corrections(ctx)[0][2] == "ann"
+    with pytest.raises(gr.Error, match="not logged in"):
+        _save(ctx, "ann", req=Req(None))
+    with pytest.raises(gr.Error, match="cannot review your own"):
+        H.review(ctx, Req("ann"), "", cid, "accepted")
+    cid2 = _save(ctx, "", req=Req("boss"))["id"]
+    with pytest.raises(gr.Error, match="only they or an admin"):
+        H.delete(ctx, Req("ann"), "", cid2)
+    H.delete(ctx, Req("boss"), "", cid)  # admins may delete anyone's
+    for fn in (lambda: A.promote(ctx, Req("ann"), "", 1),
+               lambda: A.rollback(ctx, Req("ann"), "", 1),
+               lambda: A.retrain(ctx, Req("ann"), ""),
+               lambda: A.import_session(ctx, Req("ann"), "", str(tmp_path))):
+        with pytest.raises(gr.Error, match="ann is not an admin"):
+            fn()
+
+
+def test_export_writes_a_dataset_and_csv_inside_the_data_dir(ctx) -> None:
+    _save(ctx, "ann", note="=HYPERLINK(1)")
+    _save(ctx, "bob", corrected="reach:side close:power", views=EXAMPLE_VIEWS[:3])
+    out = H.export(ctx, None, "ann", "all", H.filters())
+    recs = read_manifest(out["folder"])
+    assert [r.label for r in recs] == [TOP.split(), ["reach:side", "close:power"]]
+    assert [len(r.views) for r in recs] == [6, 3]
+    with open(out["files"][1], newline="", encoding="utf-8") as fh:
+        table = list(csv.DictReader(fh))
+    assert [t["annotator"] for t in table] == ["ann", "bob"]
+    assert table[0]["note"] == "'=HYPERLINK(1)"  # no formula injection in spreadsheets
+    only_bob = H.export(ctx, None, "ann", "bob", H.filters(annotator="bob"))
+    assert len(read_manifest(only_bob["folder"])) == 1
+    for bad in ("../escape", "/tmp/x", "a/b", "..", ""):
+        with pytest.raises(gr.Error, match="export name"):
+            H.export(ctx, None, "ann", bad, H.filters())
+    assert str(ctx.store.data_dir) in out["folder"]
+
+
+def test_bad_upload_stores_nothing(ctx, tmp_path) -> None:
+    bad = write(tmp_path / "x.png", b"not an image")
+    with pytest.raises(gr.Error, match="not an image"):
+        H.save_correction(ctx, None, [EXAMPLE_VIEWS[0], bad], TOP, TOP, "ann", "", 1)
+    assert ctx.store.query("SELECT COUNT(*) FROM corrections")[0][0] == 0
+    assert ctx.store.query("SELECT COUNT(*) FROM view_files")[0][0] == 0
+
+
+def test_session_queue_serves_least_confident_first(ctx, tiny_dataset) -> None:
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    conf = sorted(r["confidence"] for r in ctx.store.query(
+        "SELECT confidence FROM session_items WHERE session_id = ?", (sid,)))
+    first = A.next_item(ctx, None, "ann", sid)
+    got = ctx.store.query("SELECT confidence FROM session_items WHERE id = ?",
+                          (first["item"],))[0][0]
+    assert got == conf[0] and len(first["files"]) == 6 and first["progress"].startswith("0 of 8")
+    other = A.next_item(ctx, None, "bob", sid)  # bob does not get the item ann holds
+    assert other["item"] != first["item"]
+    H.save_correction(ctx, None, first["files"], TOP, TOP, "ann", "", 1, first["item"])
+    assert A.next_item(ctx, None, "ann", sid)["progress"].startswith("1 of 8")
+    with pytest.raises(gr.Error, match="not a folder"):
+        A.import_session(ctx, None, "admin", "/nonexistent/folder")
+
+
+def test_versions_promote_and_rollback(ctx, tmp_path) -> None:
+    newer = make_checkpoint(ctx.store.data_dir / "models" / "v2.pt", seed=1)
+    vid = ctx.registry.register(newer, parent=1, data={}, metrics={})
+    before = ctx.registry.engine
+    assert "version 2" in A.promote(ctx, None, "admin", vid)
+    assert ctx.registry.engine is not before and ctx.registry.engine.version == 2
+    assert H.predict(ctx, EXAMPLE_VIEWS[:1])["result"]["model_version"] == 2
+    with pytest.raises(gr.Error, match="earlier version"):
+        A.rollback(ctx, None, "admin", 3)
+    assert "version 1" in A.rollback(ctx, None, "admin", None)  # back to the parent
+    broken = write(tmp_path / "broken.pt", b"garbage")
+    bad = ctx.registry.register(broken, parent=1, data={}, metrics={})
+    with pytest.raises(gr.Error, match="still version 1"):
+        A.promote(ctx, None, "admin", bad)
+    assert ctx.registry.engine.version == 1
+    with pytest.raises(Exception, match="shipped"):
+        ctx.registry.register(ctx.registry.shipped, parent=1, data={}, metrics={})

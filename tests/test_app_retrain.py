@@ -1,0 +1,92 @@
+"""In-app retraining: a tiny real job, a failing job, a job orphaned by a dead server."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import gradio as gr
+import pytest
+from app_support import EXAMPLE_VIEWS, make_checkpoint
+
+from grasp_demo.app import admin as A
+from grasp_demo.app import handlers as H
+from grasp_demo.app import jobs as J
+from grasp_demo.app.context import AppContext
+
+TINY = dict(epochs=1, n_generated=6, lr=1e-3)
+
+
+@pytest.fixture()
+def ctx(tmp_path) -> AppContext:
+    weights = make_checkpoint(tmp_path / "w" / "grasp_net.pt")
+    c = AppContext.create(tmp_path / "data", weights)
+    for k, seq in enumerate(["reach:top close:power", "reach:side close:power",
+                             "reach:top close:pinch"]):
+        H.save_correction(c, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
+    return c
+
+
+def _wait(ctx, timeout=90.0) -> dict:
+    end = time.time() + timeout
+    while time.time() < end:
+        s = A.retrain_status(ctx)
+        if not s["running"]:
+            return s
+        time.sleep(0.2)
+    raise AssertionError(f"job still running: {A.retrain_status(ctx)['line']}")
+
+
+def test_tiny_retrain_registers_a_version_without_changing_the_active_one(ctx) -> None:
+    shipped = ctx.registry.shipped.read_bytes()
+    out = A.retrain(ctx, None, "admin", **TINY)
+    with pytest.raises(gr.Error, match="still running"):  # one job at a time
+        A.retrain(ctx, None, "admin", **TINY)
+    s = _wait(ctx)
+    assert s["state"] == "succeeded", s["line"]
+    job = s["job"]
+    assert job["id"] == out["job"] and job["progress"]["step"] >= 1
+    assert job["progress"]["loss"] is not None and job["progress"]["epoch"] == 1
+    res = job["result"]
+    assert res["version"] == 2 and res["parent"] == 1
+    for where in ("generated", "corrections"):
+        assert set(res["metrics"][where]) == {"old", "new"}
+        assert 0 <= res["metrics"][where]["new"]["valid_rate"] <= 1
+    assert {r[0] for r in s["comparison"]} == {"generated", "corrections"}
+    assert ctx.registry.active_id() == 1 and ctx.registry.engine.version == 1
+    v2 = ctx.registry.get(2)
+    assert v2.parent == 1 and v2.data["corrections_heldout"] and v2.metrics == res["metrics"]
+    assert ctx.registry.shipped.read_bytes() == shipped  # version 1 never overwritten
+    A.promote(ctx, None, "admin", 2)
+    assert H.predict(ctx, EXAMPLE_VIEWS[:2])["result"]["model_version"] == 2
+    rows = A.versions_table(ctx)
+    assert [r[0] for r in rows] == [1, 2] and rows[1][1] == "yes"
+
+
+def test_failed_job_says_why_and_leaves_the_model(ctx, monkeypatch) -> None:
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+    monkeypatch.setattr(J, "save_checkpoint", boom)
+    A.retrain(ctx, None, "admin", **TINY)
+    s = _wait(ctx)
+    assert s["state"] == "failed" and "disk full" in s["line"]
+    assert "active model was not changed" in s["line"]
+    assert ctx.registry.active_id() == 1 and [v.id for v in ctx.registry.all()] == [1]
+    assert not list((ctx.store.data_dir / "models").glob("*.pt"))
+
+
+def test_too_few_corrections_is_refused(tmp_path) -> None:
+    c = AppContext.create(tmp_path / "d", make_checkpoint(tmp_path / "w.pt"))
+    with pytest.raises(gr.Error, match="at least 2 corrections"):
+        A.retrain(c, None, "admin", **TINY)
+
+
+def test_a_job_left_running_by_a_dead_server_is_marked_failed(ctx) -> None:
+    with ctx.store.transaction() as con:
+        con.execute("INSERT INTO jobs (created, started_by, state, params, owner, heartbeat) "
+                    "VALUES (?, 'admin', 'running', '{}', 'other-host:1:0', ?)",
+                    (time.time(), time.time()))
+    fresh = AppContext.create(ctx.store.data_dir, ctx.registry.shipped)  # a restarted server
+    s = A.retrain_status(fresh)
+    assert s["state"] == "failed" and "server stopped" in s["line"]
+    assert json.loads(json.dumps(s["job"]))["id"] == 1

@@ -1,0 +1,102 @@
+"""The app's SQLite store (migrations, WAL, transactions, content addressing) and upload checks."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import pytest
+from app_support import image_bytes, write
+from PIL import Image
+
+from grasp_demo.app import images as I
+from grasp_demo.app.store import MIGRATIONS, Store
+
+
+def test_migrations_run_once_and_are_recorded(tmp_path) -> None:
+    s = Store(tmp_path)
+    assert s.schema_version() == len(MIGRATIONS)
+    assert Store(tmp_path).migrate() == []  # reopening applies nothing new
+    names = [r["name"] for r in s.query("SELECT name FROM migrations ORDER BY number")]
+    assert names == [m[0] for m in MIGRATIONS]
+    assert s.query("PRAGMA journal_mode")[0][0] == "wal"
+    assert s.integrity_check() == "ok"
+
+
+def test_transaction_rolls_back_and_reraises(tmp_path) -> None:
+    s = Store(tmp_path)
+    with pytest.raises(RuntimeError):
+        with s.transaction() as con:
+            con.execute("INSERT INTO settings (key, value) VALUES ('x', '1')")
+            raise RuntimeError("boom")
+    assert s.query("SELECT * FROM settings WHERE key = 'x'") == []
+    with pytest.raises(sqlite3.IntegrityError):  # a failing statement also leaves nothing
+        with s.transaction() as con:
+            con.execute("INSERT INTO settings (key, value) VALUES ('y', '1')")
+            con.execute("INSERT INTO settings (key, value) VALUES ('y', '2')")
+    assert s.query("SELECT * FROM settings WHERE key = 'y'") == []
+
+
+def test_views_are_content_addressed_and_stored_once(tmp_path) -> None:
+    s = Store(tmp_path)
+    data = image_bytes()
+    with s.transaction() as con:
+        a = s.put_view(con, data, ext=".png", width=40, height=30, mode="L")
+        b = s.put_view(con, data, ext=".png", width=40, height=30, mode="L")
+    assert a == b
+    files = [p for p in (tmp_path / "views").rglob("*") if p.is_file()]
+    assert len(files) == 1 and files[0].name == f"{a}.png" and files[0].read_bytes() == data
+    assert not list((tmp_path / "views").rglob("*.tmp"))  # temp file renamed away
+
+
+@pytest.mark.parametrize("fmt,mode", [("PNG", "L"), ("PNG", "RGB"), ("PNG", "RGBA"),
+                                      ("PNG", "P"), ("PNG", "I;16"), ("JPEG", "L"),
+                                      ("JPEG", "RGB"), ("WEBP", "RGB"), ("BMP", "RGB"),
+                                      ("TIFF", "L"), ("TIFF", "I;16")])
+def test_accepted_formats_and_modes(tmp_path, fmt, mode) -> None:
+    path = write(tmp_path / f"v.{fmt.lower()}", image_bytes(fmt, mode))
+    v = I.read_view(path)
+    assert v.gray.dtype.name == "uint8" and v.gray.shape == (30, 40)
+    assert v.gray.max() > 200 and v.gray.min() < 60  # the square and the dark corner survive
+
+
+def _err(tmp_path, files) -> str:
+    with pytest.raises(I.UploadError) as info:
+        I.read_views(files)
+    return str(info.value)
+
+
+def test_bad_uploads_have_clear_messages(tmp_path, monkeypatch) -> None:
+    good = write(tmp_path / "ok.png", image_bytes())
+    assert "no views" in _err(tmp_path, [])
+    assert "13 views is too many" in _err(tmp_path, [good] * 13)
+    text = write(tmp_path / "notes.png", b"this is not an image at all")
+    assert "notes.png: not an image" in _err(tmp_path, [text])
+    trunc = write(tmp_path / "cut.png", image_bytes(size=(200, 200))[:300])
+    assert "cut.png" in _err(tmp_path, [trunc]) and "truncated" in _err(tmp_path, [trunc])
+    gif = tmp_path / "anim.gif"
+    Image.new("L", (20, 20)).save(gif, save_all=True, append_images=[Image.new("L", (20, 20), 99)])
+    assert "GIF format is not accepted" in _err(tmp_path, [str(gif)])
+    frames = [Image.new("RGB", (20, 20), c) for c in ("red", "blue")]
+    apng = tmp_path / "anim.png"
+    frames[0].save(apng, save_all=True, append_images=frames[1:])
+    assert "animated" in _err(tmp_path, [str(apng)])
+    empty = write(tmp_path / "empty.png", b"")
+    assert "empty" in _err(tmp_path, [empty])
+    monkeypatch.setattr(I, "MAX_PIXELS", 1000)
+    assert "pixels is more than the limit" in _err(tmp_path, [good])
+    monkeypatch.setattr(I, "MAX_FILE_BYTES", 10)
+    assert "MB is more than the limit" in _err(tmp_path, [good])
+
+
+def test_decompression_bomb_is_refused_before_decoding(tmp_path) -> None:
+    # 20000 x 20000 = 400 MP of zeros compresses to a few hundred kB; PIL must never decode it.
+    bomb = tmp_path / "bomb.png"
+    Image.new("1", (20000, 20000)).save(bomb, optimize=True)
+    with pytest.raises(I.UploadError, match="too large|more than the limit"):
+        I.read_views([str(bomb)])
+
+
+def test_common_size_crops_to_squares() -> None:
+    import numpy as np
+    out = I.common_size([np.zeros((30, 40), np.uint8), np.zeros((64, 64), np.uint8)])
+    assert out.shape == (2, 30, 30)
