@@ -1,0 +1,81 @@
+"""A real browser (Playwright driving Debian's Chromium) on the running app.
+
+Upload two views, predict, see the sequence and the saliency, correct a step, use the keyboard
+shortcuts, save, and see the record in the table. Saves a screenshot (``APP_SCREENSHOT=path`` to
+choose where, e.g. ``docs/app.png``).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+
+import pytest
+from app_support import EXAMPLE_VIEWS, launch, make_checkpoint
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                                reason="Debian's chromium is not installed (.ci/run installs it)")
+
+
+def _value(page, elem_id: str) -> str:
+    return page.locator(f"#{elem_id} textarea, #{elem_id} input").first.input_value()
+
+
+def _pick(page, elem_id: str, option: str) -> None:
+    page.locator(f"#{elem_id} input").first.click()
+    page.get_by_role("option", name=option, exact=True).click()
+
+
+def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    url, _ = launch("browser", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))
+    shot = os.environ.get("APP_SCREENSHOT") or str(tmp_path / "app.png")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(url)
+            page.locator("#annotator textarea, #annotator input").first.fill("alice")
+            page.locator("#views input[type=file]").set_input_files(EXAMPLE_VIEWS[:2])
+            expect(page.locator("#views tr")).to_have_count(2, timeout=15_000)
+            expect(page.locator("#input-gallery img")).to_have_count(2, timeout=15_000)
+            page.locator("#predict-btn").click()
+            expect(page.locator("#saliency img")).to_have_count(2, timeout=30_000)
+            expect(page.locator("#share img, #share svg").first).to_be_visible(timeout=10_000)
+            expect(page.locator("#info")).to_contain_text("model version 1")
+            expect(page.locator("#steps")).to_contain_text("<eos>")
+            predicted = _value(page, "predicted")
+            assert predicted and _value(page, "corrected") == predicted
+
+            new_first = "flip" if not predicted.startswith("flip") else "fail"
+            _pick(page, "edit-token", new_first)
+            page.locator("#edit-btn").click()
+            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+                " ".join([new_first, *predicted.split()[1:]]), timeout=10_000)
+            page.keyboard.press("Alt+a")  # shortcut: accept the prediction as right
+            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+                predicted, timeout=10_000)
+            page.locator("#edit-btn").click()  # correct step 1 again
+            corrected = " ".join([new_first, *predicted.split()[1:]])
+            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+                corrected, timeout=10_000)
+            page.locator("#note textarea").fill("<b>not bold</b>")
+            page.keyboard.press("Alt+s")  # shortcut: save
+            expect(page.locator("#status textarea, #status input").first).to_have_value(
+                "alice saved a correction as record 1.", timeout=15_000)
+            table = page.locator("#corrections")
+            expect(table.get_by_role("gridcell", name="alice")).to_have_count(1, timeout=10_000)
+            expect(table).to_contain_text(corrected)
+            expect(table).to_contain_text("<b>not bold</b>")  # the note is text, not HTML
+            assert table.locator("b").count() == 0
+            time.sleep(0.5)  # let the plot finish drawing before the screenshot
+            page.screenshot(path=shot, full_page=True)
+        finally:
+            browser.close()
+    assert os.path.getsize(shot) > 10_000
