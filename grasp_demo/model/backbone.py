@@ -16,16 +16,47 @@ CFGS: dict[str, list[Union[str, int]]] = {
 }
 
 
-class PseudoColor(nn.Module):
-    """Learned gray -> 3-channel map: 1x1 conv (1 -> hidden), ReLU, 1x1 conv (hidden -> 3).
+LEVELS = 256  # views are 8-bit gray: the input stage is exact on these levels
+
+
+class InputStage(nn.Module):
+    """Gray (N, 1, H, W) in [0, 1] -> normalised (N, C, H, W), applied as a 256-entry lookup table.
+
+    The views are 8-bit, so any pointwise gray -> C map is exactly its values on the 256 levels;
+    evaluating the map there and indexing is several times cheaper on CPU than running 1x1 convs at
+    full resolution, and gradients still reach the map's parameters through the table. Inputs
+    between levels (after augmentation) are rounded to the nearest level, as a camera would.
+    """
+
+    def __init__(self, mean: tuple[float, ...], std: tuple[float, ...]) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(mean).view(1, -1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, -1), persistent=False)
+
+    def curve(self, levels: torch.Tensor) -> torch.Tensor:
+        """The pointwise map on levels (L, 1) -> (L, C), before normalisation."""
+        raise NotImplementedError
+
+    def table(self) -> torch.Tensor:
+        levels = torch.linspace(0.0, 1.0, LEVELS, device=self.mean.device).view(LEVELS, 1)
+        return (self.curve(levels) - self.mean) / self.std  # (L, C)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        idx = (x[:, 0] * (LEVELS - 1)).round().long().clamp(0, LEVELS - 1)  # (N, H, W)
+        return self.table().t()[:, idx].transpose(0, 1)  # (C, N, H, W) -> (N, C, H, W)
+
+
+class PseudoColor(InputStage):
+    """Learned gray -> 3 channels: 1x1 conv (1 -> hidden), ReLU, 1x1 conv (hidden -> 3).
 
     The hidden units are hinges relu(x - t_i) at thresholds t_i spread over [0, 1) and the output
     starts as the copy of the t = 0 unit into all three channels (plus a little noise), so a
     pretrained backbone starts from its operating point and training can learn a tone curve.
     """
 
-    def __init__(self, hidden: int = 10, noise: float = 0.01) -> None:
-        super().__init__()
+    def __init__(self, mean: tuple[float, ...], std: tuple[float, ...], hidden: int = 10,
+                 noise: float = 0.01) -> None:
+        super().__init__(mean, std)
         self.expand = nn.Conv2d(1, hidden, 1)
         self.mix = nn.Conv2d(hidden, 3, 1)
         with torch.no_grad():
@@ -35,24 +66,24 @@ class PseudoColor(nn.Module):
             self.mix.weight[:, 0] += 1.0
             self.mix.bias.zero_()
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.mix(torch.relu(self.expand(x)))  # (N, 1, H, W) -> (N, 3, H, W)
+    def curve(self, levels: torch.Tensor) -> torch.Tensor:
+        x = levels.view(-1, 1, 1, 1)  # (L, 1, 1, 1): the 1x1 convs on every level at once
+        return self.mix(torch.relu(self.expand(x))).flatten(1)  # (L, 3)
 
 
-class Replicate(nn.Module):
-    """Plain channel replication gray -> RGB (the ablation's baseline)."""
+class Replicate(InputStage):
+    """Plain channel replication gray -> the backbone's C channels (3, or 1 for "gray1")."""
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x.expand(-1, 3, -1, -1)  # (N, 1, H, W) -> (N, 3, H, W)
+    def curve(self, levels: torch.Tensor) -> torch.Tensor:
+        return levels.expand(-1, self.mean.shape[1])  # (L, C)
 
 
-def make_color(mode: str, hidden: int = 10) -> nn.Module:
-    """The input stage for a color mode: "learned", "replicate" or "gray1" (identity)."""
+def make_color(mode: str, mean: tuple[float, ...], std: tuple[float, ...],
+               hidden: int = 10) -> InputStage:
+    """The input stage for a color mode: "learned", "replicate" or "gray1" (1-channel input)."""
     if mode == "learned":
-        return PseudoColor(hidden)
-    if mode == "replicate":
-        return Replicate()
-    return nn.Identity()
+        return PseudoColor(mean, std, hidden)
+    return Replicate(mean, std)
 
 
 def make_layers(cfg: list[Union[str, int]], in_channels: int = 3) -> nn.Sequential:

@@ -56,11 +56,10 @@ class GraspNet(nn.Module):
     def __init__(self, config: GraspNetConfig) -> None:
         super().__init__()
         self.config = config
-        self.color = make_color(config.color, config.color_hidden)
-        self.backbone = build_backbone(config.backbone, config.in_channels)
         pre = config.preprocessing()
-        self.register_buffer("mean", torch.tensor(pre["mean"]).view(1, -1, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(pre["std"]).view(1, -1, 1, 1), persistent=False)
+        self.color = make_color(config.color, tuple(pre["mean"]), tuple(pre["std"]),
+                                config.color_hidden)
+        self.backbone = build_backbone(config.backbone, config.in_channels)
         self.pool = ViewPool(config.pool)
         C, g = out_channels(self.backbone), config.head_grid
         self.head = nn.Sequential(nn.AdaptiveAvgPool2d(g), nn.Flatten(),
@@ -83,7 +82,7 @@ class GraspNet(nn.Module):
         """
         B, V = mask.shape
         x = views[mask]  # (N, 1, H, W), N real views
-        x = (self.color(x) - self.mean) / self.std  # (N, 3 or 1, H, W)
+        x = self.color(x)  # (N, 3 or 1, H, W), normalised
         f = self.backbone(x)  # (N, C, h, w)
         out = f.new_zeros((B, V) + f.shape[1:])
         out[mask] = f

@@ -1,0 +1,295 @@
+"""The training loop: one optimizer-step path (``train_one_epoch``), hooks, early stopping,
+resuming and DistributedDataParallel. The train command and the app's retraining both use it.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.distributed as dist
+
+from .evaluate import evaluate
+from .model import AugmentConfig, GraspNet, MarkovModel, augment_batch
+from .model.batch import SceneSet
+
+
+class TrainError(ValueError):
+    """A training option or dataset that cannot be used; the message says what to change."""
+
+
+# --------------------------------------------------------------------------- distributed
+
+
+@dataclass
+class Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def any(self, flag: bool) -> bool:
+        """True on every rank when ``flag`` is True on any (keeps ranks in step)."""
+        if self.world == 1:
+            return flag
+        t = torch.tensor([float(flag)], device=self.device)
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item() > 0)
+
+
+def init_distributed(device: str) -> Dist:
+    """Join the process group torchrun describes (WORLD_SIZE > 1), else a single process."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    cuda = device == "cuda" or (device == "auto" and torch.cuda.is_available())
+    if world > 1:
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if cuda:
+            torch.cuda.set_device(local)
+        dist.init_process_group("nccl" if cuda else "gloo")
+        dev = torch.device(f"cuda:{local}" if cuda else "cpu")
+        return Dist(dist.get_rank(), world, dev)
+    return Dist(device=torch.device("cuda" if cuda else "cpu"))
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass
+class TrainState:
+    """What a hook sees and what resuming restores."""
+
+    epoch: int = 0
+    step: int = 0
+    total_steps: int = 1
+    started: float = field(default_factory=time.time)
+    elapsed_before: float = 0.0    # seconds trained before a resume
+    budget_s: float | None = None
+    scenes_seen: int = 0
+
+    @property
+    def elapsed(self) -> float:
+        return self.elapsed_before + time.time() - self.started
+
+    @property
+    def progress(self) -> float:
+        """Fraction of training done: by steps, or by time when the time budget binds first."""
+        p = self.step / max(1, self.total_steps)
+        if self.budget_s:
+            p = max(p, self.elapsed / self.budget_s)
+        return min(1.0, p)
+
+
+def lr_at(progress: float, base: float, warmup: float = 0.03, floor: float = 0.02) -> float:
+    """Linear warm-up, then cosine decay to ``floor * base``."""
+    if progress < warmup:
+        return base * (0.1 + 0.9 * progress / warmup)
+    q = (progress - warmup) / (1 - warmup)
+    return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * q)))
+
+
+def epoch_order(n: int, epoch: int, seed: int, d: Dist, batch_size: int) -> list[torch.Tensor]:
+    """This rank's batches of scene indices for an epoch; every rank gets as many batches."""
+    g = torch.Generator().manual_seed(seed * 100_003 + epoch)
+    perm = torch.randperm(n, generator=g)
+    per_rank = n // d.world
+    mine = perm[d.rank * per_rank:(d.rank + 1) * per_rank] if d.world > 1 else perm
+    return [b for b in mine.split(batch_size) if len(b) > 0]
+
+
+def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, scenes: SceneSet,
+                    state: TrainState, *, batch_size: int, lr: float, seed: int = 0,
+                    augment: AugmentConfig | None = None, d: Dist = Dist(),
+                    on_step: Callable[[TrainState, float], bool] | None = None,
+                    clip: float = 5.0) -> dict:
+    """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
+
+    ``on_step(state, loss)`` runs after every step (progress, evaluation, checkpoints, time
+    budget); returning True ends the epoch early. Returns {"loss", "steps", "scenes", "stopped"}.
+    """
+    model.train()
+    g = torch.Generator().manual_seed(seed * 7919 + state.epoch * 31 + d.rank)
+    total, steps, seen, stopped = 0.0, 0, 0, False
+    for idx in epoch_order(len(scenes), state.epoch, seed, d, batch_size):
+        b = scenes.batch(idx)
+        views, mask = b.views, b.mask
+        if augment is not None:
+            views, mask = augment_batch(views, mask, augment, g)
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(state.progress, lr)
+        _, loss = model(views.to(d.device), mask.to(d.device), b.tokens.to(d.device),
+                        b.scene_index.to(d.device), b.weights.to(d.device))
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+        optimizer.step()
+        state.step += 1
+        state.scenes_seen += len(idx) * d.world
+        total, steps, seen = total + float(loss.detach()), steps + 1, seen + len(idx)
+        if on_step is not None and on_step(state, float(loss)):
+            stopped = True
+            break
+    return {"loss": total / max(1, steps), "steps": steps, "scenes": seen, "stopped": stopped}
+
+
+def fit_markov(scenes: SceneSet, order: int = 3, alpha: float = 0.1) -> MarkovModel:
+    """The image-blind baseline fitted on the same targets as the LSTM."""
+    return MarkovModel(order, alpha, scenes.vocab).fit(scenes.all_targets())
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class FitOptions:
+    """How ``fit`` trains; the CLI fills it from its flags, ``fine_tune`` from its arguments."""
+
+    epochs: int = 30
+    batch_size: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    seed: int = 0
+    eval_every: int = 300          # steps between validations (and at each epoch's end)
+    patience: int = 8              # validations without improvement before stopping
+    beam: int = 1                  # decoding used for validation
+    budget_s: float | None = None  # wall-clock budget of the loop
+    augment: AugmentConfig | None = field(default_factory=AugmentConfig)
+    progress_bar: bool = True
+    callback: Callable[[dict], None] | None = None  # gets {"step", "total", "loss", ...}
+
+
+def _better(a: dict, b: dict | None) -> bool:
+    """Validation order: valid rate, then canonical rate, then lower NLL."""
+    if b is None:
+        return True
+    key = lambda m: (m["valid_rate"], m["canonical_rate"], -m["nll"])  # noqa: E731
+    return key(a) > key(b)
+
+
+def _sync_buffers(net: torch.nn.Module, d: Dist) -> None:
+    """Give every rank rank 0's BatchNorm statistics, so validation agrees everywhere."""
+    if d.world > 1:
+        for b in net.buffers():
+            dist.broadcast(b, 0)
+
+
+class _Loop:
+    """Hooks of one fit: progress, periodic validation, early stopping, resume checkpoints."""
+
+    def __init__(self, net: GraspNet, val: SceneSet, opts: FitOptions, d: Dist,
+                 resume_path: Path | None, total_steps: int, save_resume: Callable[[], None]):
+        from tqdm import tqdm
+        self.net, self.val, self.opts, self.d = net, val, opts, d
+        self.best: dict | None = None
+        self.best_state = copy.deepcopy(net.state_dict())
+        self.bad, self.history, self.last_loss = 0, [], float("nan")
+        self.postfix: dict[str, str] = {}
+        self.save_resume = save_resume
+        self.bar = tqdm(total=total_steps, disable=not (d.main and opts.progress_bar),
+                        desc="train", unit="step", dynamic_ncols=True)
+
+    def validate(self, state: TrainState) -> bool:
+        """Score the model; returns True when early stopping says stop."""
+        _sync_buffers(self.net, self.d)
+        m = evaluate(self.net, self.val, beam=self.opts.beam, device=self.d.device)
+        m.update(step=state.step, epoch=state.epoch, elapsed_s=round(state.elapsed, 1),
+                 train_loss=self.last_loss)
+        self.history.append(m)
+        if _better(m, self.best):
+            self.best, self.bad = m, 0
+            self.best_state = copy.deepcopy(self.net.state_dict())
+        else:
+            self.bad += 1
+        self.postfix = {"val": f"{m['valid_rate']:.3f}", "canon": f"{m['canonical_rate']:.3f}",
+                        "nll": f"{m['nll']:.3f}"}
+        self.bar.set_postfix(loss=f"{self.last_loss:.3f}", **self.postfix)
+        if self.d.main:
+            self.save_resume()
+        return self.d.any(self.bad >= self.opts.patience)
+
+    def on_step(self, state: TrainState, loss: float) -> bool:
+        self.last_loss = loss if math.isnan(self.last_loss) else 0.9 * self.last_loss + 0.1 * loss
+        self.bar.update(1)
+        if state.step % 10 == 0:
+            self.bar.set_postfix(loss=f"{self.last_loss:.3f}", **self.postfix, refresh=False)
+        if self.opts.callback is not None and self.d.main:
+            self.opts.callback({"step": state.step, "total": state.total_steps,
+                                "progress": state.progress, "loss": self.last_loss,
+                                "val": self.best})
+        over = self.d.any(state.budget_s is not None and state.elapsed >= state.budget_s)
+        if over or (self.opts.eval_every and state.step % self.opts.eval_every == 0):
+            return self.validate(state) or over
+        return False
+
+
+def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: Dist = Dist(),
+        resume_path: str | os.PathLike | None = None) -> dict:
+    """Train ``net`` in place, keep the best validated weights; returns the history and best.
+
+    ``resume_path`` (a resume file written by an earlier fit, ``last.pt``) is read when it exists
+    and rewritten after every validation.
+    """
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    net.to(d.device)
+    model = DDP(net) if d.world > 1 else net
+    params = [p for p in net.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
+    steps_per_epoch = len(epoch_order(len(train), 0, opts.seed, d, opts.batch_size))
+    state = TrainState(total_steps=opts.epochs * steps_per_epoch, budget_s=opts.budget_s)
+    resume_path = Path(resume_path) if resume_path else None
+
+    def save_resume() -> None:
+        if resume_path is None:
+            return
+        from .checkpoint import save_checkpoint
+        save_checkpoint(resume_path, net, extra={
+            "optimizer": optimizer.state_dict(), "best_model": loop.best_state,
+            "resume": {"epoch": state.epoch, "step": state.step, "elapsed": state.elapsed,
+                       "scenes_seen": state.scenes_seen, "bad": loop.bad,
+                       "best": loop.best, "history": loop.history}})
+
+    loop = _Loop(net, val, opts, d, resume_path, state.total_steps, save_resume)
+    if resume_path is not None and resume_path.is_file():
+        _restore(resume_path, net, optimizer, state, loop)
+    stopped = False
+    while state.epoch < opts.epochs and not stopped:
+        r = train_one_epoch(model, optimizer, train, state, batch_size=opts.batch_size,
+                            lr=opts.lr, seed=opts.seed, augment=opts.augment, d=d,
+                            on_step=loop.on_step)
+        stopped = r["stopped"]
+        if not stopped:
+            state.epoch += 1
+            if not loop.history or loop.history[-1]["step"] != state.step:
+                stopped = loop.validate(state)
+    loop.bar.close()
+    net.load_state_dict(loop.best_state)
+    return {"best": loop.best, "history": loop.history, "steps": state.step,
+            "epochs": state.epoch, "elapsed_s": round(state.elapsed, 1),
+            "scenes_seen": state.scenes_seen,
+            "scenes_per_s": round(state.scenes_seen / max(1e-9, state.elapsed), 2)}
+
+
+def _restore(path: Path, net: GraspNet, optimizer: torch.optim.Optimizer, state: TrainState,
+             loop: _Loop) -> None:
+    """Continue where a resume file left off (weights, optimizer, counters, best so far)."""
+    from .checkpoint import read_checkpoint
+    ckpt = read_checkpoint(path)
+    if ckpt["config"] != net.config.to_dict():
+        raise TrainError(f"{path}: was trained with another model config; use a new --run-dir")
+    net.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    r = ckpt["resume"]
+    state.epoch, state.step, state.scenes_seen = r["epoch"], r["step"], r["scenes_seen"]
+    state.elapsed_before = r["elapsed"]
+    loop.best, loop.bad, loop.history = r["best"], r["bad"], r["history"]
+    loop.best_state = ckpt["best_model"]
+    loop.bar.update(state.step)
