@@ -1,14 +1,14 @@
-"""The model as the app uses it: loaded once per version, swapped under a lock on promotion.
+"""The model as the app uses it: one loaded version, swapped under a lock on promotion.
 
-A thin adapter over the model package's public pieces (``load_checkpoint``, ``beam_search``,
-``grad_cam``, the Markov baseline): views in as 8-bit gray arrays, plain Python data out.
+A thin adapter over the model engineer's :class:`grasp_demo.inference.Predictor` (which loads the
+checkpoint once and does the preprocessing, beam search, pseudo-colouring, baseline and Grad-CAM):
+it adds the version number, a lock (autograd through one module is not re-entrant across
+threads) and the square model-input views the saliency is drawn on.
 """
 
 from __future__ import annotations
 
-import json
 import threading
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,18 +16,13 @@ import numpy as np
 import torch
 
 from ..checkpoint import Checkpoint, load_checkpoint
-from ..model.batch import to_input, to_uint8_views
-from ..model.decode import LSTMStepper, beam_search
-from ..model.explain import grad_cam
+from ..inference import Predictor, to_gray_square
 from ..model.markov import MarkovModel
-from ..model.vocab import EOS_ID, decode, encode
-from .images import common_size
 
 MAX_BEAM = 8
 
-# save_checkpoint stores torch.__version__, a TorchVersion (a str subclass) that
-# torch.load(weights_only=True) refuses by default; allow-listing that one harmless class lets
-# checkpoints written by this torch be read (reported to the checkpoint's owner).
+# Older checkpoints store torch.__version__, a TorchVersion (a str subclass) that
+# torch.load(weights_only=True) refuses; allow-listing that one harmless class reads them too.
 torch.serialization.add_safe_globals([torch.torch_version.TorchVersion])
 
 
@@ -45,11 +40,11 @@ class Prediction:
     """What one predict call returns."""
 
     alternatives: list[Alternative]
-    pseudo: np.ndarray              # (V, S, S, 3) uint8: the pseudo-colouring layer's output
+    pseudo: list[np.ndarray]        # (S, S, 3) uint8 per view: the input stage's output
     markov: Alternative | None      # the image-blind baseline's answer
     version: int | None
-    ms: float                       # model time (decoding), milliseconds
-    inputs: np.ndarray = field(repr=False, default=None)  # (V, S, S) uint8 as the model saw them
+    ms: float                       # model time (preprocess + decoding), milliseconds
+    inputs: list[np.ndarray] = field(repr=False, default_factory=list)  # (S, S) uint8 per view
 
     @property
     def best(self) -> Alternative:
@@ -63,14 +58,14 @@ def markov_for(ckpt: Checkpoint) -> MarkovModel | None:
         return m
     beside = Path(ckpt.path or ".").with_name("markov.json")
     if beside.is_file():
-        return MarkovModel.from_dict(json.loads(beside.read_text()))
+        from ..evaluate import load_markov
+        return load_markov(beside)
     return None
 
 
-def _alternative(ids: list[int], logprobs: list[float], vocab) -> Alternative:
-    toks = decode(ids, vocab)
-    probs = [float(np.exp(lp)) for lp in logprobs]
-    return Alternative(tokens=toks, token_probs=probs, prob=float(np.exp(sum(logprobs))))
+def _alt(answer) -> Alternative:
+    return Alternative(tokens=list(answer.tokens), token_probs=list(answer.token_probs),
+                       prob=float(answer.prob))
 
 
 class Engine:
@@ -80,67 +75,38 @@ class Engine:
         self.path = Path(path)
         self.version = version
         self.ckpt = load_checkpoint(self.path)
-        self.model = self.ckpt.model
-        self.vocab = self.ckpt.vocab
+        self.predictor = Predictor(self.ckpt)
+        self.predictor.markov = markov_for(self.ckpt)
         self.size = int(self.ckpt.config.image_size)
-        self.markov = markov_for(self.ckpt)
-        self._lock = threading.Lock()  # torch modules are not re-entrant for autograd
+        self._lock = threading.Lock()
 
-    def prepare(self, grays: list[np.ndarray]) -> torch.Tensor:
-        """Gray views of any sizes -> (V, S, S) uint8 at the model's input size."""
-        return to_uint8_views(common_size(grays), self.size)
+    @property
+    def markov(self) -> MarkovModel | None:
+        return self.predictor.markov
 
-    @torch.no_grad()
-    def _pseudo(self, x: torch.Tensor) -> np.ndarray:
-        """The learned gray->3-channel layer's output, scaled jointly over all views to 0..255."""
-        rgb = self.model.color(x[0])  # (V, C, S, S)
-        if rgb.shape[1] == 1:
-            rgb = rgb.expand(-1, 3, -1, -1)
-        lo, hi = float(rgb.min()), float(rgb.max())
-        rgb = (rgb - lo) / (hi - lo) if hi > lo else rgb * 0
-        return (rgb.permute(0, 2, 3, 1).clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+    def inputs(self, grays: list[np.ndarray]) -> list[np.ndarray]:
+        """The views as the model sees them: (S, S) uint8, centre-cropped and resized."""
+        return [to_gray_square(g, self.size)[0] for g in grays]
 
     def predict(self, grays: list[np.ndarray], beam: int = 3, n_best: int = 3) -> Prediction:
         """The n_best sequences by beam search, the pseudo-coloured views and the baseline."""
         beam = int(min(max(1, beam), MAX_BEAM))
         n_best = int(min(max(1, n_best), beam + 1))
-        u8 = self.prepare(grays)
-        x = to_input(u8[None])  # (1, V, 1, S, S)
-        mask = torch.ones(1, u8.shape[0], dtype=torch.bool)
-        t0 = time.perf_counter()
-        with self._lock, torch.no_grad():
-            feat = self.model.encode(x, mask)  # (1, E)
-            hyps = beam_search(LSTMStepper(self.model.decoder, feat), 1, beam=beam,
-                               n_best=n_best)[0]
-            pseudo = self._pseudo(x)
-        ms = (time.perf_counter() - t0) * 1000
-        alts = [_alternative(h.ids, h.token_logprobs, self.vocab) for h in hyps]
-        base = None
-        if self.markov is not None:
-            mh = beam_search(self.markov.stepper(), 1, beam=beam, n_best=1)[0][0]
-            base = _alternative(mh.ids, mh.token_logprobs, self.markov.vocab)
-        return Prediction(alternatives=alts, pseudo=pseudo, markov=base, version=self.version,
-                          ms=ms, inputs=u8.numpy())
+        with self._lock:
+            p = self.predictor.predict(grays, beam=beam, n_best=n_best)
+        return Prediction(alternatives=[_alt(a) for a in p.sequences],
+                          pseudo=list(p.colored_views),
+                          markov=_alt(p.markov) if p.markov is not None else None,
+                          version=self.version, ms=float(p.timing_ms.get("total", 0.0)),
+                          inputs=self.inputs(grays))
 
     def explain(self, grays: list[np.ndarray], tokens: list[str],
-                token_index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Grad-CAM maps (V, S, S) in [0, 1] and each view's share (V,) of the pooled features.
+                token_index: int | None = None) -> tuple[list[np.ndarray], np.ndarray]:
+        """Grad-CAM maps in [0, 1] (one per view, on the model's square input) and shares (V,).
 
         ``token_index`` None explains the whole sequence; 0.. a single token (len = <eos>).
         """
-        u8 = self.prepare(grays)
-        ids = torch.tensor(encode(tokens, self.vocab))
-        if ids[-1] != EOS_ID:
-            raise ValueError("encoded sequence must end with <eos>")
-        with self._lock:
-            e = grad_cam(self.model, to_input(u8[None]), ids, token_index)
-        return e.heat.numpy(), e.share.numpy()
-
-    def sequence_prob(self, grays: list[np.ndarray], tokens: list[str]) -> float:
-        """p(tokens | views) under this model (teacher forcing)."""
-        u8 = self.prepare(grays)
-        ids = torch.tensor([encode(tokens, self.vocab)])
-        mask = torch.ones(1, u8.shape[0], dtype=torch.bool)
-        with self._lock, torch.no_grad():
-            _, nll = self.model(to_input(u8[None]), mask, ids)
-        return float(torch.exp(-nll))
+        with self._lock:  # on the square inputs, so the maps line up with what the model saw
+            e = self.predictor.explain(self.inputs(grays), tokens=list(tokens),
+                                       token_index=token_index)
+        return list(e.heat), np.asarray(e.share, dtype=np.float64)

@@ -152,7 +152,7 @@ def explain(ctx: AppContext, files, sequence: str, choice: str | None) -> dict:
     grays = [v.gray for v in views]
     heat, share = engine.explain(grays, tokens, index)
     label = WHOLE if index is None else f"token {choice}"
-    inputs = list(engine.prepare(grays).numpy())
+    inputs = engine.inputs(grays)
     return {"saliency": _saliency(inputs, heat, label),
             "share": render.share_plot(share, f"Each view's share of the pooled features "
                                               f"({label})")}

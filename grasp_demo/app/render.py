@@ -6,12 +6,13 @@ import matplotlib
 
 matplotlib.use("Agg")  # no display; must precede pyplot
 
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 HEAT_CMAP = "inferno"
-DISPLAY = 256  # px: views are drawn at least this large (nearest-neighbour, no smoothing)
+DISPLAY = 128  # px: smaller views are upscaled to at least this (nearest-neighbour); the page
+#                shows them larger with CSS image-rendering: pixelated, so no smoothing either way
 
 
 def _upscale(img: np.ndarray, size: int = DISPLAY) -> np.ndarray:
@@ -39,10 +40,16 @@ def overlay(gray: np.ndarray, heat: np.ndarray, alpha: float = 0.55) -> np.ndarr
 
 
 def share_plot(share: np.ndarray, title: str = "Each view's share of the pooled features"
-               ) -> Figure:
-    """Bar plot: one bar per view (in upload order), heights sum to 100 %."""
+               ) -> np.ndarray:
+    """Bar plot as an RGB image: one bar per view (in upload order), heights sum to 100 %.
+
+    Drawn straight onto an Agg canvas (no pyplot state), which is much cheaper per request than
+    handing a Figure to gr.Plot.
+    """
     V = len(share)
-    fig, ax = plt.subplots(figsize=(max(3.2, 0.55 * V + 1.6), 2.4), dpi=100)
+    fig = Figure(figsize=(max(3.2, 0.55 * V + 1.6), 2.4), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     bars = ax.bar([f"view {k + 1}" for k in range(V)], 100 * np.asarray(share), color="#4c72b0")
     ax.bar_label(bars, fmt="%.0f%%", fontsize=8)
     ax.set_ylabel("share (%)")
@@ -50,5 +57,5 @@ def share_plot(share: np.ndarray, title: str = "Each view's share of the pooled 
     ax.set_title(title, fontsize=9)
     ax.tick_params(axis="x", labelrotation=45 if V > 6 else 0, labelsize=8)
     fig.tight_layout()
-    plt.close(fig)  # gradio renders the Figure object; keep pyplot's registry empty
-    return fig
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

@@ -69,4 +69,5 @@ SHORTCUTS = """
 CSS = """
 #steps, #alternatives { font-size: 0.95em; }
 .gradio-container { max-width: 1400px !important; }
+#saliency img, #pseudo img, #input-gallery img { image-rendering: pixelated; }
 """

@@ -56,7 +56,8 @@ def _demo_panel(ctx: AppContext) -> SimpleNamespace:
                                               label="Explain", interactive=True)
                 w.saliency = gr.Gallery(label="View-pooled saliency", elem_id="saliency",
                                         columns=6, height="auto", format="png")
-                w.share = gr.Plot(label="View shares", elem_id="share")
+                w.share = gr.Image(label="View shares", elem_id="share", format="png",
+                                   interactive=False, buttons=["download"])
             with gr.Tab("Pseudo-colored views"):
                 w.pseudo = gr.Gallery(label="Learned gray → RGB layer output", elem_id="pseudo",
                                       columns=6, height="auto", format="png")
