@@ -2,7 +2,8 @@
 
 Upload two views, predict, see the sequence and the saliency, correct a step, use the keyboard
 shortcuts, save, and see the record in the table. Saves a screenshot (``APP_SCREENSHOT=path`` to
-choose where, e.g. ``docs/app.png``).
+choose where, e.g. ``docs/app.png``; ``APP_WEIGHTS=weights/grasp_net.pt`` to show a real model
+instead of the tiny random one).
 """
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ def _pick(page, elem_id: str, option: str) -> None:
 def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
     from playwright.sync_api import expect, sync_playwright
 
-    url, _ = launch("browser", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))
+    weights = os.environ.get("APP_WEIGHTS") or make_checkpoint(tmp_path / "w.pt")
+    url, _ = launch("browser", tmp_path / "data", weights)
     shot = os.environ.get("APP_SCREENSHOT") or str(tmp_path / "app.png")
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)

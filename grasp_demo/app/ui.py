@@ -45,12 +45,12 @@ def _demo_panel(ctx: AppContext) -> SimpleNamespace:
             w.gallery = gr.Gallery(label="Uploaded views (upload order)", elem_id="input-gallery",
                                    columns=4, height="auto", format="png", interactive=False)
         with gr.Column(scale=2, min_width=320):
-            w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info")
+            w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info", label="Answered by")
             w.steps = gr.Dataframe(headers=H.STEP_COLUMNS, label="Generated sequence",
                                    elem_id="steps", interactive=False, wrap=True)
             w.alternatives = gr.Dataframe(headers=H.ALT_COLUMNS, label="Top alternatives",
                                           elem_id="alternatives", interactive=False)
-            w.markov = gr.Markdown(elem_id="markov")
+            w.markov = gr.Markdown(elem_id="markov", label="Baseline")
             with gr.Tab("Saliency"):
                 w.explain_token = gr.Dropdown([H.WHOLE], value=H.WHOLE, elem_id="explain-token",
                                               label="Explain", interactive=True)
@@ -62,7 +62,7 @@ def _demo_panel(ctx: AppContext) -> SimpleNamespace:
                 w.pseudo = gr.Gallery(label="Learned gray → RGB layer output", elem_id="pseudo",
                                       columns=6, height="auto", format="png")
             with gr.Accordion("Raw result (JSON)", open=False):
-                w.result = gr.JSON(elem_id="result")
+                w.result = gr.JSON(elem_id="result", label="Result")
     return w
 
 
@@ -154,8 +154,8 @@ def _retrain_panel() -> SimpleNamespace:
     w.comparison = gr.Dataframe(headers=["held-out set", "metric", "old", "new"],
                                 label="Old vs new model", elem_id="comparison", interactive=False)
     with gr.Accordion("Job details (JSON)", open=False):
-        w.job = gr.JSON(elem_id="job-json")
-    w.timer = gr.Timer(1.0, active=False)
+        w.job = gr.JSON(elem_id="job-json", label="Job")
+    w.timer = gr.Timer(1.0, active=False)  # polls retrain_status while a job runs
     w.versions = gr.Dataframe(headers=A.VERSION_COLUMNS, label="Model versions",
                               elem_id="versions", interactive=False)
     with gr.Row():

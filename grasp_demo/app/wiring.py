@@ -39,10 +39,10 @@ def _filters(w: SimpleNamespace) -> list:
 
 
 def _wire_correct(ctx: AppContext, w: SimpleNamespace) -> None:
-    def save(files, predicted, corrected, annotator, note, version, item,
+    def save(files, predicted, corrected, annotator, note, model_version, item,
              request: gr.Request):
         o = H.save_correction(ctx, request, files, predicted, corrected, annotator, note,
-                              version, item)
+                              model_version, item)
         return o["message"], o["id"], None
 
     def listing(annotator, version, strategy, review):
@@ -51,18 +51,20 @@ def _wire_correct(ctx: AppContext, w: SimpleNamespace) -> None:
     w.edit_btn.click(H.edit_sequence, [w.corrected, w.op, w.step, w.token], w.corrected,
                      api_name="edit_step")
     w.strategy_btn.click(H.set_strategy, w.strategy, w.corrected, api_name="use_strategy")
-    w.accept_btn.click(lambda p: H.parse_tokens(p) and p, w.predicted, w.corrected,
-                       api_name="accept")
+    def accept(predicted):
+        return " ".join(H.parse_tokens(predicted))
+
+    w.accept_btn.click(accept, w.predicted, w.corrected, api_name="accept")
     w.save_btn.click(save, [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version,
                             w.item], [w.status, w.last_id, w.item], api_name="save_correction",
                      concurrency_limit=8).success(listing, _filters(w), w.table,
-                                                  api_name="refresh_after_save")
+                                                  api_name="refresh_after_save", api_visibility="undocumented")
     def undo(annotator, request: gr.Request):
         return H.undo(ctx, request, annotator)
 
     w.undo_btn.click(undo, w.annotator, w.status,
                      api_name="undo").success(listing, _filters(w), w.table,
-                                              api_name="refresh_after_undo")
+                                              api_name="refresh_after_undo", api_visibility="undocumented")
     w.list_btn.click(listing, _filters(w), w.table, api_name="list_corrections")
 
 
@@ -71,25 +73,27 @@ def _wire_table(ctx: AppContext, w: SimpleNamespace) -> None:
         return H.list_corrections(ctx, annotator, version, strategy, review)
 
     def review(decision):
-        def fn(annotator, cid, request: gr.Request):
-            return H.review(ctx, request, annotator, cid, decision)
+        def fn(annotator, record_id, request: gr.Request):
+            return H.review(ctx, request, annotator, record_id, decision)
         return fn
 
-    def export(annotator, name, fa, fv, fs, fr, request: gr.Request):
-        o = H.export(ctx, request, annotator, name, H.filters(fa, fv, fs, fr))
+    def export(annotator, name, filter_annotator, filter_version, filter_strategy,
+               filter_review, request: gr.Request):
+        flt = H.filters(filter_annotator, filter_version, filter_strategy, filter_review)
+        o = H.export(ctx, request, annotator, name, flt)
         return o["files"], o["message"]
 
-    def delete(annotator, cid, request: gr.Request):
-        return H.delete(ctx, request, annotator, cid)
+    def delete(annotator, record_id, request: gr.Request):
+        return H.delete(ctx, request, annotator, record_id)
 
     w.delete_btn.click(delete, [w.annotator, w.record], w.status, api_name="delete_correction"
-                       ).success(listing, _filters(w), w.table, api_name="refresh_after_delete")
+                       ).success(listing, _filters(w), w.table, api_name="refresh_after_delete", api_visibility="undocumented")
     w.accept_rec.click(review("accepted"), [w.annotator, w.record], w.status,
                        api_name="review_accept").success(listing, _filters(w), w.table,
-                                                         api_name="refresh_after_accept")
+                                                         api_name="refresh_after_accept", api_visibility="undocumented")
     w.reject_rec.click(review("rejected"), [w.annotator, w.record], w.status,
                        api_name="review_reject").success(listing, _filters(w), w.table,
-                                                         api_name="refresh_after_reject")
+                                                         api_name="refresh_after_reject", api_visibility="undocumented")
     w.export_btn.click(export, [w.annotator, w.export_name, *_filters(w)],
                        [w.export_files, w.status], api_name="export")
 
@@ -111,7 +115,7 @@ def _wire_queue(ctx: AppContext, w: SimpleNamespace, predict, outs: list) -> Non
 
     w.next_btn.click(next_item, [w.annotator, w.session], [w.views, w.item, w.progress],
                      api_name="next_item").success(prefill, [w.views, w.beam, w.n_best, w.item],
-                                                   outs, api_name="prefill")
+                                                   outs, api_name="prefill", api_visibility="undocumented")
     w.import_btn.click(import_session, [w.annotator, w.folder, w.session_name],
                        [w.session, w.progress], api_name="import_session")
 
@@ -165,4 +169,4 @@ def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
                 *_status(ctx))
 
     demo.load(on_load, None, [w.annotator, w.table, w.session, w.retrain_line, w.comparison,
-                              w.versions, w.job, w.timer], api_name="page_load")
+                              w.versions, w.job, w.timer], api_name="page_load", api_visibility="undocumented")
