@@ -9,6 +9,7 @@ instead of the tiny random one).
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import time
 
@@ -81,3 +82,39 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
         finally:
             browser.close()
     assert os.path.getsize(shot) > 10_000
+
+
+def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
+    """An imported session: Alt+N loads the least-confident item pre-filled, Alt+A, Alt+S, Alt+N."""
+    from playwright.sync_api import expect, sync_playwright
+
+    from grasp_demo.app import admin as A
+
+    url, demo = launch("queue", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))
+    sid = A.import_session(demo.grasp_ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    progress = "#progress textarea, #progress input"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})  # a laptop
+            page.goto(url)
+            page.locator("#annotator textarea, #annotator input").first.fill("quinn")
+            page.get_by_role("tab", name="Work queue").click()
+            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+            page.keyboard.press("Alt+n")
+            expect(page.locator(progress).first).to_have_value(
+                re.compile(r"^0 of 8 done\. Now: scene s\d+"), timeout=15_000)
+            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+            expect(page.locator("#predicted textarea, #predicted input").first).not_to_have_value(
+                "", timeout=20_000)
+            page.keyboard.press("Alt+a")
+            page.keyboard.press("Alt+s")
+            expect(page.locator("#status textarea, #status input").first).to_have_value(
+                "quinn accepted the prediction as record 1.", timeout=15_000)
+            page.keyboard.press("Alt+n")
+            expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done"),
+                                                               timeout=15_000)
+        finally:
+            browser.close()
+    done = demo.grasp_ctx.store.query("SELECT done_by FROM session_items WHERE done IS NOT NULL")
+    assert [r["done_by"] for r in done] == ["quinn"]

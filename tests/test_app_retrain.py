@@ -90,3 +90,14 @@ def test_a_job_left_running_by_a_dead_server_is_marked_failed(ctx) -> None:
     s = A.retrain_status(fresh)
     assert s["state"] == "failed" and "server stopped" in s["line"]
     assert json.loads(json.dumps(s["job"]))["id"] == 1
+
+
+def test_cancelled_job_registers_nothing(ctx) -> None:
+    A.retrain(ctx, None, "admin", epochs=100, n_generated=6, lr=1e-3)
+    end = time.time() + 60
+    while A.retrain_status(ctx)["job"]["progress"].get("step", 0) < 1 and time.time() < end:
+        time.sleep(0.1)
+    assert "Asked job 1 to stop" in A.cancel_retrain(ctx, None, "admin")
+    s = _wait(ctx)
+    assert s["state"] == "cancelled" and "not changed" in s["line"]
+    assert [v.id for v in ctx.registry.all()] == [1] and ctx.registry.active_id() == 1
