@@ -55,6 +55,10 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
             expect(page.locator("#steps")).to_contain_text("<eos>")
             predicted = _value(page, "predicted")
             assert predicted and _value(page, "corrected") == predicted
+            first = predicted.split()[0]
+            page.locator("#steps").get_by_role("gridcell", name=first, exact=True).first.click()
+            expect(page.locator("#saliency")).to_contain_text(f"token 1. {first}",
+                                                              timeout=15_000)
 
             new_first = "flip" if not predicted.startswith("flip") else "fail"
             _pick(page, "edit-token", new_first)

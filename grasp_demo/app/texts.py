@@ -32,7 +32,8 @@ layer before its image network; these images show that layer's output as RGB (sc
 all views, so colours compare across views).
 
 **Saliency.** Each view with a heat map (Grad-CAM through the view pooling): bright regions moved
-the model's answer most. Choose a single step under *Explain* to see what mattered for that token.
+the model's answer most. Choose a single step under *Explain* (or click its row in the sequence table) to see what
+mattered for that token.
 Views are combined by taking, for every feature, the strongest view; the bar plot shows each
 view's share of the pooled features. A view with no heat and a small share barely counted.
 

@@ -31,6 +31,14 @@ def _wire_demo(ctx: AppContext, w: SimpleNamespace):
                         concurrency_limit=2)
     w.explain_token.input(explain, [w.views, w.predicted, w.explain_token],
                           [w.saliency, w.share], api_name="explain", concurrency_limit=2)
+
+    def explain_row(files, predicted, evt: gr.SelectData):
+        choices = H.token_choices(H.parse_tokens(predicted))
+        choice = choices[min(int(evt.index[0]) + 1, len(choices) - 1)]
+        return (choice, *explain(files, predicted, choice))
+
+    w.steps.select(explain_row, [w.views, w.predicted], [w.explain_token, w.saliency, w.share],
+                   api_name="explain_row", api_visibility="undocumented", concurrency_limit=2)
     return predict, outs
 
 
