@@ -83,6 +83,8 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
             assert table.locator("b").count() == 0
             time.sleep(0.5)  # let the plot finish drawing before the screenshot
             page.screenshot(path=shot, full_page=True)
+            page.locator("#example-top").click()  # one click loads an example set
+            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
         finally:
             browser.close()
     assert os.path.getsize(shot) > 10_000

@@ -67,6 +67,13 @@ def test_predict_through_the_client(client) -> None:
     assert len(expl[0]) == 6 and "token 1." in expl[0][0]["caption"]
 
 
+def test_example_sets_load_by_name(client) -> None:
+    paths = client.predict("edge", api_name="/load_example")
+    assert len(paths) == 6
+    with pytest.raises(Exception, match="no example set"):
+        client.predict("../etc", api_name="/load_example")
+
+
 def test_bad_uploads_are_refused_with_a_message(client, server, tmp_path) -> None:
     bad = {
         "no views": [],

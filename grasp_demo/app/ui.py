@@ -33,10 +33,12 @@ def _demo_panel(ctx: AppContext) -> SimpleNamespace:
                                      placeholder="fill in before saving", max_lines=1)
             w.views = gr.File(label="Views (1 to 12 images, in ring order)", elem_id="views",
                               file_count="multiple", type="filepath")
+            gr.Markdown("Or one click on an example set (one scene per strategy):")
             with gr.Row():
-                w.example = gr.Dropdown(H.examples(ctx), label="Example set", elem_id="example",
-                                        value=None, scale=2)
-                w.example_btn = gr.Button("Load example", elem_id="example-btn", scale=1)
+                w.example_btns = {name: gr.Button(name, elem_id=f"example-{name}", size="sm",
+                                                  min_width=60)
+                                  for name in H.examples(ctx)}
+            w.example = gr.Textbox(visible=False)  # carries the set's name for the API
             with gr.Row():
                 w.beam = gr.Slider(1, 8, value=3, step=1, label="Beam width", elem_id="beam")
                 w.n_best = gr.Slider(1, 5, value=3, step=1, label="Alternatives shown",

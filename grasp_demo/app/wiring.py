@@ -25,8 +25,13 @@ def _wire_demo(ctx: AppContext, w: SimpleNamespace):
     outs = [w.result, w.info, w.steps, w.alternatives, w.markov, w.pseudo, w.saliency, w.share,
             w.predicted, w.corrected, w.version, w.explain_token]
     w.views.change(H.preview, w.views, w.gallery, api_name="preview")
-    w.example_btn.click(lambda name: H.example_files(ctx, name), w.example, w.views,
-                        api_name="load_example")
+    def load_example(name):
+        return H.example_files(ctx, name)
+
+    w.example.change(load_example, w.example, w.views, api_name="load_example")
+    for name, btn in w.example_btns.items():
+        btn.click(lambda n=name: H.example_files(ctx, n), None, w.views,
+                  api_name=f"example_{name}", api_visibility="undocumented")
     w.predict_btn.click(predict, [w.views, w.beam, w.n_best], outs, api_name="predict",
                         concurrency_limit=2)
     w.explain_token.input(explain, [w.views, w.predicted, w.explain_token],
