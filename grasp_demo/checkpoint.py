@@ -72,7 +72,7 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *,
             "config": cfg.to_dict(), "vocab": list(cfg.vocab),
             "preprocessing": cfg.preprocessing(), "metrics": dict(metrics or {}),
             "data_recipe": dict(data_recipe or {}), "git_commit": git_commit(),
-            "torch_version": torch.__version__, **(extra or {})}
+            "torch_version": str(torch.__version__), **(extra or {})}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)

@@ -77,6 +77,7 @@ def load_data(args: argparse.Namespace, size: int, progress: bool
         val_seed = args.seed + 1 if args.val_seed is None else args.val_seed
         val = generated_scene_set(args.val_n, val_seed, margins=True, **gen)
         recipe["val"] = {"source": "generate", "n": args.val_n, "seed": val_seed, "margins": True}
+    recipe["n_train"] = len(train)
     if not train.labelled or not val.labelled:
         raise TrainError("every training and validation scene needs a label or a valid set")
     return train, val, recipe
@@ -108,6 +109,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--pool", default="max", help="view pooling: max | mean (default max)")
     a("--seed-mode", default="input", help="LSTM seeding: input | state (default input)")
     a("--image-size", type=int, default=128, help="model input size in pixels (default 128)")
+    a("--embed-dim", type=int, default=128, help="image feature / token embedding size")
+    a("--hidden-dim", type=int, default=256, help="LSTM hidden size (default 256)")
+    a("--head-grid", type=int, default=2, help="pooled map is averaged to GxG (default 2)")
     a("--epochs", type=int, default=30, help="passes over the training set (default 30)")
     a("--batch-size", type=int, default=32, help="scenes per step and process (default 32)")
     a("--lr", type=float, default=2e-3, help="peak learning rate, AdamW (default 2e-3)")
@@ -136,7 +140,8 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
     try:
         return GraspNetConfig(backbone=args.backbone, color=args.color, pool=args.pool,
                               seed_mode=args.seed_mode, image_size=args.image_size,
-                              freeze_backbone=args.freeze_backbone)
+                              embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
+                              head_grid=args.head_grid, freeze_backbone=args.freeze_backbone)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None
 
@@ -144,7 +149,9 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
 def _check(args: argparse.Namespace) -> None:
     bad = [(f, v) for f, v in (("--epochs", args.epochs), ("--batch-size", args.batch_size),
                                 ("--val-n", args.val_n), ("--n-views", args.n_views),
-                                ("--image-size", args.image_size), ("--workers", args.workers))
+                                ("--image-size", args.image_size), ("--workers", args.workers),
+                                ("--embed-dim", args.embed_dim), ("--hidden-dim", args.hidden_dim),
+                                ("--head-grid", args.head_grid))
            if v is not None and v < 1]
     if args.generate is not None and args.generate < 2:
         bad.append(("--generate", args.generate))

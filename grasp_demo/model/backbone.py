@@ -8,10 +8,11 @@ import torch
 from torch import nn
 
 # Compact cfgs: "S<n>" is a stride-2 3x3 conv (a cheap stem at 128 px), ints are 3x3 convs with
-# BN + ReLU, "M" is 2x2 max pooling. "compact" maps 128 px to 256 x 8 x 8 in about 10 ms for six
-# views on two CPU threads; "tiny" is for tests.
+# BN + ReLU, "M" is 2x2 max pooling. "compact" maps 128 px to 256 x 8 x 8 (receptive field 89 px)
+# with about 0.1 GMAC a view, so six views take under 10 ms on two CPU threads and training sees
+# about 200 views/s; "tiny" is for tests.
 CFGS: dict[str, list[Union[str, int]]] = {
-    "compact": ["S32", "M", 64, "M", 128, 128, "M", 256, 256],
+    "compact": ["S32", "M", 64, "M", 128, 128, "M", 256],
     "tiny": ["S8", "M", 16, "M", 16],
 }
 

@@ -109,6 +109,7 @@ def beam_search(stepper: Stepper, B: int, beam: int = 3, n_best: int | None = No
     return [sorted(f, key=lambda h: -h.logprob)[:n_best] for f in finished]
 
 
+@torch.no_grad()
 def _beam(stepper: Stepper, B: int, k: int, n_best: int, max_steps: int) -> list[list[Hypothesis]]:
     """Batched beam search; returns every finished hypothesis per scene."""
     state = stepper.start(B)

@@ -1,0 +1,53 @@
+"""``python -m grasp_demo predict VIEW.png ...``: the top grasp strategies for one object."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import torch
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("views", nargs="+", metavar="VIEW",
+                        help="1 to 12 images of one object (any size or colour mode)")
+    parser.add_argument("--weights", metavar="PATH", default=None,
+                        help="checkpoint (default: the shipped weights/grasp_net.pt)")
+    parser.add_argument("--beam", type=int, default=3, metavar="K",
+                        help="beam width; 1 = greedy (default 3)")
+    parser.add_argument("--n-best", type=int, default=3, metavar="N",
+                        help="how many sequences to list (default 3)")
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def main(args: argparse.Namespace) -> int:
+    from PIL import UnidentifiedImageError
+
+    from .checkpoint import DEFAULT_WEIGHTS, CheckpointError
+    from .inference import InputError, Predictor
+
+    torch.set_num_threads(max(1, args.threads))
+    if args.beam < 1 or args.n_best < 1:
+        print("python -m grasp_demo predict: error: --beam and --n-best must be at least 1",
+              file=sys.stderr)
+        return 2
+    weights = args.weights or str(DEFAULT_WEIGHTS)
+    try:
+        predictor = Predictor(weights)
+        result = predictor.predict(list(args.views), beam=args.beam, n_best=args.n_best)
+    except (CheckpointError, InputError, OSError, UnidentifiedImageError) as exc:
+        print(f"python -m grasp_demo predict: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps({**result.to_dict(), "weights": weights, "n_views": len(args.views)}))
+        return 0
+    for rank, s in enumerate(result.sequences, 1):
+        name = s.strategy or "(not a known strategy)"
+        print(f"{rank}. p={s.prob:.3f}  {name:<6} {' '.join(s.tokens)}")
+    if result.markov is not None:
+        m = result.markov
+        print(f"Markov baseline (image-blind): p={m.prob:.3f}  {m.strategy} {' '.join(m.tokens)}")
+    print(f"({result.timing_ms['total']:.1f} ms)")
+    return 0

@@ -1,0 +1,115 @@
+"""GraspNet modules: shapes, the input stage, view pooling, padding and permutation invariance."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from grasp_demo.model import GraspNetConfig, ViewPool, pack_targets, scene_targets
+from grasp_demo.model.backbone import PseudoColor, build_backbone, make_layers, out_channels
+from grasp_demo.model.config import ConfigError
+from grasp_demo.model.vocab import BOS_ID, EOS_ID, PAD_ID, MAX_STEPS, VocabError, encode
+from model_support import tiny_net
+
+TARGETS = [scene_targets(["reach:top", "close:power"], None),
+           scene_targets(None, {"reach:top slide:edge edge-grasp": 0.75,
+                                "reach:top flip close:pinch": 0.25})]
+
+
+@pytest.mark.parametrize("color", ["learned", "replicate", "gray1"])
+@pytest.mark.parametrize("pool", ["max", "mean"])
+@pytest.mark.parametrize("seed_mode", ["input", "state"])
+def test_forward_shapes_and_loss(color, pool, seed_mode):
+    net = tiny_net(color=color, pool=pool, seed_mode=seed_mode)
+    views = torch.rand(2, 4, 1, 32, 32)
+    mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0]], dtype=torch.bool)
+    tokens, index, weights = pack_targets(TARGETS)
+    assert tokens.shape == (3, MAX_STEPS + 1) and index.tolist() == [0, 1, 1]
+    logits, loss = net(views, mask, tokens, index, weights)
+    assert logits.shape == (3, MAX_STEPS, 12)
+    assert torch.isfinite(loss) and loss.item() > 0
+    maps = net.view_features(views, mask)
+    assert maps.shape[:2] == (2, 4) and bool((maps[1, 2:] == 0).all())
+    loss.backward()
+    assert all(p.grad is not None for p in net.parameters() if p.requires_grad)
+
+
+def test_loss_is_expected_nll_over_the_valid_set():
+    net = tiny_net().eval()
+    views, mask = torch.rand(1, 2, 1, 32, 32), torch.ones(1, 2, dtype=torch.bool)
+    tokens, index, weights = pack_targets([TARGETS[1]])
+    _, loss = net(views, mask, tokens, index, weights)
+    single = [net(views, mask, tokens[i:i + 1])[1] for i in range(2)]
+    assert loss.item() == pytest.approx(0.75 * single[0].item() + 0.25 * single[1].item(), rel=1e-5)
+
+
+def test_pseudocolor_starts_close_to_copying_gray():
+    mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+    stage = PseudoColor(mean, std)
+    x = torch.randint(0, 256, (2, 1, 8, 8)).float() / 255
+    rgb = stage(x) * torch.tensor(std).view(1, 3, 1, 1) + torch.tensor(mean).view(1, 3, 1, 1)
+    assert rgb.shape == (2, 3, 8, 8)
+    assert (rgb - x).abs().max().item() < 0.08
+    rgb.sum().backward()
+    assert stage.expand.weight.grad.abs().sum() > 0 and stage.mix.weight.grad.abs().sum() > 0
+
+
+def test_builder_takes_input_channels_and_strides():
+    f = make_layers(["S8", "M", 16], in_channels=1)
+    assert f(torch.rand(2, 1, 32, 32)).shape == (2, 16, 8, 8) and out_channels(f) == 16
+    assert build_backbone("compact")(torch.rand(1, 3, 128, 128)).shape == (1, 256, 8, 8)
+
+
+def test_config_errors_list_the_choices():
+    with pytest.raises(ConfigError, match="max"):
+        GraspNetConfig(pool="median")
+    assert GraspNetConfig.from_dict(GraspNetConfig(pool="mean").to_dict()).pool == "mean"
+
+
+def test_view_pool_contract():
+    pool = ViewPool("max")
+    x = torch.randn(2, 3, 4, 2, 2)
+    mask = torch.tensor([[1, 1, 1], [1, 0, 0]], dtype=torch.bool)
+    out = pool(x, mask)
+    assert torch.equal(out[0], x[0].amax(dim=0)) and torch.equal(out[1], x[1, 0])
+    with pytest.raises(ValueError):
+        pool(x, mask[:, :2])
+    with pytest.raises(ValueError):
+        pool(x, torch.zeros(2, 3, dtype=torch.bool))
+    mean = ViewPool("mean")(x, mask)
+    assert torch.allclose(mean[1], x[1, 0])
+    share = pool.share(x.clamp(min=0), mask)
+    assert torch.allclose(share.sum(dim=1), torch.ones(2)) and share[1, 1:].sum() == 0
+
+
+@pytest.mark.parametrize("pool", ["max", "mean"])
+def test_permuting_views_leaves_the_output_unchanged(pool):
+    from grasp_demo.model import LSTMStepper, beam_search
+    net = tiny_net(pool=pool).eval()
+    views, mask = torch.rand(1, 6, 1, 32, 32), torch.ones(1, 6, dtype=torch.bool)
+    perm = torch.tensor([3, 0, 5, 1, 4, 2])
+    with torch.no_grad():
+        a, b = net.encode(views, mask), net.encode(views[:, perm], mask)
+        assert torch.allclose(a, b, atol=1e-6)
+        ha = beam_search(LSTMStepper(net.decoder, a), 1, 3)[0]
+        hb = beam_search(LSTMStepper(net.decoder, b), 1, 3)[0]
+    assert [h.ids for h in ha] == [h.ids for h in hb]
+
+
+@pytest.mark.parametrize("V", list(range(1, 13)))
+def test_any_number_of_views_and_padding_is_inert(V):
+    net = tiny_net().eval()
+    views = torch.rand(1, V, 1, 32, 32)
+    with torch.no_grad():
+        alone = net.encode(views, torch.ones(1, V, dtype=torch.bool))
+        padded = torch.cat([views, torch.rand(1, 12 - V, 1, 32, 32)], dim=1)
+        mask = torch.arange(12)[None] < V
+        assert torch.allclose(alone, net.encode(padded, mask), atol=1e-6)
+
+
+def test_encode_rejects_bad_tokens():
+    assert encode(["reach:top", "fail"]) == [BOS_ID, 3, 11, EOS_ID]
+    for bad in (["grab"], ["<pad>"], [], ["reach:top"] * 9):
+        with pytest.raises(VocabError):
+            encode(bad)
+    assert PAD_ID == 0

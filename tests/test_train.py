@@ -1,0 +1,113 @@
+"""The train and evaluate commands end to end on a tiny dataset, resuming, torchrun, fine-tuning."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from grasp_demo.checkpoint import load_checkpoint, read_checkpoint
+from grasp_demo.evaluate import JSON_KEYS
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = ["--backbone", "tiny", "--image-size", "32", "--embed-dim", "16", "--hidden-dim", "32",
+        "--batch-size", "4", "--val-fraction", "0.25", "--quiet", "--threads", "1"]
+
+
+def _cli(*args: str, torchrun: int = 0, timeout: int = 240) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    cmd = [sys.executable, "-m", "grasp_demo", *args]
+    if torchrun:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
+               f"--nproc_per_node={torchrun}", "-m", "grasp_demo", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_dataset, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "w" / "grasp_net.pt"
+    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--epochs", "2",
+             "--out", str(out), "--run-dir", str(out.parent / "run"))
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def test_train_writes_checkpoint_markov_and_run_config(trained):
+    ckpt = read_checkpoint(trained)
+    for key in ("model", "config", "vocab", "preprocessing", "metrics", "data_recipe",
+                "git_commit", "markov", "train_args"):
+        assert key in ckpt, key
+    assert ckpt["data_recipe"]["source"] == "data" and ckpt["data_recipe"]["n_train"] == 6
+    assert ckpt["metrics"]["val"]["n"] == 2 and ckpt["metrics"]["steps"] == 4
+    assert json.loads((trained.parent / "markov.json").read_text())["kind"] == "markov"
+    cfg = json.loads((trained.parent / "run" / "config.json").read_text())
+    assert cfg["model"]["backbone"] == "tiny" and cfg["augment"]["p_all_views"] == 0.5
+    assert not [p for p in trained.parent.iterdir() if p.name.endswith(".tmp")]
+
+
+def test_resume_continues_and_refuses_to_clobber(trained, tiny_dataset):
+    run = trained.parent / "run"
+    again = _cli("train", "--data", str(tiny_dataset), *TINY, "--epochs", "3", "--out",
+                 str(trained), "--run-dir", str(run))
+    assert again.returncode == 2 and "--resume" in again.stderr
+    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--epochs", "3", "--out", str(trained),
+             "--run-dir", str(run), "--resume")
+    assert r.returncode == 0, r.stderr
+    assert read_checkpoint(trained)["metrics"]["steps"] == 6  # 4 before, one more epoch of 2
+
+
+def test_bad_arguments_give_a_message(tiny_dataset, tmp_path):
+    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--pool", "median",
+             "--out", str(tmp_path / "x.pt"))
+    assert r.returncode == 2 and "max" in r.stderr and "Traceback" not in r.stderr
+    r = _cli("train", "--data", str(tmp_path / "none"), *TINY, "--out", str(tmp_path / "x.pt"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+def test_evaluate_json_keys(trained, tiny_dataset):
+    for model, weights in (("lstm", trained), ("markov", trained.parent / "markov.json")):
+        r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(weights),
+                 "--model", model, "--views", "2", "--beam", "2", "--json")
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        assert tuple(out) == JSON_KEYS and out["n"] == 8 and out["model"] == model
+        assert 0 <= out["valid_rate"] <= 1 and out["nll"] > 0
+    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--views", "13")
+    assert r.returncode == 2 and "--views" in r.stderr
+
+
+def test_torchrun_two_processes(tiny_dataset, tmp_path):
+    out = tmp_path / "ddp" / "grasp_net.pt"
+    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--epochs", "2", "--out", str(out),
+             "--run-dir", str(tmp_path / "ddp" / "run"), torchrun=2)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ckpt = load_checkpoint(out)
+    assert ckpt.metrics["world_size"] == 2
+    assert ckpt.metrics["steps"] == 2  # 6 training scenes, 3 per rank, batches of 4: 1 a epoch
+
+
+def test_lr_schedule_and_time_progress():
+    from grasp_demo.trainer import TrainState, lr_at
+    assert lr_at(0.0, 1.0) == pytest.approx(0.1)
+    assert lr_at(0.03, 1.0) == pytest.approx(1.0)
+    assert lr_at(1.0, 1.0) == pytest.approx(0.02)
+    s = TrainState(step=1, total_steps=100, budget_s=10.0, elapsed_before=5.0)
+    assert s.progress >= 0.5
+
+
+def test_fine_tune_on_corrections(trained, tmp_path):
+    from grasp_demo.trainer import fine_tune
+    from model_support import synthetic_scenes
+    scenes = synthetic_scenes(4)
+    examples = [(scenes.views[i].numpy(), scenes.labels[i]) for i in range(4)]
+    seen = []
+    path, metrics = fine_tune(trained, examples, out=tmp_path / "ft.pt", n_generated=8,
+                              n_val=4, epochs=1, batch_size=4, progress=seen.append)
+    assert path.is_file() and seen and seen[-1]["step"] == seen[-1]["total"]
+    assert set(metrics) >= {"before", "after", "examples_exact"}
+    assert load_checkpoint(path).data_recipe["source"] == "fine_tune"
+    assert load_checkpoint(path).config == load_checkpoint(trained).config
