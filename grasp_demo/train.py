@@ -32,7 +32,8 @@ def load_scene_set(data_dir: str | os.PathLike, size: int) -> SceneSet:
     from .data.dataset_io import load_dataset
 
     records, views = load_dataset(data_dir)
-    return SceneSet.from_items(((v, r.label, r.valid) for r, v in zip(records, views)), size)
+    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in zip(records, views)),
+                               size)
 
 
 def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, families=None,
@@ -46,7 +47,7 @@ def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, famil
                              families=tuple(families) if families else None, jitter=jitter)
     items = generate(n, seed, n_views=n_views, size=size, options=options, workers=workers,
                      progress=progress)
-    return SceneSet.from_items(((v, r.label, r.valid) for r, v in items), size)
+    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in items), size)
 
 
 def load_data(args: argparse.Namespace, size: int, progress: bool
@@ -112,6 +113,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--embed-dim", type=int, default=128, help="image feature / token embedding size")
     a("--hidden-dim", type=int, default=256, help="LSTM hidden size (default 256)")
     a("--head-grid", type=int, default=2, help="pooled map is averaged to GxG (default 2)")
+    a("--aux-weight", type=float, default=0.5,
+      help="weight of the auxiliary w/l/h/e/g regression loss; 0 switches it off (default 0.5)")
     a("--epochs", type=int, default=30, help="passes over the training set (default 30)")
     a("--batch-size", type=int, default=32, help="scenes per step and process (default 32)")
     a("--lr", type=float, default=2e-3, help="peak learning rate, AdamW (default 2e-3)")
@@ -141,7 +144,8 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
         return GraspNetConfig(backbone=args.backbone, color=args.color, pool=args.pool,
                               seed_mode=args.seed_mode, image_size=args.image_size,
                               embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
-                              head_grid=args.head_grid, freeze_backbone=args.freeze_backbone)
+                              head_grid=args.head_grid, freeze_backbone=args.freeze_backbone,
+                              aux_weight=args.aux_weight)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None
 

@@ -126,7 +126,8 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.progress, lr)
         _, loss = model(views.to(d.device), mask.to(d.device), b.tokens.to(d.device),
-                        b.scene_index.to(d.device), b.weights.to(d.device))
+                        b.scene_index.to(d.device), b.weights.to(d.device),
+                        b.dims.to(d.device), b.dims_known.to(d.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -349,4 +350,5 @@ def _concat(parts: list[SceneSet]) -> SceneSet:
         views.append(torch.nn.functional.pad(p.views, (0, 0, 0, 0, 0, pad)))
         masks.append(torch.nn.functional.pad(p.mask, (0, pad)))
     return SceneSet(torch.cat(views), torch.cat(masks), sum((p.labels for p in parts), []),
-                    sum((p.valids for p in parts), []), parts[0].vocab)
+                    sum((p.valids for p in parts), []), parts[0].vocab,
+                    torch.cat([p.dims for p in parts]), torch.cat([p.dims_known for p in parts]))

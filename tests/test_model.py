@@ -25,7 +25,8 @@ def test_forward_shapes_and_loss(color, pool, seed_mode):
     mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0]], dtype=torch.bool)
     tokens, index, weights = pack_targets(TARGETS)
     assert tokens.shape == (3, MAX_STEPS + 1) and index.tolist() == [0, 1, 1]
-    logits, loss = net(views, mask, tokens, index, weights)
+    dims, known = torch.zeros(2, 6), torch.ones(2, 6, dtype=torch.bool)
+    logits, loss = net(views, mask, tokens, index, weights, dims, known)
     assert logits.shape == (3, MAX_STEPS, 12)
     assert torch.isfinite(loss) and loss.item() > 0
     maps = net.view_features(views, mask)
@@ -41,6 +42,19 @@ def test_loss_is_expected_nll_over_the_valid_set():
     _, loss = net(views, mask, tokens, index, weights)
     single = [net(views, mask, tokens[i:i + 1])[1] for i in range(2)]
     assert loss.item() == pytest.approx(0.75 * single[0].item() + 0.25 * single[1].item(), rel=1e-5)
+
+
+def test_geometry_targets_round_trip():
+    from grasp_demo.model.geometry import decode_geometry, encode_scene
+    scene = {"w": 0.05, "l": 0.2, "h": 0.01, "e": 0.1, "g": None}
+    t, known = encode_scene(scene)
+    assert known == [True] * 5 + [False] and t[4] == 0.0
+    assert all(-1 <= x <= 1 for x in t)
+    t2, _ = encode_scene({**scene, "g": 0.07})
+    z = torch.tensor([t2[:4] + [10.0, t2[5]]])
+    back = decode_geometry(z)[0]
+    assert back["w"] == pytest.approx(0.05) and back["g"] == pytest.approx(0.07)
+    assert encode_scene(None)[1] == [False] * 6
 
 
 def test_pseudocolor_starts_close_to_copying_gray():

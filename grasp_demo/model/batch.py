@@ -9,18 +9,22 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .geometry import N_TARGETS, encode_scene
 from .vocab import DEFAULT_VOCAB, pack_targets, scene_targets
 
 
 @dataclass
 class Batch:
-    """views (B, V, 1, S, S) float in [0, 1]; mask (B, V); target rows (R, T), (R,), (R,)."""
+    """views (B, V, 1, S, S) float in [0, 1]; mask (B, V); target rows (R, T), (R,), (R,);
+    geometry targets (B, 6) and which of them are known (B, 6)."""
 
     views: torch.Tensor
     mask: torch.Tensor
     tokens: torch.Tensor | None = None
     scene_index: torch.Tensor | None = None
     weights: torch.Tensor | None = None
+    dims: torch.Tensor | None = None
+    dims_known: torch.Tensor | None = None
 
 
 def to_uint8_views(views: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
@@ -44,22 +48,34 @@ class SceneSet:
     """Scenes with their views (N, Vmax, S, S) uint8 and a (N, Vmax) mask of real views.
 
     ``labels`` are the drawn labels (None when unlabelled), ``valids`` the valid distributions
-    (None when unknown); ``targets`` what each scene is trained on (see ``scene_targets``).
+    (None when unknown); ``targets`` what each scene is trained on (see ``scene_targets``);
+    ``dims`` (N, 6) and ``dims_known`` (N, 6) the geometry targets where the scene is known.
     """
 
     def __init__(self, views: torch.Tensor, mask: torch.Tensor,
                  labels: Sequence[list[str] | None], valids: Sequence[dict | None],
-                 vocab: Sequence[str] = DEFAULT_VOCAB) -> None:
+                 vocab: Sequence[str] = DEFAULT_VOCAB, dims: torch.Tensor | None = None,
+                 dims_known: torch.Tensor | None = None) -> None:
         self.views, self.mask = views, mask
         self.labels, self.valids, self.vocab = list(labels), list(valids), tuple(vocab)
+        N = views.shape[0]
+        self.dims = dims if dims is not None else torch.zeros(N, N_TARGETS)
+        self.dims_known = (dims_known if dims_known is not None
+                           else torch.zeros(N, N_TARGETS, dtype=torch.bool))
 
     @classmethod
-    def from_items(cls, items: Iterable[tuple[np.ndarray, list[str] | None, dict | None]],
-                   size: int, max_views: int = 12,
+    def from_items(cls, items: Iterable[tuple], size: int, max_views: int = 12,
                    vocab: Sequence[str] = DEFAULT_VOCAB) -> "SceneSet":
-        """From (views (V, H, W) uint8, label, valid) triples; views are resized to ``size``."""
-        views, labels, valids = [], [], []
-        for v, label, valid in items:
+        """From (views (V, H, W) uint8, label, valid[, scene dict]) tuples; views resized to size.
+
+        The optional manifest ``scene`` object supplies the geometry targets (w, l, h, e, g).
+        """
+        views, labels, valids, dims, known = [], [], [], [], []
+        for item in items:
+            v, label, valid = item[:3]
+            d, k = encode_scene(item[3] if len(item) > 3 else None)
+            dims.append(d)
+            known.append(k)
             v = to_uint8_views(v, size)
             if not 1 <= v.shape[0] <= max_views:
                 raise ValueError(f"a scene has {v.shape[0]} views; 1..{max_views} are accepted")
@@ -74,7 +90,8 @@ class SceneSet:
         for i, v in enumerate(views):
             out[i, :v.shape[0]] = v
             mask[i, :v.shape[0]] = True
-        return cls(out, mask, labels, valids, vocab)
+        return cls(out, mask, labels, valids, vocab, torch.tensor(dims, dtype=torch.float32),
+                   torch.tensor(known, dtype=torch.bool))
 
     def __len__(self) -> int:
         return self.views.shape[0]
@@ -86,11 +103,13 @@ class SceneSet:
     def subset(self, index: Sequence[int]) -> "SceneSet":
         ix = torch.as_tensor(list(index), dtype=torch.long)
         return SceneSet(self.views[ix], self.mask[ix], [self.labels[i] for i in ix.tolist()],
-                        [self.valids[i] for i in ix.tolist()], self.vocab)
+                        [self.valids[i] for i in ix.tolist()], self.vocab, self.dims[ix],
+                        self.dims_known[ix])
 
     def first_views(self, k: int) -> "SceneSet":
         """The same scenes with only their first k views."""
-        return SceneSet(self.views[:, :k], self.mask[:, :k], self.labels, self.valids, self.vocab)
+        return SceneSet(self.views[:, :k], self.mask[:, :k], self.labels, self.valids, self.vocab,
+                        self.dims, self.dims_known)
 
     def batch(self, index: torch.Tensor, targets: bool = True) -> Batch:
         """A batch of the scenes at ``index`` (B,)."""
@@ -101,7 +120,8 @@ class SceneSet:
             return Batch(views, mask)
         tokens, scene_index, weights = pack_targets(
             [scene_targets(self.labels[i], self.valids[i]) for i in ix], self.vocab)
-        return Batch(views, mask, tokens, scene_index, weights)
+        return Batch(views, mask, tokens, scene_index, weights, self.dims[index],
+                     self.dims_known[index])
 
     def label_batch(self, index: torch.Tensor) -> Batch:
         """Like ``batch`` but with each scene's drawn label only (for the §5 NLL)."""

@@ -37,6 +37,7 @@ class GraspNetConfig:
     dropout: float = 0.1
     freeze_backbone: bool = False
     max_views: int = 12
+    aux_weight: float = 0.5          # weight of the auxiliary geometry loss (0: no geometry head)
     vocab: tuple[str, ...] = field(default_factory=lambda: DEFAULT_VOCAB)
 
     def __post_init__(self) -> None:
@@ -69,4 +70,5 @@ class GraspNetConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "GraspNetConfig":
         known = {f.name for f in fields(cls)}
+        d = {"aux_weight": 0.0, **d}  # configs saved before the geometry head had none
         return cls(**{k: v for k, v in d.items() if k in known})

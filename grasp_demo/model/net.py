@@ -8,6 +8,7 @@ from torch import nn
 
 from .backbone import build_backbone, make_color, out_channels
 from .config import GraspNetConfig
+from .geometry import N_TARGETS, geometry_loss
 from .pooling import ViewPool
 from .vocab import PAD_ID, constrain
 
@@ -66,6 +67,8 @@ class GraspNet(nn.Module):
                                   nn.Linear(C * g * g, config.embed_dim), nn.ReLU(inplace=True),
                                   nn.Dropout(config.dropout))
         self.decoder = Decoder(config)
+        # Auxiliary head: the scene's w, l, h, e, g from the pooled feature (training signal only).
+        self.geometry = nn.Linear(config.embed_dim, N_TARGETS) if config.aux_weight > 0 else None
         if config.freeze_backbone:
             self.backbone.requires_grad_(False)
 
@@ -97,7 +100,8 @@ class GraspNet(nn.Module):
         return self.embed_maps(self.view_features(views, mask), mask)
 
     def forward(self, views: torch.Tensor, mask: torch.Tensor, tokens: torch.Tensor,
-                scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None
+                scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None,
+                dims: torch.Tensor | None = None, dims_known: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Teacher-forced logits and the loss.
 
@@ -106,19 +110,24 @@ class GraspNet(nn.Module):
             tokens: (R, T) ids ``<bos> ... <eos> <pad>*``; R == B unless scene_index says otherwise.
             scene_index: (R,) scene of each row (several valid sequences per scene), default arange.
             weights: (R,) weight of each row within its scene (p of the valid sequence), default 1.
+            dims, dims_known: (B, 6) geometry targets and which are known (see ``geometry``).
         Returns:
             logits (R, T-1, V) predicting tokens[:, 1:]; loss = sum over rows of weight x sequence
-            NLL (nats, padding ignored), divided by B: the expected NLL per scene.
+            NLL (nats, padding ignored), divided by B: the expected NLL per scene; plus
+            aux_weight x the geometry loss when targets are given.
         """
         B = mask.shape[0]
-        feat = self.encode(views, mask)  # (B, E)
-        if scene_index is not None:
-            feat = feat[scene_index]  # (R, E)
+        img = self.encode(views, mask)  # (B, E)
+        feat = img[scene_index] if scene_index is not None else img  # (R, E)
         logits = self.decoder(feat, tokens[:, :-1])  # (R, T-1, V)
         nll = sequence_nll(logits, tokens[:, 1:])  # (R,)
         if weights is not None:
             nll = nll * weights
-        return logits, nll.sum() / B
+        loss = nll.sum() / B
+        if self.geometry is not None and dims is not None:
+            loss = loss + self.config.aux_weight * geometry_loss(self.geometry(img), dims,
+                                                                 dims_known)
+        return logits, loss
 
 
 def sequence_nll(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

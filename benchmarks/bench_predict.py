@@ -1,0 +1,93 @@
+"""Latency and throughput of the default model on 2 CPU threads, and the thesis-scale ratio.
+
+    python benchmarks/bench_predict.py [--weights weights/grasp_net.pt] [--repeats 30]
+
+Measures, with random inputs: one prediction (6 views, 128 px, beam 3, n-best 3, preprocessing
+included) and one explanation (Grad-CAM of the best sequence) through ``Predictor``; batch
+throughput of the encoder plus greedy decoding (scenes/s); and the same prediction with a
+randomly initialised VGG16-BN backbone at 224 px (the thesis-scale setup) for the speed ratio.
+Without trained weights a randomly initialised default model is timed (same architecture).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from grasp_demo.checkpoint import DEFAULT_WEIGHTS, save_checkpoint  # noqa: E402
+from grasp_demo.inference import Predictor  # noqa: E402
+from grasp_demo.model import GraspNet, GraspNetConfig, LSTMStepper, greedy  # noqa: E402
+
+
+def median_ms(fn, repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(times)
+
+
+def predictor_for(config: GraspNetConfig, weights: Path | None, tmp: Path) -> Predictor:
+    if weights is not None and weights.exists():
+        return Predictor(weights)
+    torch.manual_seed(0)
+    return Predictor(save_checkpoint(tmp / f"{config.backbone}.pt", GraspNet(config)))
+
+
+def throughput(p: Predictor, batch: int, size: int, seconds: float = 5.0) -> float:
+    """Scenes/s of encode + greedy decoding over batches of 6-view scenes."""
+    x = torch.rand(batch, 6, 1, size, size)
+    mask = torch.ones(batch, 6, dtype=torch.bool)
+    n, t0 = 0, time.perf_counter()
+    with torch.inference_mode():
+        while time.perf_counter() - t0 < seconds:
+            greedy(LSTMStepper(p.model.decoder, p.model.encode(x, mask)), batch)
+            n += batch
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=32)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        ours = predictor_for(GraspNetConfig(), args.weights, Path(tmp))
+        S = ours.size
+        views = [rng.integers(0, 256, (S, S), dtype=np.uint8) for _ in range(6)]
+        pred = median_ms(lambda: ours.predict(views, beam=3, n_best=3), args.repeats)
+        expl = median_ms(lambda: ours.explain(views), max(5, args.repeats // 3))
+        tput = throughput(ours, args.batch, S)
+        vgg = predictor_for(GraspNetConfig(backbone="vgg16_bn", image_size=224), None, Path(tmp))
+        big = [rng.integers(0, 256, (224, 224), dtype=np.uint8) for _ in range(6)]
+        vgg_ms = median_ms(lambda: vgg.predict(big, beam=3, n_best=3), max(3, args.repeats // 10),
+                           warmup=1)
+    source = str(args.weights) if args.weights.exists() else "random init (no weights yet)"
+    params = sum(p.numel() for p in ours.model.parameters())
+    print(f"threads: {torch.get_num_threads()}   model: {source}   parameters: {params / 1e6:.2f} M")
+    print(f"predict  (6 views, {S} px, beam 3): {pred:8.1f} ms median  (target <= 30)")
+    print(f"explain  (Grad-CAM, 6 views):        {expl:8.1f} ms median  (target <= 150)")
+    print(f"throughput (batch {args.batch}, greedy):        {tput:8.1f} scenes/s")
+    print(f"VGG16-BN 224 px predict (thesis scale): {vgg_ms:8.1f} ms median")
+    print(f"speed-up over the thesis scale:       {vgg_ms / pred:8.1f} x  (target >= 10)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""The Predictor the app uses, and the predict command."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from grasp_demo.checkpoint import save_checkpoint
+from grasp_demo.inference import InputError, Predictor
+from grasp_demo.model import MarkovModel
+from grasp_demo.spec import STRATEGIES
+from model_support import tiny_net
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    markov = MarkovModel().fit([[(s, 1.0)] for s in STRATEGIES.values()])
+    path = tmp_path_factory.mktemp("w") / "grasp_net.pt"
+    return save_checkpoint(path, tiny_net(3), extra={"markov": markov.to_dict()})
+
+
+def _views(n=3, size=32, seed=0):
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (size, size), dtype=np.uint8) for _ in range(n)]
+
+
+def test_predict_returns_ranked_probabilities(weights):
+    p = Predictor(weights)
+    r = p.predict(_views(), beam=3, n_best=3)
+    probs = [s.prob for s in r.sequences]
+    assert len(probs) == 3 and probs == sorted(probs, reverse=True) and sum(probs) <= 1 + 1e-6
+    for s in r.sequences:
+        assert math.prod(s.token_probs) == pytest.approx(s.prob, rel=1e-4)
+        assert len(s.token_probs) == len(s.tokens) + 1
+    assert r.markov is not None and r.markov.prob > 0
+    assert len(r.colored_views) == 3
+    assert all(v.shape == (32, 32, 3) and v.dtype == np.uint8 for v in r.colored_views)
+    assert r.timing_ms["total"] > 0
+
+
+def test_any_input_format_gives_the_same_answer_for_the_same_gray(weights):
+    p = Predictor(weights)
+    gray = _views(2, size=64)
+    base = p.predict(gray).sequences[0]
+    rgb = [np.repeat(g[:, :, None], 3, axis=2) for g in gray]
+    rgba = [np.dstack([r, np.full(g.shape, 255, np.uint8)]) for r, g in zip(rgb, gray)]
+    pil = [Image.fromarray(g) for g in gray]
+    floats = [g.astype(np.float32) / 255 for g in gray]
+    for views in (rgb, rgba, pil, floats):
+        got = p.predict(views).sequences[0]
+        assert got.tokens == base.tokens and got.prob == pytest.approx(base.prob, rel=1e-4)
+
+
+def test_bad_inputs(weights):
+    p = Predictor(weights)
+    with pytest.raises(InputError):
+        p.predict([])
+    with pytest.raises(InputError):
+        p.predict(_views(13))
+    with pytest.raises(InputError):
+        p.explain(_views(), tokens=["reach:top", "close:power"], token_index=3)
+    with pytest.raises(InputError):
+        p.explain(_views(), tokens=["grab"])
+
+
+def test_explain_maps_at_each_views_size(weights):
+    p = Predictor(weights)
+    views = [np.zeros((40, 60), np.uint8) + 30, _views(1, 32)[0], _views(1, 50, seed=2)[0]]
+    views[0][10:30, 20:40] = 220
+    e = p.explain(views)
+    assert [h.shape for h in e.heat] == [(40, 60), (32, 32), (50, 50)]
+    assert all(h.dtype == np.float32 and h.min() >= 0 and h.max() <= 1 for h in e.heat)
+    assert max(h.max() for h in e.heat) == pytest.approx(1.0)
+    assert sum(e.share) == pytest.approx(1.0, abs=1e-5)
+    assert e.heat[0][:, :10].max() == 0  # outside the centre crop the model saw nothing
+    one = p.explain(views, tokens=e.tokens, token_index=len(e.tokens))
+    assert one.token_index == len(e.tokens) and len(one.heat) == 3
+
+
+def test_predict_command_json(weights, tmp_path):
+    paths = []
+    for i, v in enumerate(_views(2, 48)):
+        paths.append(tmp_path / f"v{i}.png")
+        Image.fromarray(v).convert("RGB").save(paths[-1])
+    r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", *map(str, paths),
+                        "--weights", str(weights), "--beam", "2", "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["n_views"] == 2 and len(out["sequences"]) == 3 and out["markov"]["tokens"]
+    r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", str(tmp_path / "no.png"),
+                        "--weights", str(weights)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no.png" in r.stderr and "Traceback" not in r.stderr
