@@ -49,7 +49,7 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
             expect(page.locator("#views tr")).to_have_count(2, timeout=15_000)
             expect(page.locator("#input-gallery img")).to_have_count(2, timeout=15_000)
             page.locator("#predict-btn").click()
-            expect(page.locator("#saliency img")).to_have_count(2, timeout=30_000)
+            expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
             expect(page.locator("#share img, #share svg").first).to_be_visible(timeout=10_000)
             expect(page.locator("#info")).to_contain_text("model version 1")
             expect(page.locator("#steps")).to_contain_text("<eos>")
@@ -57,8 +57,8 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
             assert predicted and _value(page, "corrected") == predicted
             first = predicted.split()[0]
             page.locator("#steps").get_by_role("gridcell", name=first, exact=True).first.click()
-            expect(page.locator("#saliency")).to_contain_text(f"token 1. {first}",
-                                                              timeout=15_000)
+            expect(page.locator("#explain-token input")).to_have_value(f"1. {first}",
+                                                                      timeout=15_000)
 
             new_first = "flip" if not predicted.startswith("flip") else "fail"
             _pick(page, "edit-token", new_first)

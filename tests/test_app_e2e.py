@@ -58,13 +58,14 @@ def test_predict_through_the_client(client) -> None:
     assert result["views"] == 6 and result["model_version"] == 1
     assert [r[1] for r in steps["data"]][:-1] == result["sequence"]
     assert len(alts["data"]) == 3 and "baseline" in markov
-    assert len(pseudo) == 6 and len(saliency) == 6
-    with Image.open(saliency[0]["image"]) as img:
-        assert img.mode == "RGB" and img.size[0] >= 128
+    for path in (pseudo, saliency):  # one picture of all six views per panel
+        with Image.open(path) as img:
+            assert img.mode == "RGB" and img.size[0] >= 3 * 256 and img.size[1] >= 2 * 256
     assert out[8] == " ".join(result["sequence"]) and out[10] == 1
     expl = client.predict(files(EXAMPLE_VIEWS), out[8], f"1. {result['sequence'][0]}",
                           api_name="/explain")
-    assert len(expl[0]) == 6 and "token 1." in expl[0][0]["caption"]
+    with Image.open(expl[0]) as img:
+        assert img.size[0] >= 3 * 256
 
 
 def test_example_sets_load_by_name(client) -> None:

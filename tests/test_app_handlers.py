@@ -48,8 +48,11 @@ def test_predict_returns_consistent_probabilities_and_maps(ctx) -> None:
     assert math.isclose(sum(r["share"]), 1.0, rel_tol=1e-5)
     assert [row[1] for row in out["steps"]] == r["sequence"] + ["<eos>"]
     assert out["steps"][0][2] == MEANINGS[r["sequence"][0]]
-    assert len(out["saliency"]) == 6 and out["saliency"][0][0].shape[2] == 3
-    assert len(out["pseudo"]) == 6 and out["pseudo"][0][0].dtype == np.uint8
+    # one picture per panel: six 256-px cells (32-px inputs upscaled), three to a row
+    assert out["saliency"].shape[2] == 3 and out["saliency"].shape[1] >= 3 * 256
+    assert out["saliency"].shape[0] >= 2 * 256
+    assert out["pseudo"].dtype == np.uint8 and out["pseudo"].shape == out["saliency"].shape
+    assert out["saliency_label"].endswith(H.WHOLE)
     assert out["choices"][0] == H.WHOLE and len(out["choices"]) == len(r["sequence"]) + 2
     assert "model version 1" in out["info"]
 
@@ -57,7 +60,9 @@ def test_predict_returns_consistent_probabilities_and_maps(ctx) -> None:
 def test_explain_one_token_gives_other_maps(ctx) -> None:
     out = H.predict(ctx, EXAMPLE_VIEWS[:2])
     one = H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], out["choices"][1])
-    assert len(one["saliency"]) == 2 and "token 1." in one["saliency"][0][1]
+    assert one["saliency"].shape[1] < 3 * 256 and "token 1." in one["saliency_label"]
+    assert not np.array_equal(one["saliency"], H.predict(ctx, EXAMPLE_VIEWS[:2])["saliency"]) \
+        or len(out["choices"]) == 2  # a one-token answer explains the same score
     with pytest.raises(gr.Error, match="not a step"):
         H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], "7. flip")
 

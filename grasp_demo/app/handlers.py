@@ -21,6 +21,7 @@ from .images import UploadError, View, read_views
 from .store import StoreError
 
 WHOLE = "whole sequence"
+SALIENCY = "View-pooled saliency"
 EDIT_OPS = ("replace", "insert before", "append", "remove", "move up", "move down")
 STEP_COLUMNS = ["step", "token", "meaning", "probability"]
 ALT_COLUMNS = ["rank", "strategy", "sequence", "probability"]
@@ -92,9 +93,10 @@ def _alternatives(pred: Prediction) -> list[list]:
             for k, a in enumerate(pred.alternatives)]
 
 
-def _saliency(grays: list[np.ndarray], heat: np.ndarray, label: str) -> list:
-    return [(render.overlay(g, h), f"view {k + 1}: {label}") for k, (g, h) in
-            enumerate(zip(grays, heat))]
+def _saliency(grays: list[np.ndarray], heat: list[np.ndarray]) -> np.ndarray:
+    """Every view with its heat map, side by side in upload order, as one picture."""
+    return render.grid([render.overlay(g, h) for g, h in zip(grays, heat)],
+                       [f"view {k + 1}" for k in range(len(grays))])
 
 
 def token_choices(tokens: list[str]) -> list[str]:
@@ -129,8 +131,9 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
                 f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
                 "is using them")
     return {
-        "pseudo": [(render._upscale(p), f"view {k + 1}") for k, p in enumerate(pred.pseudo)],
-        "saliency": _saliency(inputs, heat, "whole sequence"),
+        "pseudo": render.grid([render.upscale(p) for p in pred.pseudo],
+                              [f"view {k + 1}" for k in range(len(pred.pseudo))]),
+        "saliency": _saliency(inputs, heat), "saliency_label": f"{SALIENCY}: {WHOLE}",
         "share": render.share_plot(share), "steps": _steps(pred),
         "alternatives": _alternatives(pred), "markov": f"Image-blind baseline: {base_txt}",
         "info": (f"Answered by **model version {pred.version}** in {pred.ms:.0f} ms of model "
@@ -153,8 +156,8 @@ def explain(ctx: AppContext, files, sequence: str, choice: str | None) -> dict:
     heat, share = engine.explain(grays, tokens, index)
     label = WHOLE if index is None else f"token {choice}"
     inputs = engine.inputs(grays)
-    return {"saliency": _saliency(inputs, heat, label),
-            "share": render.share_plot(share, f"Each view's share of the pooled features "
+    return {"saliency": _saliency(inputs, heat), "saliency_label": f"{SALIENCY}: {label}",
+            "share": render.share_plot(share, f"Each view's share of the pooled features\n"
                                               f"({label})")}
 
 

@@ -11,18 +11,17 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 HEAT_CMAP = "inferno"
-DISPLAY = 128  # px: smaller views are upscaled to at least this (nearest-neighbour); the page
-#                shows them larger with CSS image-rendering: pixelated, so no smoothing either way
+DISPLAY = 256  # px: views are upscaled to at least this (nearest-neighbour, no smoothing)
 
 
-def _upscale(img: np.ndarray, size: int = DISPLAY) -> np.ndarray:
+def upscale(img: np.ndarray, size: int = DISPLAY) -> np.ndarray:
     k = max(1, size // img.shape[0])
     return np.repeat(np.repeat(img, k, axis=0), k, axis=1)
 
 
 def gray_rgb(gray: np.ndarray) -> np.ndarray:
     """(H, W) uint8 -> (H', W', 3) uint8, upscaled for display."""
-    return _upscale(np.repeat(gray[..., None], 3, axis=2))
+    return upscale(np.repeat(gray[..., None], 3, axis=2))
 
 
 def overlay(gray: np.ndarray, heat: np.ndarray, alpha: float = 0.55) -> np.ndarray:
@@ -36,7 +35,29 @@ def overlay(gray: np.ndarray, heat: np.ndarray, alpha: float = 0.55) -> np.ndarr
     base = np.repeat(gray[..., None].astype(np.float64) / 255.0, 3, axis=2)
     a = (alpha * h)[..., None]
     out = base * (1 - a) + colour * a
-    return _upscale((out * 255).round().astype(np.uint8))
+    return upscale((out * 255).round().astype(np.uint8))
+
+
+def grid(images: list[np.ndarray], captions: list[str], cols: int = 3) -> np.ndarray:
+    """Tile (H, W, 3) uint8 images into one picture, each above its caption, in order.
+
+    One picture per panel (instead of a gallery of files) keeps a predict request to a few
+    downloads, which is most of its round-trip time through gradio_client.
+    """
+    from PIL import Image, ImageDraw, ImageFont
+
+    font = ImageFont.load_default()
+    h, w = max(i.shape[0] for i in images), max(i.shape[1] for i in images)
+    bar, pad = 16, 4
+    cols = max(1, min(cols, len(images)))
+    rows = -(-len(images) // cols)
+    canvas = Image.new("RGB", (cols * (w + pad) + pad, rows * (h + bar + pad) + pad), "white")
+    draw = ImageDraw.Draw(canvas)
+    for k, (img, cap) in enumerate(zip(images, captions)):
+        x, y = pad + (k % cols) * (w + pad), pad + (k // cols) * (h + bar + pad)
+        canvas.paste(Image.fromarray(img), (x, y))  # caption below: the page's label sits on top
+        draw.text((x + 2, y + h + 2), cap[: max(8, w // 6)], fill=(20, 20, 20), font=font)
+    return np.asarray(canvas)
 
 
 def share_plot(share: np.ndarray, title: str = "Each view's share of the pooled features"
@@ -47,7 +68,7 @@ def share_plot(share: np.ndarray, title: str = "Each view's share of the pooled 
     handing a Figure to gr.Plot.
     """
     V = len(share)
-    fig = Figure(figsize=(max(3.2, 0.55 * V + 1.6), 2.4), dpi=100)
+    fig = Figure(figsize=(max(4.2, 0.55 * V + 1.6), 2.6), dpi=100)
     canvas = FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     bars = ax.bar([f"view {k + 1}" for k in range(V)], 100 * np.asarray(share), color="#4c72b0")

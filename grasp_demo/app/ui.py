@@ -20,9 +20,6 @@ from .context import EXAMPLES_DIR, AppContext, User
 from .images import MAX_FILE_BYTES
 from .texts import CSS, HOW_TO_READ, INTRO, SHORTCUTS
 
-PREDICT_KEYS = ("result", "info", "steps", "alternatives", "markov", "pseudo", "saliency",
-                "share", "predicted", "corrected", "version", "choices")
-
 
 def _demo_panel(ctx: AppContext) -> SimpleNamespace:
     """Inputs and the model's outputs."""
@@ -56,13 +53,15 @@ def _demo_panel(ctx: AppContext) -> SimpleNamespace:
             with gr.Tab("Saliency"):
                 w.explain_token = gr.Dropdown([H.WHOLE], value=H.WHOLE, elem_id="explain-token",
                                               label="Explain", interactive=True)
-                w.saliency = gr.Gallery(label="View-pooled saliency", elem_id="saliency",
-                                        columns=6, height="auto", format="png")
+                w.saliency = gr.Image(label=f"{H.SALIENCY} (for the step chosen under Explain)",
+                                      elem_id="saliency", format="png", height=300,
+                                      interactive=False, buttons=["download", "fullscreen"])
                 w.share = gr.Image(label="View shares", elem_id="share", format="png",
                                    interactive=False, buttons=["download"])
             with gr.Tab("Pseudo-colored views"):
-                w.pseudo = gr.Gallery(label="Learned gray → RGB layer output", elem_id="pseudo",
-                                      columns=6, height="auto", format="png")
+                w.pseudo = gr.Image(label="Learned gray → RGB layer output", elem_id="pseudo",
+                                    format="png", interactive=False, height=300,
+                                    buttons=["download", "fullscreen"])
             with gr.Accordion("Raw result (JSON)", open=False):
                 w.result = gr.JSON(elem_id="result", label="Result")
     return w
