@@ -58,12 +58,17 @@ def _timed(fn, n: int, warm: int = 3) -> tuple[list[float], object]:
 
 
 def bench_predict(url: str, n: int, views: list[str]) -> dict[str, list[float]]:
-    """Round trips with the default client (uploads 6 files, downloads the output images), with
-    download_files=False, the server's own handler time, and an endpoint without files (floor)."""
+    """Round trips with the default client (uploads 6 files, downloads the output pictures), with
+    ``ssl_verify=False`` (plain http to localhost has no TLS; the flag only stops gradio_client
+    from building a new TLS context, CA bundle and all, for every single file upload and
+    download: ~30 ms each), with ``download_files=False`` too, the server's own handler time, and
+    an endpoint without files (the queue's floor)."""
     from gradio_client import Client, handle_file
     res: dict[str, list[float]] = {}
-    for label, download in (("default client", True), ("download_files=False", False)):
-        client = Client(url, verbose=False, download_files=download)
+    for label, kw in (("default client", {}), ("ssl_verify=False", {"ssl_verify": False}),
+                      ("ssl_verify=False, download_files=False",
+                       {"ssl_verify": False, "download_files": False})):
+        client = Client(url, verbose=False, **kw)
         files = [handle_file(p) for p in views]
         handler: list[float] = []
 
@@ -125,8 +130,8 @@ def main() -> None:
                   f"cpus: {os.cpu_count()}")
             for label, t in bench_predict(url, args.n, views).items():
                 med = statistics.median(t)
-                verdict = f" (target <= {TARGET_MS:.0f} ms: {'met' if med <= TARGET_MS else 'NOT met'})" \
-                    if label == "default client" else ""
+                verdict = "" if "handler" in label or "no-file" in label else \
+                    f" (target <= {TARGET_MS:.0f} ms: {'met' if med <= TARGET_MS else 'NOT met'})"
                 print(f"predict, {len(views)} views, beam 3 - {label}: median {med:.0f} ms, "
                       f"p90 {sorted(t)[int(0.9 * (len(t) - 1))]:.0f} ms, min {min(t):.0f} ms, "
                       f"n={len(t)}{verdict}")
