@@ -11,7 +11,7 @@ from app_support import EXAMPLE_VIEWS, make_checkpoint
 
 from grasp_demo.app import admin as A
 from grasp_demo.app import handlers as H
-from grasp_demo.app import jobs as J
+from grasp_demo import checkpoint
 from grasp_demo.app.context import AppContext
 
 TINY = dict(epochs=1, n_generated=6, lr=1e-3)
@@ -66,12 +66,22 @@ def test_tiny_retrain_registers_a_version_without_changing_the_active_one(ctx) -
 def test_failed_job_says_why_and_leaves_the_model(ctx, monkeypatch) -> None:
     def boom(*a, **k):
         raise RuntimeError("disk full")
-    monkeypatch.setattr(J, "save_checkpoint", boom)
+    monkeypatch.setattr(checkpoint, "save_checkpoint", boom)  # fails where fine_tune saves
     A.retrain(ctx, None, "admin", **TINY)
     s = _wait(ctx)
     assert s["state"] == "failed" and "disk full" in s["line"]
     assert "active model was not changed" in s["line"]
     assert ctx.registry.active_id() == 1 and [v.id for v in ctx.registry.all()] == [1]
+    assert not list((ctx.store.data_dir / "models").glob("*.pt"))
+
+
+def test_failure_after_saving_removes_the_new_weights(ctx, monkeypatch) -> None:
+    def boom(*a, **k):
+        raise OSError("database is locked")
+    monkeypatch.setattr(ctx.registry, "register", boom)
+    A.retrain(ctx, None, "admin", **TINY)
+    s = _wait(ctx)
+    assert s["state"] == "failed" and "database is locked" in s["line"]
     assert not list((ctx.store.data_dir / "models").glob("*.pt"))
 
 

@@ -1,8 +1,8 @@
 """Retraining from the app: one background job at a time, its state kept in SQLite.
 
 The job fine-tunes a copy of the active model on the saved corrections mixed with freshly generated
-scenes (so it does not forget), through the project's own training loop (``trainer.fit``, whose one
-optimizer-step path is ``train_one_epoch``). It then scores the old and the new model on held-out
+scenes (so it does not forget) with the training code's own entry point, ``trainer.fine_tune``
+(``fit`` -> ``train_one_epoch``, the project's one optimizer-step path). It then scores the old and the new model on held-out
 generated scenes and held-out corrections and registers the new weights as a version. It never
 touches the active model: only a promotion does. A job whose server died is marked failed when the
 next server starts, so a page reload always shows the truth.
@@ -19,13 +19,12 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ..checkpoint import load_checkpoint, save_checkpoint
+from ..checkpoint import load_checkpoint
 from ..evaluate import evaluate
 from ..model.batch import SceneSet
 from ..spec import seq_key
-from ..trainer import FitOptions, fit, fit_markov
+from ..trainer import fine_tune
 from . import corrections as C
-from .engine import markov_for
 from .images import common_size
 from .store import Store, StoreError
 from .versions import Registry
@@ -155,7 +154,8 @@ class Retrainer:
         try:
             _update(self.store, job_id, state="running", message="preparing data")
             parent = self.registry.active_id()
-            result, out = self._train(job_id, parent, params, items)
+            _, out = self.registry.new_path()  # removed below unless the job succeeds
+            result = self._train(job_id, parent, params, items, out)
             _update(self.store, job_id, state="succeeded", finished=time.time(), result=result,
                     message=f"new model registered as version {result['version']}; promote it "
                             "to use it")
@@ -168,27 +168,6 @@ class Retrainer:
         finally:
             if out is not None and job_row(self.store, job_id)["state"] != "succeeded":
                 out.unlink(missing_ok=True)
-
-    def _data(self, size: int, params: RetrainParams, items):
-        """Training set (corrections + generated) and the two held-out sets."""
-        from ..train import generated_scene_set
-        held = [it for i, it in enumerate(items) if i % params.holdout_every == 1]
-        train = [it for i, it in enumerate(items) if i % params.holdout_every != 1]
-        gen = generated_scene_set(params.n_generated + params.n_eval, params.seed + 7001,
-                                  size=size, workers=1, progress=False, balanced=True)
-        gen_train = gen.subset(range(params.n_generated))
-        gen_eval = gen.subset(range(params.n_generated, len(gen)))
-        trip = [(common_size(g), toks, {seq_key(toks): 1.0}) for g, toks, _ in train]
-        trip += [(gen_train.views[i, gen_train.mask[i]].numpy(), gen_train.labels[i],
-                  gen_train.valids[i]) for i in range(len(gen_train))]
-        train_set = SceneSet.from_items(trip, size)
-        held_set = SceneSet.from_items(
-            [(common_size(g), toks, {seq_key(toks): 1.0}) for g, toks, _ in held], size) \
-            if held else None
-        recipe = {"corrections_train": [i for *_, i in train], "corrections_heldout":
-                  [i for *_, i in held], "generated": params.n_generated, "eval": params.n_eval,
-                  "seed": params.seed + 7001, "accepted_only": params.accepted_only}
-        return train_set, gen_eval, held_set, recipe
 
     def _progress(self, job_id: int, steps_per_epoch: int, params: RetrainParams):
         last = [0.0]
@@ -205,33 +184,35 @@ class Retrainer:
                     raise Cancelled()
         return callback
 
-    def _train(self, job_id: int, parent: int, params: RetrainParams, items):
-        old = load_checkpoint(self.registry.get(parent).path)
-        new = load_checkpoint(self.registry.get(parent).path)
-        size = int(old.config.image_size)
-        train_set, gen_eval, held_set, recipe = self._data(size, params, items)
-        spe = math.ceil(len(train_set) / params.batch_size)
-        epochs = params.epochs
-        opts = FitOptions(epochs=epochs, batch_size=params.batch_size, lr=params.lr,
-                          seed=params.seed, eval_every=0, patience=10_000,
-                          budget_s=params.budget_s, progress_bar=False,
-                          callback=self._progress(job_id, spe, params))
+    def _train(self, job_id: int, parent: int, params: RetrainParams, items, out: Path) -> dict:
+        """Fine-tune with the training code's own entry point, then compare on held-out sets."""
+        held = [it for i, it in enumerate(items) if i % params.holdout_every == 1]
+        train = [it for i, it in enumerate(items) if i % params.holdout_every != 1]
+        source = self.registry.get(parent).path
+        spe = math.ceil((len(train) + params.n_generated) / params.batch_size)
         _update(self.store, job_id, message="training", progress={
-            "epoch": 1, "epochs": epochs, "step": 0, "total": epochs * spe, "loss": None})
-        history = fit(new.model, train_set, gen_eval, opts)
+            "epoch": 1, "epochs": params.epochs, "step": 0, "total": params.epochs * spe,
+            "loss": None})
+        path, ft = fine_tune(source, [(common_size(g), toks) for g, toks, _ in train], out=out,
+                             n_generated=params.n_generated, n_val=params.n_eval,
+                             seed=params.seed + 7001, epochs=params.epochs, lr=params.lr,
+                             batch_size=params.batch_size, budget_s=params.budget_s,
+                             progress=self._progress(job_id, spe, params))
         _update(self.store, job_id, message="evaluating old and new model")
-        metrics = {"generated": {"old": evaluate(old.model, gen_eval),
-                                 "new": evaluate(new.model, gen_eval)}}
-        if held_set is not None:
+        metrics = {"generated": {"old": ft["before"], "new": ft["after"]}}
+        if held:
+            old, new = load_checkpoint(source), load_checkpoint(path)
+            held_set = SceneSet.from_items(
+                [(common_size(g), toks, {seq_key(toks): 1.0}) for g, toks, _ in held],
+                int(old.config.image_size))
             metrics["corrections"] = {"old": evaluate(old.model, held_set),
                                       "new": evaluate(new.model, held_set)}
         metrics = _clean(metrics)
-        vid, out = self.registry.new_path()
-        base = markov_for(old)
-        markov = (base or fit_markov(train_set)).to_dict()
-        save_checkpoint(out, new.model, metrics=metrics, data_recipe=recipe,
-                        extra={"markov": markov, "parent_version": parent})
-        vid = self.registry.register(out, parent=parent, data=recipe, metrics=metrics,
+        recipe = {"corrections_train": [i for *_, i in train],
+                  "corrections_heldout": [i for *_, i in held], "generated": params.n_generated,
+                  "eval": params.n_eval, "seed": params.seed + 7001,
+                  "accepted_only": params.accepted_only}
+        vid = self.registry.register(Path(path), parent=parent, data=recipe, metrics=metrics,
                                      note=f"retrained by job {job_id}")
-        return {"version": vid, "parent": parent, "metrics": metrics,
-                "steps": history["steps"], "elapsed_s": history["elapsed_s"]}, out
+        return {"version": vid, "parent": parent, "metrics": metrics, "steps": ft.get("steps"),
+                "elapsed_s": ft.get("elapsed_s")}
