@@ -199,3 +199,10 @@ def test_versions_promote_and_rollback(ctx, tmp_path) -> None:
     assert ctx.registry.engine.version == 1
     with pytest.raises(Exception, match="shipped"):
         ctx.registry.register(ctx.registry.shipped, parent=1, data={}, metrics={})
+
+
+def test_missing_weights_give_a_clear_message(tmp_path) -> None:
+    ctx = AppContext.create(tmp_path / "d", tmp_path / "no" / "grasp_net.pt")
+    assert "version 1 cannot be loaded" in ctx.registry.load_error
+    with pytest.raises(gr.Error, match="no model is loaded"):
+        H.predict(ctx, EXAMPLE_VIEWS[:1])

@@ -178,8 +178,13 @@ def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
     def on_load(request: gr.Request):
         name = getattr(request, "username", None) if ctx.auth_on else None
         annot = gr.update(value=name, interactive=False) if name else gr.update()
-        return (annot, H.list_corrections(ctx), gr.update(choices=A.session_choices(ctx)),
+        ctx.registry.refresh()
+        info = (f"**No model is loaded**: {ctx.registry.load_error}. Install the weights (see "
+                "the README) or ask an admin to roll back." if ctx.registry.load_error else
+                gr.update())
+        return (annot, info, H.list_corrections(ctx), gr.update(choices=A.session_choices(ctx)),
                 *_status(ctx))
 
-    demo.load(on_load, None, [w.annotator, w.table, w.session, w.retrain_line, w.comparison,
-                              w.versions, w.job, w.timer], api_name="page_load", api_visibility="undocumented")
+    demo.load(on_load, None, [w.annotator, w.info, w.table, w.session, w.retrain_line,
+                              w.comparison, w.versions, w.job, w.timer], api_name="page_load",
+              api_visibility="undocumented")
