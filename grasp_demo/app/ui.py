@@ -35,7 +35,7 @@ def _demo_panel(ctx: AppContext) -> SimpleNamespace:
                 w.example_btns = {name: gr.Button(name, elem_id=f"example-{name}", size="sm",
                                                   min_width=60)
                                   for name in H.examples(ctx)}
-            w.example = gr.Textbox(visible=False)  # carries the set's name for the API
+            w.example = gr.Textbox(visible=False, elem_id="example-name")  # the API's set name
             with gr.Row():
                 w.beam = gr.Slider(1, 8, value=3, step=1, label="Beam width", elem_id="beam")
                 w.n_best = gr.Slider(1, 5, value=3, step=1, label="Alternatives shown",
