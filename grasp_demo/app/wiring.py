@@ -126,6 +126,9 @@ def _wire_queue(ctx: AppContext, w: SimpleNamespace, predict, outs: list) -> Non
             return tuple(gr.skip() for _ in outs)
         return predict(files, beam, n_best)
 
+    # views uploaded by hand are not the queue item any more: saving must not mark it done
+    w.views.upload(lambda: None, None, w.item, api_name="leave_item",
+                   api_visibility="undocumented")
     w.next_btn.click(next_item, [w.annotator, w.session], [w.views, w.item, w.progress],
                      api_name="next_item").success(prefill, [w.views, w.beam, w.n_best, w.item],
                                                    outs, api_name="prefill", api_visibility="undocumented")
