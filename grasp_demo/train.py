@@ -109,6 +109,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--color", default="learned", help="learned | replicate | gray1 (default learned)")
     a("--pool", default="max", help="view pooling: max | mean (default max)")
     a("--seed-mode", default="input", help="LSTM seeding: input | state (default input)")
+    a("--no-merge", action="store_true",
+      help="seed the LSTM only (pure Show and Tell): no image term at its outputs")
     a("--image-size", type=int, default=128, help="model input size in pixels (default 128)")
     a("--embed-dim", type=int, default=128, help="image feature / token embedding size")
     a("--hidden-dim", type=int, default=256, help="LSTM hidden size (default 256)")
@@ -145,7 +147,7 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               seed_mode=args.seed_mode, image_size=args.image_size,
                               embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
                               head_grid=args.head_grid, freeze_backbone=args.freeze_backbone,
-                              aux_weight=args.aux_weight)
+                              aux_weight=args.aux_weight, merge=not args.no_merge)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None
 

@@ -18,9 +18,9 @@ TARGETS = [scene_targets(["reach:top", "close:power"], None),
 
 @pytest.mark.parametrize("color", ["learned", "replicate", "gray1"])
 @pytest.mark.parametrize("pool", ["max", "mean"])
-@pytest.mark.parametrize("seed_mode", ["input", "state"])
-def test_forward_shapes_and_loss(color, pool, seed_mode):
-    net = tiny_net(color=color, pool=pool, seed_mode=seed_mode)
+@pytest.mark.parametrize("seed_mode,merge", [("input", True), ("input", False), ("state", True)])
+def test_forward_shapes_and_loss(color, pool, seed_mode, merge):
+    net = tiny_net(color=color, pool=pool, seed_mode=seed_mode, merge=merge)
     views = torch.rand(2, 4, 1, 32, 32)
     mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0]], dtype=torch.bool)
     tokens, index, weights = pack_targets(TARGETS)

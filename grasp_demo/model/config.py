@@ -34,6 +34,7 @@ class GraspNetConfig:
     embed_dim: int = 128             # token embedding and image feature size
     hidden_dim: int = 256            # LSTM hidden size
     seed_mode: str = "input"         # "input": Show and Tell; "state": image sets (h0, c0)
+    merge: bool = True               # also add the image feature to every LSTM output
     dropout: float = 0.1
     freeze_backbone: bool = False
     max_views: int = 12
@@ -70,5 +71,5 @@ class GraspNetConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "GraspNetConfig":
         known = {f.name for f in fields(cls)}
-        d = {"aux_weight": 0.0, **d}  # configs saved before the geometry head had none
+        d = {"aux_weight": 0.0, "merge": False, **d}  # configs saved before these options
         return cls(**{k: v for k, v in d.items() if k in known})

@@ -39,9 +39,9 @@ class LSTMStepper:
     def __init__(self, decoder: torch.nn.Module, feat: torch.Tensor) -> None:
         self.decoder, self.feat = decoder, feat
 
-    def start(self, B: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def start(self, B: int) -> tuple[torch.Tensor, ...]:
         assert B == self.feat.shape[0], "the stepper was built for another batch"
-        return self.decoder.seed(self.feat)  # (1, B, Hd) twice
+        return self.decoder.seed(self.feat)  # (1, B, Hd) each
 
     def step(self, prev, state, t):
         return self.decoder.step(prev, state, t)

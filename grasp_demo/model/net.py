@@ -14,7 +14,12 @@ from .vocab import PAD_ID, constrain
 
 
 class Decoder(nn.Module):
-    """An LSTM over token embeddings, seeded by the image feature (Show and Tell)."""
+    """An LSTM over token embeddings, seeded by the image feature (Show and Tell).
+
+    With ``merge`` the image feature is also projected and added to every LSTM output before the
+    vocabulary layer (the "merge" architecture): seeded alone, the LSTM needs hundreds of steps
+    to start using the image, which a CPU budget cannot spare (see docs/model.md).
+    """
 
     def __init__(self, config: GraspNetConfig) -> None:
         super().__init__()
@@ -22,29 +27,48 @@ class Decoder(nn.Module):
         self.seed_mode = config.seed_mode
         self.embed = nn.Embedding(len(config.vocab), E, padding_idx=PAD_ID)
         self.lstm = nn.LSTM(E, Hd, batch_first=True)
+        with torch.no_grad():  # forget-gate bias 1: the seed survives the first steps
+            self.lstm.bias_ih_l0[Hd:2 * Hd].fill_(1.0)
+            self.lstm.bias_hh_l0[Hd:2 * Hd].zero_()
         if self.seed_mode == "state":
             self.init_h = nn.Linear(E, Hd)
             self.init_c = nn.Linear(E, Hd)
+        self.merge = nn.Linear(E, Hd) if config.merge else None
         self.drop = nn.Dropout(config.dropout)
         self.out = nn.Linear(Hd, len(config.vocab))
 
-    def seed(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """LSTM state after seeing the image: feat (N, E) -> (h, c), each (1, N, Hd)."""
+    def seed(self, feat: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Decoder state after seeing the image: feat (N, E) -> (h, c[, m]).
+
+        h, c are (1, N, Hd); m (1, N, Hd) is the merge term, present when ``merge`` is on (it is
+        carried in the state so beam search reorders it with h and c).
+        """
         if self.seed_mode == "state":
-            return torch.tanh(self.init_h(feat)).unsqueeze(0), self.init_c(feat).unsqueeze(0)
-        _, state = self.lstm(feat.unsqueeze(1))  # the image is the LSTM's first input
+            state = (torch.tanh(self.init_h(feat)).unsqueeze(0), self.init_c(feat).unsqueeze(0))
+        else:
+            _, state = self.lstm(feat.unsqueeze(1))  # the image is the LSTM's first input
+        if self.merge is not None:
+            state = (*state, self.merge(feat).unsqueeze(0))
         return state
+
+    def _logits(self, out: torch.Tensor, state: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """LSTM outputs (N, T, Hd) -> unconstrained logits (N, T, V)."""
+        if len(state) == 3:
+            out = out + state[2].transpose(0, 1)  # (N, 1, Hd) broadcast over T
+        return self.out(self.drop(out))
 
     def forward(self, feat: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
         """Teacher forcing: feat (N, E), inputs (N, T) ids starting with <bos> -> logits (N, T, V)."""
-        out, _ = self.lstm(self.embed(inputs), self.seed(feat))  # (N, T, Hd)
-        return constrain(self.out(self.drop(out)))  # (N, T, V), disallowed tokens at -inf
+        state = self.seed(feat)
+        out, _ = self.lstm(self.embed(inputs), state[:2])  # (N, T, Hd)
+        return constrain(self._logits(out, state))  # (N, T, V), disallowed tokens at -inf
 
-    def step(self, prev: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor], t: int
-             ) -> tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]:
+    def step(self, prev: torch.Tensor, state: tuple[torch.Tensor, ...], t: int
+             ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
         """One decoding step: prev (N,) ids -> log-probs (N, V) of output step t, new state."""
-        out, state = self.lstm(self.embed(prev).unsqueeze(1), state)  # (N, 1, Hd)
-        logits = constrain(self.out(out[:, 0]), step=t)  # (N, V)
+        out, hc = self.lstm(self.embed(prev).unsqueeze(1), state[:2])  # (N, 1, Hd)
+        state = (*hc, *state[2:])
+        logits = constrain(self._logits(out, state)[:, 0], step=t)  # (N, V)
         return F.log_softmax(logits, dim=-1), state
 
 
