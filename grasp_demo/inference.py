@@ -92,16 +92,10 @@ def _to_pil(view: Any) -> Image.Image:
 
 def to_gray_square(view: Any, size: int) -> tuple[np.ndarray, tuple[int, int]]:
     """Any view -> ((size, size) uint8 gray, original (H, W)); centre-cropped like the datasets."""
-    from .data.dataset_io import to_gray
+    from .data.dataset_io import square_resize, to_gray
 
     gray = to_gray(_to_pil(view))
-    h, w = gray.shape
-    side = min(h, w)
-    top, left = (h - side) // 2, (w - side) // 2
-    img = Image.fromarray(gray[top:top + side, left:left + side])
-    if side != size:
-        img = img.resize((size, size), Image.Resampling.BILINEAR)
-    return np.asarray(img, dtype=np.uint8), (h, w)
+    return square_resize(gray, size), gray.shape
 
 
 def _heat_to_view(heat: torch.Tensor, hw: tuple[int, int]) -> np.ndarray:

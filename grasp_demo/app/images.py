@@ -134,14 +134,7 @@ def read_views(files) -> list[View]:
 
 def common_size(grays: list[np.ndarray]) -> np.ndarray:
     """Views as one (V, S, S) uint8 array: centre-cropped to squares, resized to the smallest side."""
+    from ..data.dataset_io import square_resize
+
     side = min(min(g.shape) for g in grays)
-    out = []
-    for g in grays:
-        h, w = g.shape
-        s = min(h, w)
-        top, left = (h - s) // 2, (w - s) // 2
-        img = Image.fromarray(g[top:top + s, left:left + s])
-        if s != side:
-            img = img.resize((side, side), Image.Resampling.BILINEAR)
-        out.append(np.asarray(img, dtype=np.uint8))
-    return np.stack(out)
+    return np.stack([square_resize(g, side) for g in grays])

@@ -240,7 +240,7 @@ def to_gray(image: Image.Image) -> np.ndarray:
     return np.asarray(image.convert("L"), dtype=np.uint8).copy()
 
 
-def _square_resize(gray: np.ndarray, size: int) -> np.ndarray:
+def square_resize(gray: np.ndarray, size: int) -> np.ndarray:
     """Centre-crop to a square, then resize to size x size (bilinear, anti-aliased by PIL)."""
     h, w = gray.shape
     side = min(h, w)
@@ -276,7 +276,7 @@ def load_views(dataset_dir: str | os.PathLike, record: Record, *,
         except Exception as exc:  # PIL raises many types for bad files; name the file and go on
             raise DatasetError(f"{path}: cannot read image of scene {record.id!r}: {exc}") from exc
         if size is not None:
-            gray = _square_resize(gray, size)
+            gray = square_resize(gray, size)
         elif out and gray.shape != out[0].shape:
             raise DatasetError(
                 f"{path}: view is {gray.shape[1]}x{gray.shape[0]} but {root / record.views[0]} is "
