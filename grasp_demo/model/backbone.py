@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Union
 
 import torch
@@ -20,7 +21,7 @@ CFGS: dict[str, list[Union[str, int]]] = {
 LEVELS = 256  # views are 8-bit gray: the input stage is exact on these levels
 
 
-class InputStage(nn.Module):
+class InputStage(nn.Module, ABC):
     """Gray (N, 1, H, W) in [0, 1] -> normalised (N, C, H, W), applied as a 256-entry lookup table.
 
     The views are 8-bit, so any pointwise gray -> C map is exactly its values on the 256 levels;
@@ -34,9 +35,9 @@ class InputStage(nn.Module):
         self.register_buffer("mean", torch.tensor(mean).view(1, -1), persistent=False)
         self.register_buffer("std", torch.tensor(std).view(1, -1), persistent=False)
 
+    @abstractmethod
     def curve(self, levels: torch.Tensor) -> torch.Tensor:
         """The pointwise map on levels (L, 1) -> (L, C), before normalisation."""
-        raise NotImplementedError
 
     def table(self) -> torch.Tensor:
         levels = torch.linspace(0.0, 1.0, LEVELS, device=self.mean.device).view(LEVELS, 1)

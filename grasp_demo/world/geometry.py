@@ -7,6 +7,7 @@ ray misses) and the unit outward normal (N, 3) there.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,21 +27,23 @@ def lying_matrix() -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 
 
-class Primitive:
+class Primitive(ABC):
     """Base: a bounding sphere for culling, a rigid transform, extremal points for extents."""
 
     center: np.ndarray
     radius: float
 
+    @abstractmethod
     def hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        raise NotImplementedError  # each subclass implements its own intersection
+        """Nearest positive distance (N,) (inf for a miss) and unit normal (N, 3) of rays."""
 
+    @abstractmethod
     def moved(self, rot: np.ndarray, shift: np.ndarray) -> "Primitive":
-        raise NotImplementedError
+        """The primitive turned by ``rot`` (3, 3) and then shifted by ``shift`` (3,)."""
 
+    @abstractmethod
     def points(self) -> np.ndarray:
         """(M, 3) points of the surface that include its extremes in x, y, z and its outline."""
-        raise NotImplementedError
 
 
 @dataclass
@@ -100,101 +103,6 @@ class Polytope(Primitive):
         t_exit = t_out.min(axis=1)
         ok = (t_enter <= t_exit) & (t_enter > EPS) & ~outside_parallel
         return np.where(ok, t_enter, np.inf), self.normals[k_in]
-
-
-@dataclass
-class AABox(Primitive):
-    """Axis-aligned box (the wall): the slab test, cheaper than a general polytope."""
-
-    lo: np.ndarray
-    hi: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.lo, self.hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
-        self.center = (self.lo + self.hi) / 2
-        self.radius = float(np.linalg.norm(self.hi - self.lo) / 2)
-
-    def moved(self, rot, shift):
-        raise TypeError("an AABox stays axis-aligned: use Polytope.box for objects")
-
-    def points(self) -> np.ndarray:
-        return np.array([[x, y, z] for x in (self.lo[0], self.hi[0])
-                         for y in (self.lo[1], self.hi[1]) for z in (self.lo[2], self.hi[2])])
-
-    def hit(self, o, d):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / d
-            t1, t2 = (self.lo - o) * inv, (self.hi - o) * inv
-        t_near = np.fmin(t1, t2)
-        axis = t_near.argmax(axis=1)
-        rows = np.arange(len(o))
-        t_enter = t_near[rows, axis]
-        t_exit = np.fmax(t1, t2).min(axis=1)
-        ok = (t_enter <= t_exit) & (t_enter > EPS)
-        n = np.zeros_like(o)
-        n[rows, axis] = -np.sign(d[rows, axis])
-        return np.where(ok, t_enter, np.inf), n
-
-
-@dataclass
-class TableSlab(Primitive):
-    """The table (§2): its top z = 0 for y >= y_edge and its front face y = y_edge down to
-    z = -thickness, as seen from above (every camera and every light is above the table)."""
-
-    y_edge: float
-    thickness: float
-    half_width: float
-    depth: float
-
-    def __post_init__(self) -> None:
-        self.center = np.array([0.0, self.y_edge + self.depth / 2, 0.0])
-        self.radius = float(np.hypot(self.half_width, self.depth / 2))
-
-    def moved(self, rot, shift):
-        raise TypeError("the table does not move")
-
-    def points(self) -> np.ndarray:
-        return np.array([[-self.half_width, self.y_edge, 0.0], [self.half_width,
-                        self.y_edge + self.depth, -self.thickness]])
-
-    def hit(self, o, d):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_top = -o[:, 2] / d[:, 2]
-            t_front = (self.y_edge - o[:, 1]) / d[:, 1]
-        x, y = o[:, 0] + t_top * d[:, 0], o[:, 1] + t_top * d[:, 1]
-        top = (t_top > EPS) & (y >= self.y_edge) & (y <= self.y_edge + self.depth) & \
-            (np.abs(x) <= self.half_width)
-        z = o[:, 2] + t_front * d[:, 2]
-        front = ~top & (t_front > EPS) & (z <= 0) & (z >= -self.thickness) & (d[:, 1] > 0)
-        t = np.where(top, t_top, np.where(front, t_front, np.inf))
-        n = np.zeros_like(o)
-        n[:, 2] = top
-        n[:, 1] = -front.astype(float)
-        return t, n
-
-
-@dataclass
-class FloorPlane(Primitive):
-    """The floor, z = z0, infinite."""
-
-    z0: float
-
-    def __post_init__(self) -> None:
-        self.center = np.array([0.0, 0.0, self.z0])
-        self.radius = np.inf
-
-    def moved(self, rot, shift):
-        raise TypeError("the floor does not move")
-
-    def points(self) -> np.ndarray:
-        return np.array([[0.0, 0.0, self.z0]])
-
-    def hit(self, o, d):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (self.z0 - o[:, 2]) / d[:, 2]
-        n = np.zeros_like(o)
-        n[:, 2] = 1.0
-        return np.where(t > EPS, t, np.inf), n
 
 
 @dataclass
