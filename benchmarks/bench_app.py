@@ -1,6 +1,6 @@
 """Round-trip time of the app's ``predict`` through gradio_client (6 views) and page load time.
 
-    python -m benchmarks.bench_app [--n 20] [--weights weights/grasp_net.pt]
+    python benchmarks/bench_app.py [--n 20] [--weights weights/grasp_net.pt]
 
 Starts the app in-process on a free port with a throw-away data folder. Uses the shipped weights
 when they exist; otherwise a randomly initialised model of the shipped *config* (same compute, so

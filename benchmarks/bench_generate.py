@@ -1,6 +1,6 @@
 """Scenes per second of the GraspWorld generator (6 views, 128 px), in memory and to disk.
 
-    python -m benchmarks.bench_generate [--n 400]
+    python benchmarks/bench_generate.py [--n 400]
 
 Prints one line per setup and the ratio to the issue's target of 100 scenes/s on 2 cores.
 """
@@ -8,11 +8,15 @@ Prints one line per setup and the ratio to the issue's target of 100 scenes/s on
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
+from pathlib import Path
 
-from grasp_demo.data.generate import generate, generate_dataset
-from grasp_demo.world.sampler import SamplerOptions
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from grasp_demo.data.generate import generate, generate_dataset  # noqa: E402
+from grasp_demo.world.sampler import SamplerOptions  # noqa: E402
 
 TARGET = 100.0
 
