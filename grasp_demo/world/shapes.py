@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -54,7 +55,17 @@ def _r(x: float) -> float:
 
 
 def build_object(shape: str, params: dict) -> ObjectModel:
-    """Primitives of ``shape`` with ``params``, placed per §2 at yaw 0, with exact w, l, h."""
+    """Primitives of ``shape`` with ``params``, placed per §2 at yaw 0, with exact w, l, h.
+
+    Cached: the sampler measures an object and the renderer then builds the same one again.
+    The result must not be modified.
+    """
+    return _build_object(shape, tuple(sorted(params.items())))
+
+
+@lru_cache(maxsize=32)
+def _build_object(shape: str, items: tuple) -> ObjectModel:
+    params = dict(items)
     if shape not in FAMILIES:
         raise ValueError(f"unknown shape family {shape!r}; choose from {', '.join(FAMILIES)}")
     prims = FAMILIES[shape].primitives(params)
