@@ -55,7 +55,7 @@ def test_generate_is_byte_identical_across_runs_and_workers(tmp_path: Path) -> N
     (["--views", "13"], "argument --views: must be from 1 to 12, got 13"),
     (["--views", "0"], "argument --views: must be from 1 to 12, got 0"),
     (["--views", "six"], "argument --views: expected an integer, got 'six'"),
-    (["--size", "4"], "argument --size: must be from 16"),
+    (["--size", "0"], "argument --size: must be from 1"),
     (["--n", "0"], "argument --n: must be at least 1, got 0"),
     (["--seed", "-3"], "argument --seed: must be at least 0"),
     (["--workers", "0"], "argument --workers: must be from 1"),

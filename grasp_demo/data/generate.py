@@ -27,8 +27,8 @@ from .dataset_io import Record, write_dataset
 
 # What the generator accepts (the CLI checks the same bounds).
 MAX_VIEWS = 12          # §3: every component accepts 1..12 views
-MIN_SIZE = 16           # the renderer takes any S; below this a view shows next to nothing
-MAX_SIZE = 1024         # a guard against typos (6 views at 1024 px are 6 MB a scene)
+MIN_SIZE = 1            # §3: any S is accepted (a tiny view shows next to nothing)
+MAX_SIZE = 2048         # a guard against typos (6 views at 2048 px are 25 MB a scene)
 MAX_WORKERS = 64
 LABEL_STREAM = 1        # the label's random stream is default_rng([seed, index, LABEL_STREAM])
 
