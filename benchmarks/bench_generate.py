@@ -1,6 +1,6 @@
 """Scenes per second of the GraspWorld generator (6 views, 128 px), in memory and to disk.
 
-    python benchmarks/bench_generate.py [--n 400]
+    python benchmarks/bench_generate.py [--n 1500]
 
 Prints one line per setup and the ratio to the issue's target of 100 scenes/s on 2 cores.
 """
@@ -29,7 +29,8 @@ def rate(fn, n: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=400, help="scenes per measurement")
+    ap.add_argument("--n", type=int, default=1500,
+                    help="scenes per measurement (enough to amortise the workers' start-up)")
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--views", type=int, default=6)
     args = ap.parse_args()
