@@ -98,7 +98,7 @@ def test_families_restrict_shapes_and_unknown_ones_are_refused() -> None:
 
 @pytest.mark.parametrize("kwargs, message", [
     ({"n": 0}, "at least 1"), ({"n_views": 13}, "from 1 to 12"), ({"n_views": 0}, "from 1 to 12"),
-    ({"size": 8}, "view size"), ({"seed": -1}, "non-negative"), ({"workers": 0}, "workers"),
+    ({"size": 0}, "view size"), ({"seed": -1}, "non-negative"), ({"workers": 0}, "workers"),
 ])
 def test_bad_arguments_are_refused_before_work(kwargs: dict, message: str) -> None:
     args = {"n": 2, **kwargs}
