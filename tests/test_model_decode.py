@@ -178,3 +178,19 @@ def test_vgg_backbone_loads_a_locally_saved_state_dict(tmp_path, color):
     assert torch.isfinite(loss)
     with pytest.raises(ValueError):
         load_backbone_weights(tiny_net().backbone, state)
+
+
+def test_vgg16_bn_loads_a_locally_saved_features_state_dict(tmp_path):
+    """The thesis backbone: torchvision's vgg16_bn, weights from a local file (never a download);
+    only its ``features.*`` are saved, as a user trimming an ImageNet checkpoint would."""
+    from torchvision.models import vgg16_bn
+
+    from grasp_demo.model.backbone import load_backbone_weights
+    torch.manual_seed(1)
+    ref = vgg16_bn(weights=None).features
+    path = tmp_path / "vgg16_bn_features.pth"
+    torch.save({f"features.{k}": v for k, v in ref.state_dict().items()}, path)
+    net = tiny_net(backbone="vgg16_bn", image_size=32)
+    assert load_backbone_weights(net.backbone, torch.load(path, weights_only=True)) == []
+    got = net.backbone.state_dict()
+    assert all(torch.equal(got[k], v) for k, v in ref.state_dict().items())
