@@ -45,6 +45,22 @@ def seq_key(tokens: tuple[str, ...] | list[str]) -> str:
     return " ".join(tokens)
 
 
+def sequence_problem(tokens: list[str] | tuple[str, ...], what: str) -> str | None:
+    """What is wrong with a primitive-token sequence (empty, unknown tokens, too long), or None.
+
+    One check for every reader of sequences (datasets, annotator corrections); each caller raises
+    its own error type with this message.
+    """
+    if not tokens:
+        return f"{what} is empty"
+    unknown = [t for t in tokens if t not in PRIMITIVES]
+    if unknown:
+        return f"{what} has unknown token(s) {unknown}; use only: {', '.join(PRIMITIVES)}"
+    if len(tokens) > MAX_PRIMITIVES:
+        return f"{what} has {len(tokens)} steps; at most {MAX_PRIMITIVES} are allowed"
+    return None
+
+
 def strategy_name(tokens: tuple[str, ...] | list[str]) -> str | None:
     """The name of a known strategy, or None for any other sequence."""
     t = tuple(tokens)

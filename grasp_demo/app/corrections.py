@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image
 
 from ..data.dataset_io import Record, to_gray, write_dataset
-from ..spec import MAX_PRIMITIVES, PRIMITIVES, seq_key, strategy_name
+from ..spec import seq_key, sequence_problem, strategy_name
 from .images import View, common_size
 from .store import Store, StoreError
 
@@ -59,13 +59,10 @@ class Filters:
 
 def check_tokens(tokens: list[str], what: str = "the corrected sequence") -> list[str]:
     """Only vocabulary tokens, 1..MAX_PRIMITIVES of them; raises ValueError saying what to fix."""
-    if not tokens:
-        raise ValueError(f"{what} is empty: add at least one step (or accept the prediction)")
-    bad = [t for t in tokens if t not in PRIMITIVES]
-    if bad:
-        raise ValueError(f"{what} has unknown token(s) {bad}; use only: {', '.join(PRIMITIVES)}")
-    if len(tokens) > MAX_PRIMITIVES:
-        raise ValueError(f"{what} has {len(tokens)} steps; at most {MAX_PRIMITIVES} are allowed")
+    problem = sequence_problem(tokens, what)
+    if problem:
+        hint = ": add at least one step (or accept the prediction)" if not tokens else ""
+        raise ValueError(problem + hint)
     return list(tokens)
 
 

@@ -28,14 +28,13 @@ from typing import Any
 import numpy as np
 from PIL import Image, ImageOps
 
-from ..spec import MAX_PRIMITIVES, PRIMITIVES
+from ..spec import sequence_problem
 
 MANIFEST = "manifest.jsonl"
 INFO = "info.json"  # optional: how the dataset was made (not part of §6; readers ignore it)
 VALID_SUM_TOL = 1e-3  # a manifest's p may be rounded by its writer; they must still sum to ~1
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # ids the writer turns into folder names
 _SCENE_NUMBERS = ("w", "l", "h", "e", "yaw_deg")
-_KNOWN_TOKENS = frozenset(PRIMITIVES)
 
 
 class DatasetError(Exception):
@@ -87,13 +86,9 @@ def _is_number(x: Any) -> bool:
 
 
 def _check_tokens(tokens: list[str], what: str) -> None:
-    if not tokens:
-        raise _Invalid(f"{what} is empty")
-    unknown = [t for t in tokens if t not in _KNOWN_TOKENS]
-    if unknown:
-        raise _Invalid(f"{what} has unknown token(s) {unknown}; known: {', '.join(PRIMITIVES)}")
-    if len(tokens) > MAX_PRIMITIVES:
-        raise _Invalid(f"{what} has {len(tokens)} tokens; at most {MAX_PRIMITIVES} are allowed")
+    problem = sequence_problem(tokens, what)
+    if problem:
+        raise _Invalid(problem)
 
 
 def _parse_views(obj: dict) -> list[str]:
