@@ -58,16 +58,16 @@ def _timed(fn, n: int, warm: int = 3) -> tuple[list[float], object]:
 
 
 def bench_predict(url: str, n: int, views: list[str]) -> dict[str, list[float]]:
-    """Round trips with the default client (uploads 6 files, downloads the output pictures), with
+    """Round trips of ``/predict`` (the answer: sequence, probabilities, alternatives, baseline)
+    with the default client (uploads 6 files; the answer has no files to download), with
     ``ssl_verify=False`` (plain http to localhost has no TLS; the flag only stops gradio_client
-    from building a new TLS context, CA bundle and all, for every single file upload and
-    download: ~30 ms each), with ``download_files=False`` too, the server's own handler time, and
-    an endpoint without files (the queue's floor)."""
+    from building a new TLS context, CA bundle and all, for every single request: ~30 ms each),
+    the server's own handler time, ``/predict`` followed by ``/visualize`` (everything the page
+    shows after Predict: the answer, then the pseudo-colour, saliency and share pictures), and an
+    endpoint without files (the queue's floor)."""
     from gradio_client import Client, handle_file
     res: dict[str, list[float]] = {}
-    for label, kw in (("default client", {}), ("ssl_verify=False", {"ssl_verify": False}),
-                      ("ssl_verify=False, download_files=False",
-                       {"ssl_verify": False, "download_files": False})):
+    for label, kw in (("default client", {}), ("ssl_verify=False", {"ssl_verify": False})):
         client = Client(url, verbose=False, **kw)
         files = [handle_file(p) for p in views]
         handler: list[float] = []
@@ -78,6 +78,11 @@ def bench_predict(url: str, n: int, views: list[str]) -> dict[str, list[float]]:
             return out
         res[label], _ = _timed(call, n)
         res[f"server handler ({label})"] = handler[3:]
+
+        def page_work():
+            out = client.predict(files, 3, 3, api_name="/predict")
+            return client.predict(files, out[5], api_name="/visualize")
+        res[f"/predict then /visualize ({label})"], _ = _timed(page_work, n)
     client = Client(url, verbose=False)
     res["no-file endpoint (list_corrections)"], _ = _timed(
         lambda: client.predict("", "", "", "", api_name="/list_corrections"), n)
@@ -130,7 +135,7 @@ def main() -> None:
                   f"cpus: {os.cpu_count()}")
             for label, t in bench_predict(url, args.n, views).items():
                 med = statistics.median(t)
-                verdict = "" if "handler" in label or "no-file" in label else \
+                verdict = "" if label not in ("default client", "ssl_verify=False") else \
                     f" (target <= {TARGET_MS:.0f} ms: {'met' if med <= TARGET_MS else 'NOT met'})"
                 print(f"predict, {len(views)} views, beam 3 - {label}: median {med:.0f} ms, "
                       f"p90 {sorted(t)[int(0.9 * (len(t) - 1))]:.0f} ms, min {min(t):.0f} ms, "

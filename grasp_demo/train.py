@@ -124,6 +124,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--eval-every", type=int, default=300, help="steps between validations (default 300)")
     a("--patience", type=int, default=8, help="validations without gain before stopping")
     a("--no-augment", action="store_true", help="switch the data augmentation off")
+    a("--aug-scale", type=float, default=AugmentConfig.scale,
+      help=f"zoom augmentation, U(1-s, 1+s) (default {AugmentConfig.scale})")
     a("--time-budget-min", type=float, default=None, help="stop after this many minutes in all")
     a("--out", default="weights/grasp_net.pt", help="final checkpoint (default weights/grasp_net.pt)")
     a("--markov-out", default=None, help="Markov baseline JSON (default: markov.json beside --out)")
@@ -217,7 +219,7 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     opts = FitOptions(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       weight_decay=args.weight_decay, seed=args.seed, eval_every=args.eval_every,
                       patience=args.patience, budget_s=budget, progress_bar=not args.quiet,
-                      augment=None if args.no_augment else AugmentConfig())
+                      augment=None if args.no_augment else AugmentConfig(scale=args.aug_scale))
     train_args = {k: v for k, v in vars(args).items() if k not in ("func", "parser")}
     if d.main:
         _write_json(run_dir / "config.json", {

@@ -47,22 +47,26 @@ def save(client, who, corrected=TOP, paths=EXAMPLE_VIEWS, predicted="reach:top f
 def test_every_required_endpoint_exists(client) -> None:
     api = client.view_api(print_info=False, return_format="dict")["named_endpoints"]
     for name in ("predict", "save_correction", "list_corrections", "export", "retrain",
-                 "retrain_status", "promote", "rollback", "explain", "next_item", "undo",
+                 "retrain_status", "promote", "rollback", "explain", "visualize", "next_item", "undo",
                  "delete_correction", "review_accept", "review_reject", "import_session"):
         assert f"/{name}" in api
 
 
 def test_predict_through_the_client(client) -> None:
     out = predict(client)
-    result, info, steps, alts, markov, pseudo, saliency = out[:7]
+    result, info, steps, alts, markov, predicted, corrected, version = out[:8]
     assert result["views"] == 6 and result["model_version"] == 1
     assert [r[1] for r in steps["data"]][:-1] == result["sequence"]
     assert len(alts["data"]) == 3 and "baseline" in markov
+    assert predicted == corrected == " ".join(result["sequence"]) and version == 1
+    pseudo, saliency, share = client.predict(files(EXAMPLE_VIEWS), predicted,
+                                             api_name="/visualize")
     for path in (pseudo, saliency):  # one picture of all six views per panel
         with Image.open(path) as img:
             assert img.mode == "RGB" and img.size[0] >= 3 * 256 and img.size[1] >= 2 * 256
-    assert out[8] == " ".join(result["sequence"]) and out[10] == 1
-    expl = client.predict(files(EXAMPLE_VIEWS), out[8], f"1. {result['sequence'][0]}",
+    with Image.open(share) as img:
+        assert img.size[0] > 100
+    expl = client.predict(files(EXAMPLE_VIEWS), predicted, f"1. {result['sequence'][0]}",
                           api_name="/explain")
     with Image.open(expl[0]) as img:
         assert img.size[0] >= 3 * 256

@@ -36,7 +36,7 @@ class Req:
         self.username = username
 
 
-def test_predict_returns_consistent_probabilities_and_maps(ctx) -> None:
+def test_predict_returns_consistent_probabilities(ctx) -> None:
     out = H.predict(ctx, EXAMPLE_VIEWS, beam=3, n_best=3)
     r = out["result"]
     assert r["views"] == 6 and r["model_version"] == 1
@@ -45,23 +45,33 @@ def test_predict_returns_consistent_probabilities_and_maps(ctx) -> None:
     probs = [a["prob"] for a in r["alternatives"]]
     assert probs == sorted(probs, reverse=True) and len(probs) == 3
     assert r["markov"] is not None and r["markov"]["sequence"]
-    assert math.isclose(sum(r["share"]), 1.0, rel_tol=1e-5)
     assert [row[1] for row in out["steps"]] == r["sequence"] + ["<eos>"]
     assert out["steps"][0][2] == MEANINGS[r["sequence"][0]]
+    assert out["choices"][0] == H.WHOLE and len(out["choices"]) == len(r["sequence"]) + 2
+    assert "model version 1" in out["info"]
+    assert not {"pseudo", "saliency", "share"} & set(out)  # pictures are visualize's job
+
+
+def test_visualize_draws_pseudo_colour_saliency_and_shares(ctx) -> None:
+    seq = H.predict(ctx, EXAMPLE_VIEWS)["predicted"]
+    out = H.visualize(ctx, EXAMPLE_VIEWS, seq)
+    assert math.isclose(sum(out["shares"]), 1.0, rel_tol=1e-5) and len(out["shares"]) == 6
     # one picture per panel: six 256-px cells (32-px inputs upscaled), three to a row
     assert out["saliency"].shape[2] == 3 and out["saliency"].shape[1] >= 3 * 256
     assert out["saliency"].shape[0] >= 2 * 256
     assert out["pseudo"].dtype == np.uint8 and out["pseudo"].shape == out["saliency"].shape
     assert out["saliency_label"].endswith(H.WHOLE)
-    assert out["choices"][0] == H.WHOLE and len(out["choices"]) == len(r["sequence"]) + 2
-    assert "model version 1" in out["info"]
+    assert out["share"].ndim == 3  # the share plot, drawn by matplotlib
+    with pytest.raises(gr.Error, match="press Predict first"):
+        H.visualize(ctx, EXAMPLE_VIEWS, "")
 
 
 def test_explain_one_token_gives_other_maps(ctx) -> None:
     out = H.predict(ctx, EXAMPLE_VIEWS[:2])
     one = H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], out["choices"][1])
     assert one["saliency"].shape[1] < 3 * 256 and "token 1." in one["saliency_label"]
-    assert not np.array_equal(one["saliency"], H.predict(ctx, EXAMPLE_VIEWS[:2])["saliency"]) \
+    whole = H.visualize(ctx, EXAMPLE_VIEWS[:2], out["predicted"])["saliency"]
+    assert not np.array_equal(one["saliency"], whole) \
         or len(out["choices"]) == 2  # a one-token answer explains the same score
     with pytest.raises(gr.Error, match="not a step"):
         H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], "7. flip")

@@ -30,7 +30,7 @@ def _cli(*args: str, torchrun: int = 0, timeout: int = 240) -> subprocess.Comple
 @pytest.fixture(scope="module")
 def trained(tiny_dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("train") / "w" / "grasp_net.pt"
-    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--epochs", "2",
+    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--epochs", "2", "--aug-scale", "0.04",
              "--out", str(out), "--run-dir", str(out.parent / "run"))
     assert r.returncode == 0, r.stderr
     return out
@@ -46,6 +46,7 @@ def test_train_writes_checkpoint_markov_and_run_config(trained):
     assert json.loads((trained.parent / "markov.json").read_text())["kind"] == "markov"
     cfg = json.loads((trained.parent / "run" / "config.json").read_text())
     assert cfg["model"]["backbone"] == "tiny" and cfg["augment"]["p_all_views"] == 0.5
+    assert cfg["augment"]["scale"] == 0.04 and cfg["train"]["aug_scale"] == 0.04
     assert not [p for p in trained.parent.iterdir() if p.name.endswith(".tmp")]
 
 

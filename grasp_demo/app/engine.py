@@ -9,7 +9,7 @@ threads) and the square model-input views the saliency is drawn on.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +44,6 @@ class Prediction:
     markov: Alternative | None      # the image-blind baseline's answer
     version: int | None
     ms: float                       # model time (preprocess + decoding), milliseconds
-    inputs: list[np.ndarray] = field(repr=False, default_factory=list)  # (S, S) uint8 per view
 
     @property
     def best(self) -> Alternative:
@@ -97,8 +96,13 @@ class Engine:
         return Prediction(alternatives=[_alt(a) for a in p.sequences],
                           pseudo=list(p.colored_views),
                           markov=_alt(p.markov) if p.markov is not None else None,
-                          version=self.version, ms=float(p.timing_ms.get("total", 0.0)),
-                          inputs=self.inputs(grays))
+                          version=self.version, ms=float(p.timing_ms.get("total", 0.0)))
+
+    def colorize(self, grays: list[np.ndarray]) -> list[np.ndarray]:
+        """The input stage's output per view, (S, S, 3) uint8 RGB (what the backbone sees)."""
+        with self._lock:
+            x, _ = self.predictor.prepare(grays)
+            return self.predictor.colorize(x)
 
     def explain(self, grays: list[np.ndarray], tokens: list[str],
                 token_index: int | None = None) -> tuple[list[np.ndarray], np.ndarray]:

@@ -106,14 +106,15 @@ def token_choices(tokens: list[str]) -> list[str]:
 
 
 def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
-    """Run the model on 1..12 views: sequence, alternatives, baseline, pseudo-colour, saliency."""
+    """Run the model on 1..12 views: the sequence, its alternatives and the baseline's answer.
+
+    The pictures (pseudo-colour, saliency, view shares) come from :func:`visualize`, which the
+    page runs right after: an API caller who wants the answer does not pay for drawing them.
+    """
     t0 = time.perf_counter()
     views = load_views(files)
     engine = engine_of(ctx)
-    grays = [v.gray for v in views]
-    pred = engine.predict(grays, beam=int(beam or 3), n_best=int(n_best or 3))
-    inputs = list(pred.inputs)
-    heat, share = engine.explain(grays, pred.best.tokens)
+    pred = engine.predict([v.gray for v in views], beam=int(beam or 3), n_best=int(n_best or 3))
     best = pred.best
     base = pred.markov
     total_ms = (time.perf_counter() - t0) * 1000
@@ -124,26 +125,25 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
         "alternatives": [{"sequence": a.tokens, "strategy": strategy_name(a.tokens),
                           "prob": a.prob} for a in pred.alternatives],
         "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
-        "share": [float(s) for s in share], "model_version": pred.version,
+        "model_version": pred.version,
         "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views)}
     base_txt = ("no baseline is stored with this model" if base is None else
                 f"**{' '.join(base.tokens)}** ({strategy_name(base.tokens) or 'other'}, "
                 f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
                 "is using them")
     return {
-        "pseudo": render.grid([render.upscale(p) for p in pred.pseudo],
-                              [f"view {k + 1}" for k in range(len(pred.pseudo))]),
-        "saliency": _saliency(inputs, heat), "saliency_label": f"{SALIENCY}: {WHOLE}",
-        "share": render.share_plot(share), "steps": _steps(pred),
-        "alternatives": _alternatives(pred), "markov": f"Image-blind baseline: {base_txt}",
+        "steps": _steps(pred), "alternatives": _alternatives(pred),
+        "markov": f"Image-blind baseline: {base_txt}",
         "info": (f"Answered by **model version {pred.version}** in {pred.ms:.0f} ms of model "
                  f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."),
         "result": result, "predicted": " ".join(best.tokens),
         "version": pred.version, "choices": token_choices(best.tokens)}
 
 
-def explain(ctx: AppContext, files, sequence: str, choice: str | None) -> dict:
-    """Saliency for the whole sequence or one selected token, and the view shares."""
+def _explained(ctx: AppContext, files, sequence: str, choice: str | None,
+               pseudo: bool = False) -> dict:
+    if not (sequence if isinstance(sequence, list) else (sequence or "").split()):
+        raise fail("there is no sequence to explain yet; press Predict first")
     tokens = parse_tokens(sequence)
     views = load_views(files)
     choices = token_choices(tokens)
@@ -156,9 +156,25 @@ def explain(ctx: AppContext, files, sequence: str, choice: str | None) -> dict:
     heat, share = engine.explain(grays, tokens, index)
     label = WHOLE if index is None else f"token {choice}"
     inputs = engine.inputs(grays)
-    return {"saliency": _saliency(inputs, heat), "saliency_label": f"{SALIENCY}: {label}",
-            "share": render.share_plot(share, f"Each view's share of the pooled features\n"
-                                              f"({label})")}
+    out = {"saliency": _saliency(inputs, heat), "saliency_label": f"{SALIENCY}: {label}",
+           "share": render.share_plot(share, f"Each view's share of the pooled features\n"
+                                             f"({label})"),
+           "shares": [float(s) for s in share]}
+    if pseudo:
+        colored = engine.colorize(grays)
+        out["pseudo"] = render.grid([render.upscale(p) for p in colored],
+                                    [f"view {k + 1}" for k in range(len(colored))])
+    return out
+
+
+def explain(ctx: AppContext, files, sequence: str, choice: str | None) -> dict:
+    """Saliency for the whole sequence or one selected token, and the view shares."""
+    return _explained(ctx, files, sequence, choice)
+
+
+def visualize(ctx: AppContext, files, sequence: str) -> dict:
+    """The pictures of a prediction: pseudo-coloured views, whole-sequence saliency, view shares."""
+    return _explained(ctx, files, sequence, WHOLE, pseudo=True)
 
 
 def examples(ctx: AppContext) -> list[str]:

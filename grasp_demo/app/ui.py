@@ -46,9 +46,11 @@ def _demo_panel(ctx: AppContext) -> SimpleNamespace:
         with gr.Column(scale=2, min_width=320):
             w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info", label="Answered by")
             w.steps = gr.Dataframe(headers=H.STEP_COLUMNS, label="Generated sequence",
-                                   elem_id="steps", interactive=False, wrap=True)
+                                   elem_id="steps", interactive=False, wrap=True,
+                                   column_widths=["9%", "21%", "52%", "18%"])
             w.alternatives = gr.Dataframe(headers=H.ALT_COLUMNS, label="Top alternatives",
-                                          elem_id="alternatives", interactive=False)
+                                          elem_id="alternatives", interactive=False,
+                                          column_widths=["9%", "16%", "57%", "18%"])
             w.markov = gr.Markdown(elem_id="markov", label="Baseline")
             with gr.Tab("Saliency"):
                 w.explain_token = gr.Dropdown([H.WHOLE], value=H.WHOLE, elem_id="explain-token",

@@ -14,16 +14,36 @@ from .context import AppContext
 def _wire_demo(ctx: AppContext, w: SimpleNamespace):
     def predict(files, beam, n_best):
         o = H.predict(ctx, files, beam, n_best)
-        return (o["result"], o["info"], o["steps"], o["alternatives"], o["markov"], o["pseudo"],
-                o["saliency"], o["share"], o["predicted"], o["predicted"], o["version"],
+        return (o["result"], o["info"], o["steps"], o["alternatives"], o["markov"],
+                o["predicted"], o["predicted"], o["version"],
                 gr.update(choices=o["choices"], value=H.WHOLE))
+
+    def visualize(files, predicted):
+        o = H.visualize(ctx, files, predicted)
+        return o["pseudo"], o["saliency"], o["share"]
 
     def explain(files, predicted, choice):
         o = H.explain(ctx, files, predicted, choice)
         return o["saliency"], o["share"]
 
-    outs = [w.result, w.info, w.steps, w.alternatives, w.markov, w.pseudo, w.saliency, w.share,
-            w.predicted, w.corrected, w.version, w.explain_token]
+    outs = [w.result, w.info, w.steps, w.alternatives, w.markov, w.predicted, w.corrected,
+            w.version, w.explain_token]
+    pictures = [w.pseudo, w.saliency, w.share]
+
+    def queue_pictures(files, predicted, item):
+        if item is None:  # the queue is empty: nothing new to draw
+            return tuple(gr.skip() for _ in pictures)
+        return visualize(files, predicted)
+
+    def answer_then_pictures(event, queue_item=None):
+        """Once an answer is in, its pictures are drawn (a second event: the answer shows first)."""
+        if queue_item is None:
+            return event.success(visualize, [w.views, w.predicted], pictures,
+                                 api_name="visualize", concurrency_limit=2)
+        return event.success(queue_pictures, [w.views, w.predicted, queue_item], pictures,
+                             api_name="prefill_pictures", api_visibility="undocumented",
+                             concurrency_limit=2)
+
     w.views.change(H.preview, w.views, w.gallery, api_name="preview")
     def load_example(name):
         return H.example_files(ctx, name)
@@ -32,8 +52,10 @@ def _wire_demo(ctx: AppContext, w: SimpleNamespace):
     for name, btn in w.example_btns.items():
         btn.click(lambda n=name: H.example_files(ctx, n), None, w.views,
                   api_name=f"example_{name}", api_visibility="undocumented")
-    w.predict_btn.click(predict, [w.views, w.beam, w.n_best], outs, api_name="predict",
-                        concurrency_limit=2)
+    cleared = w.predict_btn.click(lambda: (None, None, None), None, pictures, queue=False,
+                                  api_visibility="private")
+    answer_then_pictures(cleared.then(predict, [w.views, w.beam, w.n_best], outs,
+                                      api_name="predict", concurrency_limit=2))
     w.explain_token.input(explain, [w.views, w.predicted, w.explain_token],
                           [w.saliency, w.share], api_name="explain", concurrency_limit=2)
 
@@ -44,7 +66,7 @@ def _wire_demo(ctx: AppContext, w: SimpleNamespace):
 
     w.steps.select(explain_row, [w.views, w.predicted], [w.explain_token, w.saliency, w.share],
                    api_name="explain_row", api_visibility="undocumented", concurrency_limit=2)
-    return predict, outs
+    return predict, outs, answer_then_pictures
 
 
 def _filters(w: SimpleNamespace) -> list:
@@ -111,7 +133,8 @@ def _wire_table(ctx: AppContext, w: SimpleNamespace) -> None:
                        [w.export_files, w.status], api_name="export")
 
 
-def _wire_queue(ctx: AppContext, w: SimpleNamespace, predict, outs: list) -> None:
+def _wire_queue(ctx: AppContext, w: SimpleNamespace, predict, outs: list,
+                answer_then_pictures) -> None:
     def next_item(annotator, session_id, request: gr.Request):
         o = A.next_item(ctx, request, annotator, session_id)
         return o["files"], o["item"], o["progress"]
@@ -129,9 +152,11 @@ def _wire_queue(ctx: AppContext, w: SimpleNamespace, predict, outs: list) -> Non
     # views uploaded by hand are not the queue item any more: saving must not mark it done
     w.views.upload(lambda: None, None, w.item, api_name="leave_item",
                    api_visibility="undocumented")
-    w.next_btn.click(next_item, [w.annotator, w.session], [w.views, w.item, w.progress],
-                     api_name="next_item").success(prefill, [w.views, w.beam, w.n_best, w.item],
-                                                   outs, api_name="prefill", api_visibility="undocumented")
+    answer_then_pictures(
+        w.next_btn.click(next_item, [w.annotator, w.session], [w.views, w.item, w.progress],
+                         api_name="next_item").success(
+            prefill, [w.views, w.beam, w.n_best, w.item], outs, api_name="prefill",
+            api_visibility="undocumented"), w.item)
     w.import_btn.click(import_session, [w.annotator, w.folder, w.session_name],
                        [w.session, w.progress], api_name="import_session")
 
@@ -172,10 +197,10 @@ def _wire_retrain(ctx: AppContext, w: SimpleNamespace) -> None:
 
 def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
     """Connect every event of the page."""
-    predict, outs = _wire_demo(ctx, w)
+    predict, outs, answer_then_pictures = _wire_demo(ctx, w)
     _wire_correct(ctx, w)
     _wire_table(ctx, w)
-    _wire_queue(ctx, w, predict, outs)
+    _wire_queue(ctx, w, predict, outs, answer_then_pictures)
     _wire_retrain(ctx, w)
 
     def on_load(request: gr.Request):
