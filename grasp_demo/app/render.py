@@ -77,6 +77,8 @@ def share_plot(share: np.ndarray, title: str = "Each view's share of the pooled 
     ax.set_ylim(0, max(10.0, 100 * float(np.max(share)) * 1.25))
     ax.set_title(title, fontsize=9)
     ax.tick_params(axis="x", labelrotation=45 if V > 6 else 0, labelsize=8)
-    fig.tight_layout()
+    width = fig.get_figwidth()  # fixed margins in inches: tight_layout would double the cost
+    fig.subplots_adjust(left=0.62 / width, right=1 - 0.12 / width, top=0.78,
+                        bottom=0.30 if V > 6 else 0.16)
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
