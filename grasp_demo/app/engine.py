@@ -40,7 +40,6 @@ class Prediction:
     """What one predict call returns."""
 
     alternatives: list[Alternative]
-    pseudo: list[np.ndarray]        # (S, S, 3) uint8 per view: the input stage's output
     markov: Alternative | None      # the image-blind baseline's answer
     version: int | None
     ms: float                       # model time (preprocess + decoding), milliseconds
@@ -88,13 +87,12 @@ class Engine:
         return [to_gray_square(g, self.size)[0] for g in grays]
 
     def predict(self, grays: list[np.ndarray], beam: int = 3, n_best: int = 3) -> Prediction:
-        """The n_best sequences by beam search, the pseudo-coloured views and the baseline."""
+        """The n_best sequences by beam search and the baseline's answer (pictures: ``colorize``)."""
         beam = int(min(max(1, beam), MAX_BEAM))
         n_best = int(min(max(1, n_best), beam + 1))
         with self._lock:
             p = self.predictor.predict(grays, beam=beam, n_best=n_best)
         return Prediction(alternatives=[_alt(a) for a in p.sequences],
-                          pseudo=list(p.colored_views),
                           markov=_alt(p.markov) if p.markov is not None else None,
                           version=self.version, ms=float(p.timing_ms.get("total", 0.0)))
 
