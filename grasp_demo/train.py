@@ -20,8 +20,8 @@ import torch.distributed as dist
 
 from .model import AugmentConfig, GraspNet, GraspNetConfig
 from .model.batch import SceneSet
-from .trainer import (Dist, FitOptions, TrainError, TrainState, fit, fit_markov,  # noqa: F401
-                      init_distributed, train_one_epoch)
+from .trainer import (PRECISIONS, Dist, FitOptions, TrainError, TrainState, fit,  # noqa: F401
+                      fit_markov, init_distributed, train_one_epoch)
 
 
 # --------------------------------------------------------------------------- data
@@ -115,6 +115,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--embed-dim", type=int, default=128, help="image feature / token embedding size")
     a("--hidden-dim", type=int, default=256, help="LSTM hidden size (default 256)")
     a("--head-grid", type=int, default=2, help="pooled map is averaged to GxG (default 2)")
+    a("--coords", action="store_true",
+      help="append x, y coordinate planes to the backbone's input (CoordConv; default off)")
+    a("--head-max", action="store_true",
+      help="also feed the spatial max of each pooled channel to the head (default off)")
     a("--aux-weight", type=float, default=0.5,
       help="weight of the auxiliary w/l/h/e/g regression loss; 0 switches it off (default 0.5)")
     a("--epochs", type=int, default=30, help="passes over the training set (default 30)")
@@ -126,6 +130,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--no-augment", action="store_true", help="switch the data augmentation off")
     a("--aug-scale", type=float, default=AugmentConfig.scale,
       help=f"zoom augmentation, U(1-s, 1+s) (default {AugmentConfig.scale})")
+    a("--aug", action="append", default=[], metavar="KEY=VALUE",
+      help="set one augmentation range, e.g. --aug blur=0 --aug noise=0.01; keys: "
+           + ", ".join(f"{k} ({v})" for k, v in AugmentConfig().to_dict().items()))
+    a("--precision", default="fp32", choices=PRECISIONS,
+      help="bf16: forward pass under bf16 autocast, about 2x faster on CPUs with AMX (default fp32)")
+    a("--ema", type=float, default=0.0, metavar="DECAY",
+      help="validate and keep an exponential moving average of the weights, e.g. 0.998 (default off)")
+    a("--ema-log-raw", action="store_true", help="with --ema, also validate the raw weights")
     a("--time-budget-min", type=float, default=None, help="stop after this many minutes in all")
     a("--out", default="weights/grasp_net.pt", help="final checkpoint (default weights/grasp_net.pt)")
     a("--markov-out", default=None, help="Markov baseline JSON (default: markov.json beside --out)")
@@ -148,10 +160,35 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
         return GraspNetConfig(backbone=args.backbone, color=args.color, pool=args.pool,
                               seed_mode=args.seed_mode, image_size=args.image_size,
                               embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
-                              head_grid=args.head_grid, freeze_backbone=args.freeze_backbone,
+                              head_grid=args.head_grid, head_max=args.head_max,
+                              coords=args.coords,
+                              freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, merge=not args.no_merge)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None
+
+
+def augment_config(args: argparse.Namespace) -> AugmentConfig:
+    """``--aug-scale`` and every ``--aug KEY=VALUE`` applied to the default ranges."""
+    cfg = AugmentConfig(scale=args.aug_scale).to_dict()
+    for item in args.aug:
+        key, sep, value = item.partition("=")
+        if not sep or key not in cfg:
+            raise TrainError(f"--aug {item!r}: write KEY=VALUE with KEY one of {sorted(cfg)}")
+        kind = type(cfg[key])
+        try:
+            if kind is bool:
+                if value.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                cfg[key] = value.lower() in ("true", "1")
+            else:
+                cfg[key] = kind(value)
+        except ValueError:
+            raise TrainError(f"--aug {item!r}: {key} takes a {kind.__name__}") from None
+        hi = 1 if key == "p_all_views" else 10
+        if kind is float and not 0 <= cfg[key] <= hi:
+            raise TrainError(f"--aug {item!r}: {key} must be between 0 and {hi}")
+    return AugmentConfig(**cfg)
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -168,6 +205,7 @@ def _check(args: argparse.Namespace) -> None:
                                    for f, v in bad))
     if not 0 < args.val_fraction < 1:
         raise TrainError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
+    augment_config(args)  # a bad --aug fails before the data is made
     if args.backbone_weights and not Path(args.backbone_weights).is_file():
         raise TrainError(f"--backbone-weights {args.backbone_weights}: no such file")
 
@@ -180,7 +218,7 @@ def build_model(args: argparse.Namespace) -> GraspNet:
     if args.backbone_weights:
         state = torch.load(args.backbone_weights, map_location="cpu", weights_only=True)
         try:
-            load_backbone_weights(net.backbone, state)
+            load_backbone_weights(net.backbone, state, 2 if net.config.coords else 0)
         except ValueError as exc:
             raise TrainError(f"--backbone-weights {args.backbone_weights}: {exc}") from None
     return net
@@ -219,7 +257,8 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     opts = FitOptions(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       weight_decay=args.weight_decay, seed=args.seed, eval_every=args.eval_every,
                       patience=args.patience, budget_s=budget, progress_bar=not args.quiet,
-                      augment=None if args.no_augment else AugmentConfig(scale=args.aug_scale))
+                      augment=None if args.no_augment else augment_config(args),
+                      precision=args.precision, ema=args.ema, log_raw=args.ema_log_raw)
     train_args = {k: v for k, v in vars(args).items() if k not in ("func", "parser")}
     if d.main:
         _write_json(run_dir / "config.json", {

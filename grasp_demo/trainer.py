@@ -105,15 +105,30 @@ def epoch_order(n: int, epoch: int, seed: int, d: Dist, batch_size: int) -> list
     return [b for b in mine.split(batch_size) if len(b) > 0]
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
+def autocast(device: torch.device, precision: str):
+    """The forward pass's autocast context: bf16 matmuls and convs (AMX / tensor cores), or none.
+
+    Weights, optimizer state and the loss reduction stay fp32; only the activations of convs,
+    linears and the LSTM run in bf16.
+    """
+    if precision not in PRECISIONS:
+        raise TrainError(f"precision {precision!r}; choose one of {PRECISIONS}")
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
 def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, scenes: SceneSet,
                     state: TrainState, *, batch_size: int, lr: float, seed: int = 0,
                     augment: AugmentConfig | None = None, d: Dist = Dist(),
                     on_step: Callable[[TrainState, float], bool] | None = None,
-                    clip: float = 5.0) -> dict:
+                    clip: float = 5.0, precision: str = "fp32") -> dict:
     """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
 
     ``on_step(state, loss)`` runs after every step (progress, evaluation, checkpoints, time
-    budget); returning True ends the epoch early. Returns {"loss", "steps", "scenes", "stopped"}.
+    budget); returning True ends the epoch early. ``precision`` "bf16" runs the forward pass
+    under bf16 autocast. Returns {"loss", "steps", "scenes", "stopped"}.
     """
     model.train()
     g = torch.Generator().manual_seed(seed * 7919 + state.epoch * 31 + d.rank)
@@ -125,9 +140,10 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
             views, mask = augment_batch(views, mask, augment, g)
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.progress, lr)
-        _, loss = model(views.to(d.device), mask.to(d.device), b.tokens.to(d.device),
-                        b.scene_index.to(d.device), b.weights.to(d.device),
-                        b.dims.to(d.device), b.dims_known.to(d.device))
+        with autocast(d.device, precision):
+            _, loss = model(views.to(d.device), mask.to(d.device), b.tokens.to(d.device),
+                            b.scene_index.to(d.device), b.weights.to(d.device),
+                            b.dims.to(d.device), b.dims_known.to(d.device))
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -164,8 +180,29 @@ class FitOptions:
     beam: int = 1                  # decoding used for validation
     budget_s: float | None = None  # wall-clock budget of the loop
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
+    precision: str = "fp32"        # "bf16": forward under bf16 autocast (see ``autocast``)
+    ema: float = 0.0               # decay of an exponential moving average of the weights (0: off)
+    log_raw: bool = False          # with ema, also validate the raw weights (logged as "raw")
     progress_bar: bool = True
     callback: Callable[[dict], None] | None = None  # gets {"step", "total", "loss", ...}
+
+
+def make_ema(net: torch.nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel:
+    """An exponential moving average of ``net``'s weights and BatchNorm statistics.
+
+    The decay ramps up as min(decay, (1 + n) / (10 + n)) over the first updates n, so the average
+    does not drag the random initialisation along (as in TensorFlow's ExponentialMovingAverage).
+    """
+    from torch.optim.swa_utils import AveragedModel
+
+    def avg(averaged: torch.Tensor, current: torch.Tensor, n: torch.Tensor | int) -> torch.Tensor:
+        k = min(decay, (1.0 + float(n)) / (10.0 + float(n)))
+        return averaged + (current - averaged) * (1.0 - k) if averaged.is_floating_point() \
+            else current
+
+    ema = AveragedModel(net, avg_fn=avg, use_buffers=True)
+    ema.module.requires_grad_(False)
+    return ema
 
 
 def _better(a: dict, b: dict | None) -> bool:
@@ -190,24 +227,34 @@ class _Loop:
                  resume_path: Path | None, total_steps: int, save_resume: Callable[[], None]):
         from tqdm import tqdm
         self.net, self.val, self.opts, self.d = net, val, opts, d
+        self.ema = make_ema(net, opts.ema) if opts.ema > 0 else None
         self.best: dict | None = None
-        self.best_state = copy.deepcopy(net.state_dict())
+        self.best_state = copy.deepcopy(self.scored.state_dict())
         self.bad, self.history, self.last_loss = 0, [], float("nan")
         self.postfix: dict[str, str] = {}
         self.save_resume = save_resume
         self.bar = tqdm(total=total_steps, disable=not (d.main and opts.progress_bar),
                         desc="train", unit="step", dynamic_ncols=True)
 
+    @property
+    def scored(self) -> torch.nn.Module:
+        """What is validated and kept: the weight average when there is one, else the weights."""
+        return self.ema.module if self.ema is not None else self.net
+
     def validate(self, state: TrainState) -> bool:
         """Score the model; returns True when early stopping says stop."""
-        _sync_buffers(self.net, self.d)
-        m = evaluate(self.net, self.val, beam=self.opts.beam, device=self.d.device)
+        _sync_buffers(self.scored, self.d)
+        m = evaluate(self.scored, self.val, beam=self.opts.beam, device=self.d.device)
+        if self.ema is not None and self.opts.log_raw:  # the raw weights too, for comparison
+            _sync_buffers(self.net, self.d)
+            raw = evaluate(self.net, self.val, beam=self.opts.beam, device=self.d.device)
+            m["raw"] = {k: raw[k] for k in ("valid_rate", "canonical_rate", "nll")}
         m.update(step=state.step, epoch=state.epoch, elapsed_s=round(state.elapsed, 1),
                  train_loss=self.last_loss)
         self.history.append(m)
         if _better(m, self.best):
             self.best, self.bad = m, 0
-            self.best_state = copy.deepcopy(self.net.state_dict())
+            self.best_state = copy.deepcopy(self.scored.state_dict())
         else:
             self.bad += 1
         self.postfix = {"val": f"{m['valid_rate']:.3f}", "canon": f"{m['canonical_rate']:.3f}",
@@ -218,6 +265,8 @@ class _Loop:
         return self.d.any(self.bad >= self.opts.patience)
 
     def on_step(self, state: TrainState, loss: float) -> bool:
+        if self.ema is not None:
+            self.ema.update_parameters(self.net)
         self.last_loss = loss if math.isnan(self.last_loss) else 0.9 * self.last_loss + 0.1 * loss
         self.bar.update(1)
         if state.step % 10 == 0:
@@ -241,7 +290,7 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     """
     from torch.nn.parallel import DistributedDataParallel as DDP
 
-    net.to(d.device)
+    net.to(d.device, memory_format=torch.channels_last)  # NHWC convs: faster on CPU and GPU
     model = DDP(net) if d.world > 1 else net
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
@@ -255,6 +304,7 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
         from .checkpoint import save_checkpoint
         save_checkpoint(resume_path, net, extra={
             "optimizer": optimizer.state_dict(), "best_model": loop.best_state,
+            "ema": loop.ema.state_dict() if loop.ema is not None else None,
             "resume": {"epoch": state.epoch, "step": state.step, "elapsed": state.elapsed,
                        "scenes_seen": state.scenes_seen, "bad": loop.bad,
                        "best": loop.best, "history": loop.history}})
@@ -266,7 +316,7 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     while state.epoch < opts.epochs and not stopped:
         r = train_one_epoch(model, optimizer, train, state, batch_size=opts.batch_size,
                             lr=opts.lr, seed=opts.seed, augment=opts.augment, d=d,
-                            on_step=loop.on_step)
+                            on_step=loop.on_step, precision=opts.precision)
         stopped = r["stopped"]
         if not stopped:
             state.epoch += 1
@@ -294,6 +344,10 @@ def _restore(path: Path, net: GraspNet, optimizer: torch.optim.Optimizer, state:
     state.elapsed_before = r["elapsed"]
     loop.best, loop.bad, loop.history = r["best"], r["bad"], r["history"]
     loop.best_state = ckpt["best_model"]
+    if loop.ema is not None:
+        if not ckpt.get("ema"):
+            raise TrainError(f"{path}: was trained without --ema; use a new --run-dir")
+        loop.ema.load_state_dict(ckpt["ema"])
     loop.bar.update(state.step)
 
 

@@ -127,3 +127,41 @@ def test_encode_rejects_bad_tokens():
         with pytest.raises(VocabError):
             encode(bad)
     assert PAD_ID == 0
+
+
+def test_coordinate_planes_and_head_max_options():
+    from grasp_demo.model.backbone import coordinate_planes
+    x = torch.zeros(2, 3, 4, 5)
+    y = coordinate_planes(x)
+    assert y.shape == (2, 5, 4, 5)
+    assert y[0, 3, 0].tolist() == pytest.approx([-1, -0.5, 0, 0.5, 1])  # columns
+    assert y[1, 4, :, 2].tolist() == pytest.approx([-1, -1 / 3, 1 / 3, 1])  # rows
+    plain, rich = tiny_net(), tiny_net(coords=True, head_max=True)
+    first = lambda n: [m for m in n.backbone.modules() if isinstance(m, torch.nn.Conv2d)][0]  # noqa
+    assert first(plain).in_channels == 3 and first(rich).in_channels == 5
+    assert rich.head.proj[0].in_features == plain.head.proj[0].in_features + 16  # + C maxima
+    views, mask = torch.rand(2, 3, 1, 32, 32), torch.ones(2, 3, dtype=torch.bool)
+    tokens, index, weights = pack_targets(TARGETS)
+    _, loss = rich(views, mask, tokens, index, weights, torch.zeros(2, 6),
+                   torch.ones(2, 6, dtype=torch.bool))
+    loss.backward()
+    assert all(p.grad is not None for p in rich.parameters())
+    rich.eval()
+    with torch.no_grad():  # still independent of the view order
+        assert torch.allclose(rich.encode(views, mask), rich.encode(views[:, [2, 0, 1]], mask),
+                              atol=1e-6)
+    with pytest.raises(ConfigError):
+        GraspNetConfig.from_dict({**rich.config.to_dict(), "pool": "median"})
+    assert GraspNetConfig.from_dict(plain.config.to_dict()).coords is False
+
+
+def test_head_loads_checkpoints_written_before_the_head_class():
+    """Old checkpoints kept the head as one Sequential (pool, flatten, linear: "head.2.*")."""
+    net = tiny_net()
+    state = net.state_dict()
+    old = {(k.replace("head.proj.0.", "head.2.") if k.startswith("head.proj.0.") else k): v
+           for k, v in state.items()}
+    assert "head.2.weight" in old and "head.proj.0.weight" not in old
+    other = tiny_net(seed=1)
+    other.load_state_dict(old)
+    assert torch.equal(other.head.proj[0].weight, net.head.proj[0].weight)

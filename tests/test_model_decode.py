@@ -194,3 +194,21 @@ def test_vgg16_bn_loads_a_locally_saved_features_state_dict(tmp_path):
     assert load_backbone_weights(net.backbone, torch.load(path, weights_only=True)) == []
     got = net.backbone.state_dict()
     assert all(torch.equal(got[k], v) for k, v in ref.state_dict().items())
+
+
+def test_coordinate_planes_get_zero_weights_from_a_pretrained_first_conv(tmp_path):
+    """With --coords the loaded VGG computes what it did: the two extra planes start at zero."""
+    from torchvision.models import vgg11_bn
+
+    from grasp_demo.model.backbone import load_backbone_weights
+    torch.manual_seed(2)
+    ref = vgg11_bn(weights=None).features
+    net = tiny_net(backbone="vgg11_bn", coords=True, image_size=32)
+    assert load_backbone_weights(net.backbone, ref.state_dict(), extra_planes=2) == []
+    w = net.backbone.state_dict()["0.weight"]
+    assert w.shape[1] == 5 and torch.equal(w[:, :3], ref.state_dict()["0.weight"])
+    assert float(w[:, 3:].abs().max()) == 0
+    gray = tiny_net(backbone="vgg11_bn", coords=True, color="gray1", image_size=32)
+    load_backbone_weights(gray.backbone, ref.state_dict(), extra_planes=2)
+    g = gray.backbone.state_dict()["0.weight"]
+    assert g.shape[1] == 3 and torch.allclose(g[:, :1], ref.state_dict()["0.weight"].sum(1, True))

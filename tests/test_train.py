@@ -12,6 +12,7 @@ import pytest
 
 from grasp_demo.checkpoint import load_checkpoint, read_checkpoint
 from grasp_demo.evaluate import JSON_KEYS
+from grasp_demo.trainer import TrainError
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--backbone", "tiny", "--image-size", "32", "--embed-dim", "16", "--hidden-dim", "32",
@@ -59,6 +60,42 @@ def test_resume_continues_and_refuses_to_clobber(trained, tiny_dataset):
              "--run-dir", str(run), "--resume")
     assert r.returncode == 0, r.stderr
     assert read_checkpoint(trained)["metrics"]["steps"] == 6  # 4 before, one more epoch of 2
+
+
+def test_bf16_weight_average_and_new_model_options_train_and_resume(tiny_dataset, tmp_path):
+    out, run = tmp_path / "w" / "grasp_net.pt", tmp_path / "w" / "run"
+    flags = [*TINY, "--precision", "bf16", "--ema", "0.9", "--ema-log-raw", "--coords",
+             "--head-max", "--out", str(out), "--run-dir", str(run)]
+    r = _cli("train", "--data", str(tiny_dataset), *flags, "--epochs", "2")
+    assert r.returncode == 0, r.stderr
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["train"]["precision"] == "bf16" and cfg["train"]["ema"] == 0.9
+    assert cfg["model"]["coords"] is True and cfg["model"]["head_max"] is True
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert len(log) == 2 and all(set(h["raw"]) == {"valid_rate", "canonical_rate", "nll"}
+                                 for h in log)
+    assert read_checkpoint(run / "last.pt")["ema"]["n_averaged"] == 4
+    r = _cli("train", "--data", str(tiny_dataset), *flags, "--epochs", "3", "--resume")
+    assert r.returncode == 0, r.stderr
+    assert read_checkpoint(run / "last.pt")["ema"]["n_averaged"] == 6  # the average went on
+    ckpt = load_checkpoint(out)
+    assert ckpt.config.coords and ckpt.metrics["steps"] == 6
+    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--precision", "fp8",
+             "--out", str(tmp_path / "x.pt"))
+    assert r.returncode == 2 and "bf16" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_aug_key_value_sets_the_augmentation():
+    from grasp_demo.train import augment_config, get_args_parser
+    parse = lambda *a: get_args_parser().parse_args(["--generate", "10", *a])  # noqa: E731
+    cfg = augment_config(parse("--aug", "blur=0", "--aug", "noise=0.01", "--aug-scale", "0.02",
+                               "--aug", "shuffle_views=false"))
+    assert (cfg.blur, cfg.noise, cfg.scale, cfg.shuffle_views) == (0.0, 0.01, 0.02, False)
+    assert cfg.gamma == 0.35  # the rest keep their defaults
+    for bad, words in (("blurr=0", "KEY=VALUE"), ("blur", "KEY=VALUE"), ("noise=x", "float"),
+                       ("p_all_views=2", "between 0 and 1"), ("shuffle_views=maybe", "bool")):
+        with pytest.raises(TrainError, match=words):
+            augment_config(parse("--aug", bad))
 
 
 def test_bad_arguments_give_a_message(tiny_dataset, tmp_path):

@@ -23,6 +23,7 @@ class AugmentConfig:
     blur: float = 1.3            # Gaussian blur with sigma ~ U(0, blur) px, half of the views
     shift: float = 0.03          # translate by up to this fraction of the size
     scale: float = 0.06          # zoom by U(1 - s, 1 + s) (0.02 tried: docs/model.md)
+    hflip: float = 0.0           # mirror a view left-right with this probability (see geometric)
     p_all_views: float = 0.5     # else keep a random number 1..V of views
     shuffle_views: bool = True
 
@@ -60,8 +61,17 @@ def gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int = 3) -> torc
 
 
 def geometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torch.Tensor:
-    """Small random zoom and shift (camera jitter beyond the generator's): (N, 1, H, W)."""
+    """Small random zoom and shift (camera jitter beyond the generator's), and mirroring:
+    (N, 1, H, W).
+
+    A view mirrored left-right is a view of the scene mirrored in the plane x = 0 (the camera at
+    azimuth -phi, the light mirrored too). That scene has the same w, l, h, e and g, hence the
+    same label (§4), so mirroring any subset of a scene's views keeps the label exact.
+    """
     N = x.shape[0]
+    if cfg.hflip > 0:
+        flip = (torch.rand(N, generator=g) < cfg.hflip).view(N, 1, 1, 1)
+        x = torch.where(flip, x.flip(-1), x)
     s = _u(N, 1 - cfg.scale, 1 + cfg.scale, g)
     theta = torch.zeros(N, 2, 3)
     theta[:, 0, 0] = theta[:, 1, 1] = 1 / s

@@ -129,19 +129,40 @@ def build_backbone(name: str, in_channels: int = 3) -> nn.Sequential:
     return features
 
 
-def load_backbone_weights(features: nn.Sequential, state: dict[str, torch.Tensor]) -> list[str]:
+def coordinate_planes(x: torch.Tensor) -> torch.Tensor:
+    """x (N, C, H, W) -> (N, C + 2, H, W): the column and row coordinates in [-1, 1] appended.
+
+    CoordConv (Liu et al., 2018): convolutions are translation-equivariant, so without these a
+    feature cannot tell where in the view it fires, and where the table's edge or the wall lies
+    relative to the centred object is what e and g are.
+    """
+    N, _, H, W = x.shape
+    ys = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype).view(1, 1, H, 1)
+    xs = torch.linspace(-1.0, 1.0, W, device=x.device, dtype=x.dtype).view(1, 1, 1, W)
+    return torch.cat([x, xs.expand(N, 1, H, W), ys.expand(N, 1, H, W)], dim=1)
+
+
+def load_backbone_weights(features: nn.Sequential, state: dict[str, torch.Tensor],
+                          extra_planes: int = 0) -> list[str]:
     """Load a torchvision VGG state dict (full model or ``features.*`` only) into ``features``.
 
-    A 3-plane first conv is summed over its input planes when the backbone takes one plane (the
-    gray image is the mean of identical channels). Returns the keys of ``features`` left untouched;
-    raises ValueError when nothing matches or a shape disagrees.
+    A 3-plane first conv is summed over its input planes when the backbone takes one colour plane
+    (the gray image is the mean of identical channels); ``extra_planes`` input planes after the
+    colour ones (coordinates) get zero weights, so the loaded network computes what it did.
+    Returns the keys of ``features`` left untouched; raises ValueError when nothing matches or a
+    shape disagrees.
     """
     if any(k.startswith("features.") for k in state):
         state = {k[len("features."):]: v for k, v in state.items() if k.startswith("features.")}
     own = features.state_dict()
     first = next(k for k in own if k.endswith("weight"))
-    if first in state and own[first].shape[1] == 1 and state[first].shape[1] == 3:
-        state = dict(state, **{first: state[first].sum(dim=1, keepdim=True)})
+    if first in state and state[first].dim() == 4:
+        w = state[first]
+        if own[first].shape[1] - extra_planes == 1 and w.shape[1] == 3:
+            w = w.sum(dim=1, keepdim=True)
+        if extra_planes:
+            w = torch.cat([w, w.new_zeros(w.shape[0], extra_planes, *w.shape[2:])], dim=1)
+        state = dict(state, **{first: w})
     bad = [k for k in state if k in own and own[k].shape != state[k].shape]
     if bad or not any(k in own for k in state):
         raise ValueError(f"backbone weights do not fit this backbone (mismatched: {bad[:5]})")

@@ -31,6 +31,8 @@ class GraspNetConfig:
     image_size: int = 128            # views are resized to this square size
     pool: str = "max"                # view pooling: one of POOL_MODES
     head_grid: int = 2               # pooled map -> head_grid x head_grid average pool -> vector
+    head_max: bool = False           # also the spatial max of each channel of the pooled map
+    coords: bool = False             # append x, y coordinate planes to the backbone's input
     embed_dim: int = 128             # token embedding and image feature size
     hidden_dim: int = 256            # LSTM hidden size
     seed_mode: str = "input"         # "input": Show and Tell; "state": image sets (h0, c0)
@@ -51,8 +53,13 @@ class GraspNetConfig:
             raise ConfigError(f"the vocabulary must start with {DEFAULT_VOCAB[:3]}")
 
     @property
-    def in_channels(self) -> int:
+    def color_channels(self) -> int:
         return 1 if self.color == "gray1" else 3
+
+    @property
+    def in_channels(self) -> int:
+        """The backbone's input planes: the colour planes, then the coordinates if any."""
+        return self.color_channels + (2 if self.coords else 0)
 
     def preprocessing(self) -> dict:
         """How raw views become model input; stored in checkpoints for the app and the CLIs."""
@@ -71,5 +78,6 @@ class GraspNetConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "GraspNetConfig":
         known = {f.name for f in fields(cls)}
-        d = {"aux_weight": 0.0, "merge": False, **d}  # configs saved before these options
+        d = {"aux_weight": 0.0, "merge": False, "head_max": False, "coords": False,
+             **d}  # saved before these
         return cls(**{k: v for k, v in d.items() if k in known})

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .backbone import build_backbone, make_color, out_channels
+from .backbone import build_backbone, coordinate_planes, make_color, out_channels
 from .config import GraspNetConfig
 from .geometry import N_TARGETS, geometry_loss
 from .pooling import ViewPool
@@ -72,6 +72,38 @@ class Decoder(nn.Module):
         return F.log_softmax(logits, dim=-1), state
 
 
+class Head(nn.Module):
+    """Pooled map (B, C, h, w) -> image feature (B, E).
+
+    The map is average-pooled to a coarse G x G layout; with ``head_max`` the spatial maximum of
+    every channel is appended (whether a feature fires anywhere, however small the region: a
+    small object fills a fraction of one cell and an average dilutes it). Then linear, ReLU,
+    dropout.
+    """
+
+    def __init__(self, channels: int, config: GraspNetConfig) -> None:
+        super().__init__()
+        g = config.head_grid
+        self.grid = nn.AdaptiveAvgPool2d(g)
+        self.max = nn.AdaptiveMaxPool2d(1) if config.head_max else None
+        n_in = channels * (g * g + (1 if config.head_max else 0))
+        self.proj = nn.Sequential(nn.Linear(n_in, config.embed_dim), nn.ReLU(inplace=True),
+                                  nn.Dropout(config.dropout))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints written before this class held the head as one Sequential ("head.2.*")
+        for k in ("weight", "bias"):
+            if f"{prefix}2.{k}" in state_dict:
+                state_dict[f"{prefix}proj.0.{k}"] = state_dict.pop(f"{prefix}2.{k}")
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        parts = [self.grid(x).flatten(1)]
+        if self.max is not None:
+            parts.append(self.max(x).flatten(1))
+        return self.proj(torch.cat(parts, dim=1))
+
+
 class GraspNet(nn.Module):
     """Reads 1..12 gray views of one object and writes its grasp strategy as tokens.
 
@@ -86,10 +118,7 @@ class GraspNet(nn.Module):
                                 config.color_hidden)
         self.backbone = build_backbone(config.backbone, config.in_channels)
         self.pool = ViewPool(config.pool)
-        C, g = out_channels(self.backbone), config.head_grid
-        self.head = nn.Sequential(nn.AdaptiveAvgPool2d(g), nn.Flatten(),
-                                  nn.Linear(C * g * g, config.embed_dim), nn.ReLU(inplace=True),
-                                  nn.Dropout(config.dropout))
+        self.head = Head(out_channels(self.backbone), config)
         self.decoder = Decoder(config)
         # Auxiliary head: the scene's w, l, h, e, g from the pooled feature (training signal only).
         self.geometry = nn.Linear(config.embed_dim, N_TARGETS) if config.aux_weight > 0 else None
@@ -110,6 +139,8 @@ class GraspNet(nn.Module):
         B, V = mask.shape
         x = views[mask]  # (N, 1, H, W), N real views
         x = self.color(x)  # (N, 3 or 1, H, W), normalised
+        if self.config.coords:
+            x = coordinate_planes(x)  # (N, +2, H, W)
         f = self.backbone(x)  # (N, C, h, w)
         out = f.new_zeros((B, V) + f.shape[1:])
         out[mask] = f

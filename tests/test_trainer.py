@@ -1,0 +1,48 @@
+"""The training loop's options: bf16 autocast, channels-last, the weight average (EMA)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from grasp_demo.trainer import FitOptions, TrainError, autocast, fit, make_ema
+from model_support import synthetic_scenes, tiny_net
+
+
+def test_ema_ramps_up_and_averages_weights_and_batchnorm_statistics():
+    net = tiny_net()
+    ema = make_ema(net, decay=0.5)
+    ema.update_parameters(net)  # the first update copies
+    w0 = net.head.proj[0].weight.detach().clone()
+    bn = next(m for m in net.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    with torch.no_grad():
+        net.head.proj[0].weight.add_(1.0)
+        bn.running_mean.fill_(2.0)
+    ema.update_parameters(net)  # n = 1: decay min(0.5, 2 / 11)
+    k = 2 / 11
+    assert torch.allclose(ema.module.head.proj[0].weight, w0 + (1 - k), atol=1e-6)
+    ema_bn = next(m for m in ema.module.modules() if isinstance(m, torch.nn.BatchNorm2d))
+    assert torch.allclose(ema_bn.running_mean, torch.full_like(ema_bn.running_mean, 2 * (1 - k)))
+    assert not any(p.requires_grad for p in ema.module.parameters())
+
+
+def test_unknown_precision_is_refused():
+    with pytest.raises(TrainError, match="fp32"):
+        autocast(torch.device("cpu"), "fp8")
+
+
+def test_fit_in_bf16_with_a_weight_average_learns_and_keeps_the_average():
+    train, val = synthetic_scenes(48), synthetic_scenes(12, seed=1)
+    net = tiny_net(coords=True, head_max=True)
+    opts = FitOptions(epochs=12, batch_size=8, lr=3e-3, eval_every=0, patience=100,
+                      augment=None, progress_bar=False, precision="bf16", ema=0.8, log_raw=True)
+    result = fit(net, train, val, opts)
+    hist = result["history"]
+    assert len(hist) == 12 and all("raw" in h for h in hist)
+    assert result["best"]["valid_rate"] >= 0.75  # the label is a bright bar's row: easy
+    assert hist[-1]["nll"] < hist[0]["nll"]
+    conv = next(m for m in net.modules() if isinstance(m, torch.nn.Conv2d))
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last)
+    from grasp_demo.evaluate import evaluate
+    again = evaluate(net, val)  # fit left the best weight average in the net
+    assert again["valid_rate"] == result["best"]["valid_rate"]
