@@ -60,10 +60,11 @@ def load_data(args: argparse.Namespace, size: int, progress: bool
         train = load_scene_set(args.data, size)
         recipe = {"source": "data", "path": str(args.data), "n": len(train)}
     else:
-        train = generated_scene_set(args.generate, args.seed, balanced=args.balanced, **gen)
+        train = generated_scene_set(args.generate, args.seed, balanced=args.balanced,
+                                    margins=args.margins, **gen)
         recipe = {"source": "generate", "n": args.generate, "seed": args.seed,
                   "n_views": args.n_views, "size": size, "families": fam, "jitter": args.jitter,
-                  "balanced": args.balanced, "margins": False}
+                  "balanced": args.balanced, "margins": args.margins}
     if args.val_data:
         val = load_scene_set(args.val_data, size)
         recipe["val"] = {"source": "data", "path": str(args.val_data), "n": len(val)}
@@ -101,6 +102,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--families", metavar="a,b,...", help="shape families to generate (default all)")
     a("--jitter", action="store_true", help="jitter the cameras of generated scenes (§3)")
     a("--balanced", action="store_true", help="balance the canonical strategies when generating")
+    a("--margins", action="store_true",
+      help="leave scenes within the spec's margins (§4) out of the generated training data")
     a("--n-views", type=int, default=6, help="views per generated scene (default 6)")
     a("--workers", type=int, default=2, help="generator worker processes (default 2)")
     a("--backbone", default="compact", help="compact | tiny | vgg11_bn | vgg16_bn")

@@ -149,3 +149,17 @@ def test_fine_tune_on_corrections(trained, tmp_path):
     assert set(metrics) >= {"before", "after", "examples_exact"}
     assert load_checkpoint(path).data_recipe["source"] == "fine_tune"
     assert load_checkpoint(path).config == load_checkpoint(trained).config
+
+
+def test_margins_flag_leaves_in_margin_scenes_out_of_generated_training_data():
+    import torch
+
+    from grasp_demo.train import generated_scene_set, get_args_parser, load_data
+    args = get_args_parser().parse_args(["--generate", "6", "--margins", "--val-n", "2",
+                                         "--workers", "1", "--seed", "3"])
+    train, _, recipe = load_data(args, 32, progress=False)
+    assert recipe["margins"] is True and recipe["n_train"] == 6
+    same = generated_scene_set(6, 3, size=32, margins=True, workers=1, progress=False)
+    plain = generated_scene_set(6, 3, size=32, margins=False, workers=1, progress=False)
+    assert torch.equal(train.views, same.views) and train.valids == same.valids
+    assert train.valids != plain.valids  # seed 3 draws in-margin scenes that --margins skips
