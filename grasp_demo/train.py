@@ -164,8 +164,7 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               seed_mode=args.seed_mode, image_size=args.image_size,
                               embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
                               head_grid=args.head_grid, head_max=args.head_max,
-                              coords=args.coords,
-                              freeze_backbone=args.freeze_backbone,
+                              coords=args.coords, freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, merge=not args.no_merge)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None
