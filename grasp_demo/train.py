@@ -292,6 +292,8 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads or max(1, (os.cpu_count() or 1) // local))
     try:
         metrics = run(args, d)
+        if d.world > 1:  # leave together: rank 0 still saves while the others are done, and a
+            dist.barrier()  # gloo rank tearing down early can abort its peer (SIGABRT at exit)
     except (TrainError, DatasetError, CheckpointError, ValueError) as exc:
         print(f"python -m grasp_demo train: error: {exc}", file=sys.stderr)
         return 2
