@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from grasp_demo.model import GraspNetConfig, ViewPool, pack_targets, scene_targets
-from grasp_demo.model.backbone import PseudoColor, build_backbone, make_layers, out_channels
+from grasp_demo.model.backbone import (PseudoColor, TableLookup, build_backbone, make_layers,
+                                       out_channels)
 from grasp_demo.model.config import ConfigError
 from grasp_demo.model.vocab import BOS_ID, EOS_ID, PAD_ID, MAX_STEPS, VocabError, encode
 from model_support import tiny_net
@@ -66,6 +67,22 @@ def test_pseudocolor_starts_close_to_copying_gray():
     assert (rgb - x).abs().max().item() < 0.08
     rgb.sum().backward()
     assert stage.expand.weight.grad.abs().sum() > 0 and stage.mix.weight.grad.abs().sum() > 0
+
+def test_table_lookup_matches_indexing_values_and_gradients():
+    g = torch.Generator().manual_seed(0)
+    table = torch.randn(256, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    idx = torch.randint(0, 256, (4, 9, 7), generator=g)
+    idx[0, 0, :3] = 17  # repeated levels: their gradients must add up
+    out = TableLookup.apply(table, idx)
+    ref = table.t()[:, idx].transpose(0, 1)  # plain indexing, autograd's own backward
+    assert out.shape == ref.shape == (4, 3, 9, 7) and torch.equal(out, ref)
+    assert out.is_contiguous(memory_format=torch.channels_last)
+    up = torch.randn(out.shape, generator=g, dtype=torch.float64)
+    (got,) = torch.autograd.grad(out, table, up)
+    (want,) = torch.autograd.grad(ref, table, up)
+    assert torch.allclose(got, want) and got[17].abs().sum() > 0
+    assert torch.autograd.gradcheck(lambda t: TableLookup.apply(t, idx), (table,))
+
 
 
 def test_builder_takes_input_channels_and_strides():

@@ -6,6 +6,7 @@ from abc import ABC, abstractmethod
 from typing import Union
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 # Compact cfgs: "S<n>" is a stride-2 3x3 conv (a cheap stem at 128 px), ints are 3x3 convs with
@@ -45,7 +46,34 @@ class InputStage(nn.Module, ABC):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         idx = (x[:, 0] * (LEVELS - 1)).round().long().clamp(0, LEVELS - 1)  # (N, H, W)
-        return self.table().t()[:, idx].transpose(0, 1)  # (C, N, H, W) -> (N, C, H, W)
+        return TableLookup.apply(self.table(), idx)  # (N, C, H, W), channels-last
+
+
+class TableLookup(torch.autograd.Function):
+    """out[n, c, y, x] = table[idx[n, y, x], c], with a histogram for the table's gradient.
+
+    The forward is ``F.embedding`` (its (N, H, W, C) result, seen as (N, C, H, W), is already in
+    the channels-last layout the backbone keeps). Autograd's backward of an indexing op is an
+    accumulating scatter of every pixel into 256 rows, which on CPU serialises on the collisions;
+    the gradient of each table entry is just the sum of the output gradient over the pixels at that
+    level, which ``torch.bincount`` with weights computes in one linear pass per channel (about
+    4x faster for a training batch of 150 views, ``benchmarks/bench_train.py``).
+    """
+
+    @staticmethod
+    def forward(ctx, table: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(idx)
+        ctx.levels = table.shape[0]
+        return F.embedding(idx, table).permute(0, 3, 1, 2)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
+        (idx,) = ctx.saved_tensors
+        flat = idx.reshape(-1)
+        g = grad.permute(0, 2, 3, 1).reshape(-1, grad.shape[1]).float()  # (pixels, C)
+        cols = [torch.bincount(flat, weights=g[:, c], minlength=ctx.levels)
+                for c in range(g.shape[1])]
+        return torch.stack(cols, dim=1).to(grad.dtype), None
 
 
 class PseudoColor(InputStage):
