@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from pathlib import Path
 
 import gradio as gr
 import pytest
@@ -79,6 +80,12 @@ def test_failure_after_saving_removes_the_new_weights(ctx, monkeypatch) -> None:
     def boom(*a, **k):
         raise OSError("database is locked")
     monkeypatch.setattr(ctx.registry, "register", boom)
+    unlink = Path.unlink
+
+    def slow_unlink(self, *a, **k):  # the file must be gone before the job reads as finished
+        time.sleep(0.5)
+        return unlink(self, *a, **k)
+    monkeypatch.setattr(Path, "unlink", slow_unlink)
     A.retrain(ctx, None, "admin", **TINY)
     s = _wait(ctx)
     assert s["state"] == "failed" and "database is locked" in s["line"]

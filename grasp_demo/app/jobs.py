@@ -108,6 +108,12 @@ def _update(store: Store, job_id: int, **fields) -> str:
         return con.execute("SELECT state FROM jobs WHERE id = ?", (job_id,)).fetchone()["state"]
 
 
+def _discard(path: Path | None) -> None:
+    """Remove a job's unregistered weights file, if it got as far as writing one."""
+    if path is not None:
+        path.unlink(missing_ok=True)
+
+
 class Retrainer:
     """Starts, runs and cancels retraining jobs for one app."""
 
@@ -160,14 +166,13 @@ class Retrainer:
                     message=f"new model registered as version {result['version']}; promote it "
                             "to use it")
         except Cancelled:
+            _discard(out)  # before the final state: whoever sees it finished sees it clean
             _update(self.store, job_id, state="cancelled", finished=time.time(),
                     message="cancelled by an admin; the active model was not changed")
         except Exception as exc:  # report any failure in the UI; the active model is untouched
+            _discard(out)
             _update(self.store, job_id, state="failed", finished=time.time(),
                     message=f"{type(exc).__name__}: {exc}; the active model was not changed")
-        finally:
-            if out is not None and job_row(self.store, job_id)["state"] != "succeeded":
-                out.unlink(missing_ok=True)
 
     def _progress(self, job_id: int, steps_per_epoch: int, params: RetrainParams):
         last = [0.0]
