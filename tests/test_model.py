@@ -68,6 +68,7 @@ def test_pseudocolor_starts_close_to_copying_gray():
     rgb.sum().backward()
     assert stage.expand.weight.grad.abs().sum() > 0 and stage.mix.weight.grad.abs().sum() > 0
 
+
 def test_table_lookup_matches_indexing_values_and_gradients():
     g = torch.Generator().manual_seed(0)
     table = torch.randn(256, 3, generator=g, dtype=torch.float64, requires_grad=True)
@@ -82,7 +83,6 @@ def test_table_lookup_matches_indexing_values_and_gradients():
     (want,) = torch.autograd.grad(ref, table, up)
     assert torch.allclose(got, want) and got[17].abs().sum() > 0
     assert torch.autograd.gradcheck(lambda t: TableLookup.apply(t, idx), (table,))
-
 
 
 def test_builder_takes_input_channels_and_strides():

@@ -56,8 +56,8 @@ class TableLookup(torch.autograd.Function):
     the channels-last layout the backbone keeps). Autograd's backward of an indexing op is an
     accumulating scatter of every pixel into 256 rows, which on CPU serialises on the collisions;
     the gradient of each table entry is just the sum of the output gradient over the pixels at that
-    level, which ``torch.bincount`` with weights computes in one linear pass per channel (about
-    4x faster for a training batch of 150 views, ``benchmarks/bench_train.py``).
+    level, which ``torch.bincount`` with weights computes in one linear pass per channel (the
+    whole bf16 training step got 1.22x faster, ``benchmarks/bench_train.py``; docs/model.md).
     """
 
     @staticmethod
@@ -70,10 +70,10 @@ class TableLookup(torch.autograd.Function):
     def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, None]:
         (idx,) = ctx.saved_tensors
         flat = idx.reshape(-1)
-        g = grad.permute(0, 2, 3, 1).reshape(-1, grad.shape[1]).float()  # (pixels, C)
+        g = grad.permute(0, 2, 3, 1).reshape(-1, grad.shape[1])  # (pixels, C)
         cols = [torch.bincount(flat, weights=g[:, c], minlength=ctx.levels)
                 for c in range(g.shape[1])]
-        return torch.stack(cols, dim=1).to(grad.dtype), None
+        return torch.stack(cols, dim=1).to(grad.dtype), None  # bincount gives f64 for bf16
 
 
 class PseudoColor(InputStage):
