@@ -106,7 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="leave scenes within the spec's margins (§4) out of the generated training data")
     a("--n-views", type=int, default=6, help="views per generated scene (default 6)")
     a("--workers", type=int, default=2, help="generator worker processes (default 2)")
-    a("--backbone", default="compact", help="compact | deep | tiny | vgg11_bn | vgg16_bn")
+    a("--backbone", default="compact", help="compact | deep | fine | tiny | vgg11_bn | vgg16_bn")
     a("--backbone-weights", metavar="PATH", help="local torchvision VGG state dict (no downloads)")
     a("--freeze-backbone", action="store_true", help="train everything but the backbone")
     a("--color", default="learned", help="learned | replicate | gray1 (default learned)")

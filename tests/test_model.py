@@ -88,7 +88,12 @@ def test_table_lookup_matches_indexing_values_and_gradients():
 def test_builder_takes_input_channels_and_strides():
     f = make_layers(["S8", "M", 16], in_channels=1)
     assert f(torch.rand(2, 1, 32, 32)).shape == (2, 16, 8, 8) and out_channels(f) == 16
-    assert build_backbone("compact")(torch.rand(1, 3, 128, 128)).shape == (1, 256, 8, 8)
+    for name in ("compact", "deep", "fine"):
+        assert build_backbone(name)(torch.rand(1, 3, 128, 128)).shape == (1, 256, 8, 8)
+    for name, widths in (("deep", [32, 64, 64, 128, 128, 256, 256]),
+                         ("fine", [32, 32, 64, 64, 128, 128, 256, 256])):
+        convs = [m for m in build_backbone(name).modules() if isinstance(m, torch.nn.Conv2d)]
+        assert [c.out_channels for c in convs] == widths
 
 
 def test_config_errors_list_the_choices():

@@ -14,10 +14,12 @@ from torch import nn
 # with about 0.1 GMAC a view, so six views take under 10 ms on two CPU threads and training sees
 # about 200 views/s; "deep" adds a second conv at 32 x 32 and at 8 x 8 (receptive field 128 px,
 # 0.17 GMAC a view; in bf16 training about as fast as "compact", whose step is bound by memory
-# traffic rather than arithmetic); "tiny" is for tests.
+# traffic rather than arithmetic); "fine" also has a second conv at 64 x 64, before the first
+# pooling (finer detail of small objects, about 0.2 GMAC a view); "tiny" is for tests.
 CFGS: dict[str, list[Union[str, int]]] = {
     "compact": ["S32", "M", 64, "M", 128, 128, "M", 256],
     "deep": ["S32", "M", 64, 64, "M", 128, 128, "M", 256, 256],
+    "fine": ["S32", 32, "M", 64, 64, "M", 128, 128, "M", 256, 256],
     "tiny": ["S8", "M", 16, "M", 16],
 }
 

@@ -6,7 +6,7 @@ from dataclasses import asdict, dataclass, field, fields
 
 from .vocab import DEFAULT_VOCAB
 
-BACKBONES = ("compact", "deep", "tiny", "vgg11_bn", "vgg16_bn")
+BACKBONES = ("compact", "deep", "fine", "tiny", "vgg11_bn", "vgg16_bn")
 COLOR_MODES = ("learned", "replicate", "gray1")
 POOL_MODES = ("max", "mean")
 SEED_MODES = ("input", "state")
