@@ -124,6 +124,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="also feed the spatial max of each pooled channel to the head (default off)")
     a("--aux-weight", type=float, default=0.5,
       help="weight of the auxiliary w/l/h/e/g regression loss; 0 switches it off (default 0.5)")
+    a("--predicate-weight", type=float, default=0.0,
+      help="weight of the auxiliary loss on the comparisons of the spec's rules (h >= H, "
+           "w > A, ...) on every scene; 0 switches it off (default 0)")
     a("--epochs", type=int, default=30, help="passes over the training set (default 30)")
     a("--batch-size", type=int, default=32, help="scenes per step and process (default 32)")
     a("--lr", type=float, default=2e-3, help="peak learning rate, AdamW (default 2e-3)")
@@ -165,7 +168,8 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
                               head_grid=args.head_grid, head_max=args.head_max,
                               coords=args.coords, freeze_backbone=args.freeze_backbone,
-                              aux_weight=args.aux_weight, merge=not args.no_merge)
+                              aux_weight=args.aux_weight, predicate_weight=args.predicate_weight,
+                              merge=not args.no_merge)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -56,6 +58,39 @@ def test_geometry_targets_round_trip():
     back = decode_geometry(z)[0]
     assert back["w"] == pytest.approx(0.05) and back["g"] == pytest.approx(0.07)
     assert encode_scene(None)[1] == [False] * 6
+
+
+def test_predicate_targets_follow_the_rules_of_section_4():
+    from grasp_demo.model.geometry import PREDICATES, encode_scene, predicate_targets
+    from grasp_demo.spec import K
+    scenes = [{"w": 0.04, "l": 0.045, "h": 0.058, "e": 0.25, "g": 0.1},  # small, tall-ish, wall
+              {"w": 0.2, "l": 0.3, "h": 0.02, "e": 0.1, "g": None}, None]  # wide flat, unknown
+    rows = [encode_scene(s) for s in scenes]
+    soft, ok = predicate_targets(torch.tensor([r[0] for r in rows]),
+                                 torch.tensor([r[1] for r in rows]))
+    at = {p: i for i, p in enumerate(PREDICATES)}
+    assert soft.shape == ok.shape == (3, len(PREDICATES))
+    assert ok[:2].all() and not ok[2].any()
+    assert soft[0, at[("h", K.H)]] > 0.99 and soft[1, at[("h", K.H)]] < 0.01
+    assert soft[0, at[("w", K.A)]] < 0.01 and soft[1, at[("w", K.A)]] > 0.99
+    assert soft[0, at[("l", K.SMALL)]] == pytest.approx(torch.sigmoid(torch.tensor(
+        math.log(0.9) / 0.03)).item(), abs=1e-4)  # 10 % below the threshold
+    assert soft[0, at[("h/w", K.RATIO)]] < 0.5 < soft[0, at[("h", K.SMALL)]]  # 0.058 < 1.5 * 0.04
+    assert soft[0, at[("g", K.D)]] < 0.01 and soft[1, at[("g", K.D)]] == 1.0  # no wall: none near
+
+
+def test_predicate_loss_is_part_of_the_loss_and_trains_its_head():
+    views, mask = torch.rand(2, 2, 1, 32, 32), torch.ones(2, 2, dtype=torch.bool)
+    tokens, index, weights = pack_targets(TARGETS)
+    dims, known = torch.zeros(2, 6), torch.ones(2, 6, dtype=torch.bool)
+    losses = []
+    for w in (0.0, 1.0):
+        net = tiny_net(predicate_weight=w).eval()
+        _, loss = net(views, mask, tokens, index, weights, dims, known)
+        losses.append(loss)
+    assert (tiny_net().predicates is None) and losses[1].item() > losses[0].item()
+    losses[1].backward()
+    assert net.predicates.weight.grad.abs().sum() > 0
 
 
 def test_pseudocolor_starts_close_to_copying_gray():

@@ -41,6 +41,7 @@ class GraspNetConfig:
     freeze_backbone: bool = False
     max_views: int = 12
     aux_weight: float = 0.5          # weight of the auxiliary geometry loss (0: no geometry head)
+    predicate_weight: float = 0.0    # weight of the auxiliary loss on §4's comparisons (0: none)
     vocab: tuple[str, ...] = field(default_factory=lambda: DEFAULT_VOCAB)
 
     def __post_init__(self) -> None:

@@ -12,10 +12,21 @@ import math
 import torch
 import torch.nn.functional as F
 
-from ..spec import RANGES
+from ..spec import RANGES, K
 
 KEYS = ("w", "l", "h", "e", "g")
 N_TARGETS = 6  # log w, log l, log h, log e, wall present, log g
+_COLUMN = {"w": 0, "l": 1, "h": 2, "e": 3, "g": 5}  # where each quantity sits in the targets
+
+# The comparisons that §4's rules make, as (quantity, threshold): each is learned as a soft
+# binary target sigmoid(log(x / threshold) / PREDICATE_TAU), on every scene whose quantity is
+# known, whether or not that comparison decides the scene's label. "h/w" is h against RATIO * w;
+# "g" is "no wall within D" (1 where the scene has no wall).
+PREDICATES: tuple[tuple[str, float], ...] = (
+    ("h", K.H), ("w", K.A), ("h", K.LOW), ("e", K.D), ("g", K.D), ("l", K.SMALL),
+    ("h", K.SMALL), ("h", K.TALL), ("h/w", K.RATIO), ("h", 2 * K.A), ("l", K.FLIP_L))
+N_PREDICATES = len(PREDICATES)
+PREDICATE_TAU = 0.03  # a quantity 10 % (the spec's margin) past its threshold has target 0.96
 
 
 def _norm(key: str, value: float) -> float:
@@ -47,6 +58,36 @@ def geometry_loss(pred: torch.Tensor, target: torch.Tensor, known: torch.Tensor)
     wall_known = known[:, 4].float()
     return (l1 * m).sum() / m.sum().clamp(min=1) + (bce * wall_known).sum() / wall_known.sum().clamp(
         min=1)
+
+
+def _log_value(key: str, z: torch.Tensor) -> torch.Tensor:
+    lo, hi = (math.log(v) for v in RANGES[key])
+    return z * (hi - lo) / 2 + (lo + hi) / 2
+
+
+def predicate_targets(target: torch.Tensor, known: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Geometry targets (B, 6), known (B, 6) -> soft predicate targets (B, P) and known (B, P)."""
+    logs = {k: _log_value(k, target[:, c]) for k, c in _COLUMN.items()}
+    logs["h/w"] = logs["h"] - logs["w"]
+    ok = {k: known[:, c] for k, c in _COLUMN.items()}
+    ok["h/w"] = ok["h"] & ok["w"]
+    ok["g"] = known[:, 4]  # whether the scene says if it has a wall
+    soft = torch.sigmoid(torch.stack([(logs[k] - math.log(t)) / PREDICATE_TAU
+                                      for k, t in PREDICATES], dim=1))
+    wall = target[:, 4]
+    g = PREDICATES.index(("g", K.D))
+    soft[:, g] = 1 - wall * (1 - soft[:, g])
+    return soft, torch.stack([ok[k] for k, _ in PREDICATES], dim=1)
+
+
+def predicate_loss(logits: torch.Tensor, target: torch.Tensor, known: torch.Tensor
+                   ) -> torch.Tensor:
+    """logits (B, P) of the §4 comparisons -> scalar: mean BCE against their soft targets."""
+    soft, ok = predicate_targets(target, known)
+    bce = F.binary_cross_entropy_with_logits(logits, soft, reduction="none")
+    m = ok.float()
+    return (bce * m).sum() / m.sum().clamp(min=1)
 
 
 def decode_geometry(pred: torch.Tensor) -> list[dict]:

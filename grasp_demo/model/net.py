@@ -8,7 +8,7 @@ from torch import nn
 
 from .backbone import build_backbone, coordinate_planes, make_color, out_channels
 from .config import GraspNetConfig
-from .geometry import N_TARGETS, geometry_loss
+from .geometry import N_PREDICATES, N_TARGETS, geometry_loss, predicate_loss
 from .pooling import ViewPool
 from .vocab import PAD_ID, constrain
 
@@ -122,6 +122,9 @@ class GraspNet(nn.Module):
         self.decoder = Decoder(config)
         # Auxiliary head: the scene's w, l, h, e, g from the pooled feature (training signal only).
         self.geometry = nn.Linear(config.embed_dim, N_TARGETS) if config.aux_weight > 0 else None
+        # And one for the comparisons of §4's rules (h >= H, w > A, ...), also training only.
+        self.predicates = (nn.Linear(config.embed_dim, N_PREDICATES)
+                           if config.predicate_weight > 0 else None)
         if config.freeze_backbone:
             self.backbone.requires_grad_(False)
 
@@ -169,7 +172,8 @@ class GraspNet(nn.Module):
         Returns:
             logits (R, T-1, V) predicting tokens[:, 1:]; loss = sum over rows of weight x sequence
             NLL (nats, padding ignored), divided by B: the expected NLL per scene; plus
-            aux_weight x the geometry loss when targets are given.
+            aux_weight x the geometry loss and predicate_weight x the predicate loss when
+            targets are given.
         """
         B = mask.shape[0]
         img = self.encode(views, mask)  # (B, E)
@@ -182,6 +186,9 @@ class GraspNet(nn.Module):
         if self.geometry is not None and dims is not None:
             loss = loss + self.config.aux_weight * geometry_loss(self.geometry(img), dims,
                                                                  dims_known)
+        if self.predicates is not None and dims is not None:
+            loss = loss + self.config.predicate_weight * predicate_loss(self.predicates(img), dims,
+                                                                        dims_known)
         return logits, loss
 
 
