@@ -20,6 +20,7 @@ import torch.distributed as dist
 
 from .model import AugmentConfig, GraspNet, GraspNetConfig
 from .model.batch import SceneSet
+from .model.config import BACKBONES
 from .trainer import (PRECISIONS, Dist, FitOptions, TrainError, TrainState, fit,  # noqa: F401
                       fit_markov, init_distributed, train_one_epoch)
 
@@ -106,7 +107,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="leave scenes within the spec's margins (§4) out of the generated training data")
     a("--n-views", type=int, default=6, help="views per generated scene (default 6)")
     a("--workers", type=int, default=2, help="generator worker processes (default 2)")
-    a("--backbone", default="compact", help="compact | deep | fine | tiny | vgg11_bn | vgg16_bn")
+    a("--backbone", default="compact", help=" | ".join(BACKBONES) + " (default compact)")
     a("--backbone-weights", metavar="PATH", help="local torchvision VGG state dict (no downloads)")
     a("--freeze-backbone", action="store_true", help="train everything but the backbone")
     a("--color", default="learned", help="learned | replicate | gray1 (default learned)")

@@ -34,9 +34,14 @@ def _norm(key: str, value: float) -> float:
     return (math.log(max(value, 1e-6)) - (lo + hi) / 2) / ((hi - lo) / 2)
 
 
-def _denorm(key: str, z: torch.Tensor) -> torch.Tensor:
+def _log_value(key: str, z: torch.Tensor) -> torch.Tensor:
+    """The inverse of ``_norm`` up to the log: standardised z -> log of the value in metres."""
     lo, hi = (math.log(v) for v in RANGES[key])
-    return torch.exp(z * (hi - lo) / 2 + (lo + hi) / 2)
+    return z * (hi - lo) / 2 + (lo + hi) / 2
+
+
+def _denorm(key: str, z: torch.Tensor) -> torch.Tensor:
+    return torch.exp(_log_value(key, z))
 
 
 def encode_scene(scene: dict | None) -> tuple[list[float], list[bool]]:
@@ -58,11 +63,6 @@ def geometry_loss(pred: torch.Tensor, target: torch.Tensor, known: torch.Tensor)
     wall_known = known[:, 4].float()
     return (l1 * m).sum() / m.sum().clamp(min=1) + (bce * wall_known).sum() / wall_known.sum().clamp(
         min=1)
-
-
-def _log_value(key: str, z: torch.Tensor) -> torch.Tensor:
-    lo, hi = (math.log(v) for v in RANGES[key])
-    return z * (hi - lo) / 2 + (lo + hi) / 2
 
 
 def predicate_targets(target: torch.Tensor, known: torch.Tensor
