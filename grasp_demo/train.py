@@ -121,6 +121,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--head-grid", type=int, default=2, help="pooled map is averaged to GxG (default 2)")
     a("--coords", action="store_true",
       help="append x, y coordinate planes to the backbone's input (CoordConv; default off)")
+    a("--fovea", type=int, default=0, metavar="PX",
+      help="also read the centred PX x PX crop of each view at full resolution with a second "
+           "backbone (a compact cfg without its stem's stride; default 0: off)")
+    a("--context-size", type=int, default=0, metavar="PX",
+      help="resize the whole view to PX for the main backbone (default 0: --image-size)")
     a("--head-max", action="store_true",
       help="also feed the spatial max of each pooled channel to the head (default off)")
     a("--aux-weight", type=float, default=0.5,
@@ -168,7 +173,9 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               seed_mode=args.seed_mode, image_size=args.image_size,
                               embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
                               head_grid=args.head_grid, head_max=args.head_max,
-                              coords=args.coords, freeze_backbone=args.freeze_backbone,
+                              coords=args.coords, fovea=args.fovea,
+                              context_size=args.context_size,
+                              freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, predicate_weight=args.predicate_weight,
                               merge=not args.no_merge)
     except ConfigError as exc:

@@ -12,7 +12,7 @@ from grasp_demo.model.backbone import (PseudoColor, TableLookup, build_backbone,
                                        out_channels)
 from grasp_demo.model.config import ConfigError
 from grasp_demo.model.vocab import BOS_ID, EOS_ID, PAD_ID, MAX_STEPS, VocabError, encode
-from model_support import tiny_net
+from model_support import tiny_config, tiny_net
 
 TARGETS = [scene_targets(["reach:top", "close:power"], None),
            scene_targets(None, {"reach:top slide:edge edge-grasp": 0.75,
@@ -32,7 +32,7 @@ def test_forward_shapes_and_loss(color, pool, seed_mode, merge):
     logits, loss = net(views, mask, tokens, index, weights, dims, known)
     assert logits.shape == (3, MAX_STEPS, 12)
     assert torch.isfinite(loss) and loss.item() > 0
-    maps = net.view_features(views, mask)
+    (maps,) = net.view_features(views, mask)  # one stream without a fovea
     assert maps.shape[:2] == (2, 4) and bool((maps[1, 2:] == 0).all())
     loss.backward()
     assert all(p.grad is not None for p in net.parameters() if p.requires_grad)
@@ -129,6 +129,42 @@ def test_builder_takes_input_channels_and_strides():
                          ("fine", [32, 32, 64, 64, 128, 128, 256, 256])):
         convs = [m for m in build_backbone(name).modules() if isinstance(m, torch.nn.Conv2d)]
         assert [c.out_channels for c in convs] == widths
+
+
+def test_fovea_stream_reads_the_centre_at_full_resolution():
+    from grasp_demo.model.backbone import stride_free
+    assert stride_free(["S32", "M", 64]) == [32, "M", 64]
+    assert build_backbone("compact", full_resolution=True)(torch.rand(1, 3, 64, 64)).shape == (
+        1, 256, 8, 8)  # a 64 px crop ends at the 8 x 8 of the whole 128 px view
+    net = tiny_net(fovea=16, context_size=16)
+    assert net.windows(32) == [(0, 32), (8, 16)]
+    views = torch.rand(2, 4, 1, 32, 32)
+    mask = torch.tensor([[1, 1, 1, 1], [1, 1, 0, 0]], dtype=torch.bool)
+    whole, centre = net.eval().view_features(views, mask)
+    assert whole.shape == (2, 4, 16, 2, 2) and centre.shape == (2, 4, 16, 4, 4)  # 16 px context
+    assert bool((centre[1, 2:] == 0).all())
+    edited = views.clone()
+    edited[..., :8, :] = torch.rand(2, 4, 1, 8, 32)  # outside the crop: only the context sees it
+    with torch.no_grad():
+        w2, c2 = net.view_features(edited, mask)
+        assert torch.equal(c2, centre) and not torch.allclose(w2, whole)
+        edited[..., 12:20, 12:20] = 1.0  # inside it
+        assert not torch.allclose(net.view_features(edited, mask)[1], centre)
+        perm = [2, 0, 3, 1]
+        assert torch.allclose(net.encode(views[:1], mask[:1]),
+                              net.encode(views[:1, perm], mask[:1]), atol=1e-6)
+    net.train()
+    tokens, index, weights = pack_targets(TARGETS)
+    _, loss = net(views, mask, tokens, index, weights, torch.zeros(2, 6),
+                  torch.ones(2, 6, dtype=torch.bool))
+    loss.backward()
+    assert all(p.grad is not None for p in net.parameters())
+    assert net.head.proj[0].in_features == 2 * 16 * 2 * 2  # two streams, 16 channels, 2 x 2 grid
+    again = GraspNetConfig.from_dict(net.config.to_dict())
+    assert (again.fovea, again.context_size) == (16, 16)
+    for bad in (dict(fovea=16, backbone="vgg11_bn"), dict(fovea=64), dict(context_size=8)):
+        with pytest.raises(ConfigError, match="fovea|context_size"):
+            tiny_config(**bad)
 
 
 def test_config_errors_list_the_choices():

@@ -9,7 +9,7 @@ from grasp_demo.model import (LSTMStepper, MarkovModel, beam_search, decode, gra
                               pack_targets, sample)
 from grasp_demo.model.markov import total_mass
 from grasp_demo.model.net import sequence_nll
-from grasp_demo.model.vocab import BOS_ID, EOS_ID, PAD_ID
+from grasp_demo.model.vocab import BOS_ID, EOS_ID, PAD_ID, encode
 from grasp_demo.spec import MAX_PRIMITIVES, STRATEGIES, strategy_name
 from model_support import synthetic_scenes, tiny_net
 
@@ -155,6 +155,29 @@ def test_grad_cam_gives_a_map_for_at_least_one_view(overfit_net):
             assert float(e.heat[v].max()) == 0
     one = grad_cam(net, b.views, tokens, token_index=1)
     assert one.heat.shape == e.heat.shape and float(one.heat.max()) > 0
+
+
+def _silence(net, stream: int):
+    """The net with one stream's columns of the head's input zeroed (0: context, 1: fovea)."""
+    w = net.head.proj[0].weight
+    half = w.shape[1] // 2
+    with torch.no_grad():
+        w[:, stream * half:(stream + 1) * half] = 0
+    return net
+
+
+def test_grad_cam_adds_the_fovea_over_the_crop_it_reads():
+    views = synthetic_scenes(1, seed=5).batch(torch.arange(1), targets=False).views
+    tokens = torch.tensor(encode(["reach:top", "close:power"]))
+    out = torch.ones(32, 32, dtype=torch.bool)
+    out[8:24, 8:24] = False  # the fovea of a 32 px view is its centre 16 x 16
+    both = grad_cam(tiny_net(seed=1, fovea=16), views, tokens)
+    assert both.heat.shape == (3, 32, 32) and float(both.share.sum()) == pytest.approx(1.0, abs=1e-5)
+    fovea_only = grad_cam(_silence(tiny_net(seed=1, fovea=16), 0), views, tokens)
+    assert float(fovea_only.heat[:, out].abs().max()) == 0  # nothing lands outside the crop
+    assert float(fovea_only.heat[:, ~out].max()) == 1
+    context_only = grad_cam(_silence(tiny_net(seed=1, fovea=16), 1), views, tokens)
+    assert float(context_only.heat[:, out].max()) > 0  # the context covers the whole view
 
 
 @pytest.mark.parametrize("color", ["learned", "gray1"])

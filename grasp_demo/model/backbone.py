@@ -142,18 +142,28 @@ def out_channels(features: nn.Sequential) -> int:
     return [m for m in features.modules() if isinstance(m, nn.Conv2d)][-1].out_channels
 
 
-def build_backbone(name: str, in_channels: int = 3) -> nn.Sequential:
+def stride_free(cfg: list[Union[str, int]]) -> list[Union[str, int]]:
+    """The cfg with its "S<n>" stride-2 convs made stride 1: twice the resolution at every stage."""
+    return [int(v[1:]) if isinstance(v, str) and v.startswith("S") else v for v in cfg]
+
+
+def build_backbone(name: str, in_channels: int = 3, full_resolution: bool = False
+                   ) -> nn.Sequential:
     """A feature extractor (N, in_channels, H, W) -> (N, C, h, w), randomly initialised.
 
     "vgg11_bn"/"vgg16_bn" are torchvision's ``features`` (no classifier, no downloads); for one input
-    channel their first conv is rebuilt with one input plane.
+    channel their first conv is rebuilt with one input plane. ``full_resolution`` builds a compact
+    cfg without its stem's stride (``stride_free``), as the fovea stream uses.
     """
     if name in CFGS:
-        features = make_layers(CFGS[name], in_channels)
+        cfg = stride_free(CFGS[name]) if full_resolution else CFGS[name]
+        features = make_layers(cfg, in_channels)
         for m in features.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
         return features
+    if full_resolution:
+        raise ValueError(f"backbone {name!r} has no stride-free variant; use one of {sorted(CFGS)}")
     from torchvision.models import vgg11_bn, vgg16_bn  # lazy: only the optional path needs it
     features = {"vgg11_bn": vgg11_bn, "vgg16_bn": vgg16_bn}[name](weights=None).features
     if in_channels != 3:

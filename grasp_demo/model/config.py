@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
 
+from .backbone import CFGS
 from .vocab import DEFAULT_VOCAB
 
 BACKBONES = ("compact", "deep", "fine", "tiny", "vgg11_bn", "vgg16_bn")
@@ -33,6 +34,8 @@ class GraspNetConfig:
     head_grid: int = 2               # pooled map -> head_grid x head_grid average pool -> vector
     head_max: bool = False           # also the spatial max of each channel of the pooled map
     coords: bool = False             # append x, y coordinate planes to the backbone's input
+    fovea: int = 0                   # side (px) of a centred crop read at full resolution (0: off)
+    context_size: int = 0            # side the whole view is resized to for the backbone (0: S)
     embed_dim: int = 128             # token embedding and image feature size
     hidden_dim: int = 256            # LSTM hidden size
     seed_mode: str = "input"         # "input": Show and Tell; "state": image sets (h0, c0)
@@ -50,6 +53,16 @@ class GraspNetConfig:
                               ("pool", POOL_MODES), ("seed_mode", SEED_MODES)):
             if getattr(self, name) not in choices:
                 raise ConfigError(f"{name}={getattr(self, name)!r}; choose one of {choices}")
+        if self.fovea:
+            if self.backbone not in CFGS:
+                raise ConfigError(f"fovea needs a compact backbone, one of {tuple(CFGS)}; "
+                                  f"got {self.backbone!r}")
+            if not 16 <= self.fovea <= self.image_size:
+                raise ConfigError(f"fovea={self.fovea}: choose 16..image_size "
+                                  f"({self.image_size}) px, or 0 for off")
+        if self.context_size and not 16 <= self.context_size <= self.image_size:
+            raise ConfigError(f"context_size={self.context_size}: choose 16..image_size "
+                              f"({self.image_size}) px, or 0 for image_size")
         if self.vocab[:3] != DEFAULT_VOCAB[:3]:
             raise ConfigError(f"the vocabulary must start with {DEFAULT_VOCAB[:3]}")
 

@@ -31,7 +31,9 @@ def grad_cam(model: GraspNet, views: torch.Tensor, tokens: torch.Tensor,
     Returns:
         An Explanation. The gradient reaches a view only through the pooled elements it won (max
         pooling), so a view that won nothing has an all-zero map. Maps share one scale (divided by
-        the largest value over all views), so they compare across views.
+        the largest value over all views), so they compare across views. With a fovea each
+        stream's map is taken as score per input pixel (a cell's Grad-CAM value over the pixels
+        the cell covers) and the fovea's is added over the crop it reads.
     """
     _, V, _, H, W = views.shape
     mask = torch.ones(1, V, dtype=torch.bool)
@@ -39,18 +41,25 @@ def grad_cam(model: GraspNet, views: torch.Tensor, tokens: torch.Tensor,
     model.eval()
     try:
         with torch.enable_grad():
-            maps = model.view_features(views, mask).detach().requires_grad_(True)  # (1, V, C, h, w)
+            maps = tuple(m.detach().requires_grad_(True)
+                         for m in model.view_features(views, mask))  # (1, V, C, h, w) each
             feat = model.embed_maps(maps, mask)  # (1, E)
             logits = model.decoder(feat, tokens[None, :-1])[0]  # (T-1, Vocab)
             chosen = logits.gather(1, tokens[1:, None]).squeeze(1)  # (T-1,)
             score = chosen.sum() if token_index is None else chosen[token_index]
-            (grad,) = torch.autograd.grad(score, maps)  # (1, V, C, h, w)
-        alpha = grad[0].mean(dim=(2, 3), keepdim=True)  # (V, C, 1, 1)
-        cam = torch.relu((alpha * maps[0].detach()).sum(dim=1))  # (V, h, w)
-        cam = F.interpolate(cam[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
-        top = cam.max()
-        heat = cam / top if top > 0 else cam  # (V, H, W) in [0, 1]
-        share = model.pool.share(maps.detach(), mask)[0]  # (V,)
+            grads = torch.autograd.grad(score, maps)  # (1, V, C, h, w) each
+        heat = views.new_zeros(V, H, W)
+        for m, grad, (o, side) in zip(maps, grads, model.windows(H)):
+            alpha = grad[0].mean(dim=(2, 3), keepdim=True)  # (V, C, 1, 1)
+            cam = torch.relu((alpha * m[0].detach()).sum(dim=1))  # (V, h, w)
+            cam = cam * (cam.shape[1] * cam.shape[2] / side ** 2)  # per input pixel
+            cam = F.interpolate(cam[:, None], size=(side, side), mode="bilinear",
+                                align_corners=False)[:, 0]
+            heat[:, o:o + side, o:o + side] += cam
+        top = heat.max()
+        heat = heat / top if top > 0 else heat  # (V, H, W) in [0, 1]
+        every = torch.cat([m.detach().flatten(2) for m in maps], dim=2)  # (1, V, K)
+        share = model.pool.share(every[..., None, None], mask)[0]  # (V,)
     finally:
         model.train(was_training)
     return Explanation(heat=heat.clamp(0, 1), share=share, score=float(score.detach()))

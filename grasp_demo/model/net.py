@@ -73,20 +73,20 @@ class Decoder(nn.Module):
 
 
 class Head(nn.Module):
-    """Pooled map (B, C, h, w) -> image feature (B, E).
+    """Pooled maps, one (B, C, h, w) per stream -> image feature (B, E).
 
-    The map is average-pooled to a coarse G x G layout; with ``head_max`` the spatial maximum of
+    Each map is average-pooled to a coarse G x G layout; with ``head_max`` the spatial maximum of
     every channel is appended (whether a feature fires anywhere, however small the region: a
-    small object fills a fraction of one cell and an average dilutes it). Then linear, ReLU,
-    dropout.
+    small object fills a fraction of one cell and an average dilutes it). The streams' vectors
+    are concatenated; then linear, ReLU, dropout.
     """
 
-    def __init__(self, channels: int, config: GraspNetConfig) -> None:
+    def __init__(self, channels: int, config: GraspNetConfig, streams: int = 1) -> None:
         super().__init__()
         g = config.head_grid
         self.grid = nn.AdaptiveAvgPool2d(g)
         self.max = nn.AdaptiveMaxPool2d(1) if config.head_max else None
-        n_in = channels * (g * g + (1 if config.head_max else 0))
+        n_in = streams * channels * (g * g + (1 if config.head_max else 0))
         self.proj = nn.Sequential(nn.Linear(n_in, config.embed_dim), nn.ReLU(inplace=True),
                                   nn.Dropout(config.dropout))
 
@@ -97,10 +97,12 @@ class Head(nn.Module):
                 state_dict[f"{prefix}proj.0.{k}"] = state_dict.pop(f"{prefix}2.{k}")
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        parts = [self.grid(x).flatten(1)]
-        if self.max is not None:
-            parts.append(self.max(x).flatten(1))
+    def forward(self, maps: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        parts = []
+        for x in maps:
+            parts.append(self.grid(x).flatten(1))
+            if self.max is not None:
+                parts.append(self.max(x).flatten(1))
         return self.proj(torch.cat(parts, dim=1))
 
 
@@ -108,6 +110,14 @@ class GraspNet(nn.Module):
     """Reads 1..12 gray views of one object and writes its grasp strategy as tokens.
 
     Views are float in [0, 1], shape (B, V, 1, H, W), with a (B, V) bool mask of real views.
+
+    With ``config.fovea`` = F each view is read by two streams, pooled over views each on its
+    own: the backbone reads the whole view (resized to ``config.context_size`` if set) and a
+    second backbone of the same cfg without its stem's stride reads the centred F x F crop at
+    full resolution. The object stands at the point every camera looks at (§3, up to the
+    jitter), so the crop holds it at twice the resolution the stem would leave, where the rules'
+    thresholds on small objects (5 cm is about 9 px) are decided; the whole view keeps the
+    table's edge and the wall.
     """
 
     def __init__(self, config: GraspNetConfig) -> None:
@@ -117,8 +127,10 @@ class GraspNet(nn.Module):
         self.color = make_color(config.color, tuple(pre["mean"]), tuple(pre["std"]),
                                 config.color_hidden)
         self.backbone = build_backbone(config.backbone, config.in_channels)
+        self.fovea = (build_backbone(config.backbone, config.in_channels, full_resolution=True)
+                      if config.fovea else None)
         self.pool = ViewPool(config.pool)
-        self.head = Head(out_channels(self.backbone), config)
+        self.head = Head(out_channels(self.backbone), config, len(self.windows(config.image_size)))
         self.decoder = Decoder(config)
         # Auxiliary head: the scene's w, l, h, e, g from the pooled feature (training signal only).
         self.geometry = nn.Linear(config.embed_dim, N_TARGETS) if config.aux_weight > 0 else None
@@ -134,24 +146,44 @@ class GraspNet(nn.Module):
             self.backbone.eval()  # frozen means frozen BatchNorm statistics too
         return self
 
-    def view_features(self, views: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Backbone maps of the real views: (B, V, 1, H, W) -> (B, V, C, h, w), zeros where padded.
+    def windows(self, size: int) -> list[tuple[int, int]]:
+        """The square each stream reads of an S = ``size`` view: (offset, side) in input pixels."""
+        out = [(0, size)]
+        if self.fovea is not None:
+            out.append(((size - self.config.fovea) // 2, self.config.fovea))
+        return out
 
-        Only real views go through the backbone, so padding never touches BatchNorm statistics.
+    def view_features(self, views: torch.Tensor, mask: torch.Tensor
+                      ) -> tuple[torch.Tensor, ...]:
+        """Each stream's maps of the real views: (B, V, 1, H, W) -> one (B, V, C, h, w) a stream
+        (the whole view, then the fovea if any), zeros where padded.
+
+        Only real views go through the backbones, so padding never touches BatchNorm statistics.
         """
         B, V = mask.shape
         x = views[mask]  # (N, 1, H, W), N real views
         x = self.color(x)  # (N, 3 or 1, H, W), normalised
         if self.config.coords:
             x = coordinate_planes(x)  # (N, +2, H, W)
-        f = self.backbone(x)  # (N, C, h, w)
-        out = f.new_zeros((B, V) + f.shape[1:])
-        out[mask] = f
-        return out  # (B, V, C, h, w)
+        whole = x
+        if self.config.context_size and self.config.context_size != x.shape[-1]:
+            size = (self.config.context_size,) * 2
+            whole = F.interpolate(x, size=size, mode="bilinear", antialias=True,
+                                  align_corners=False)
+        feats = [self.backbone(whole)]  # (N, C, h, w)
+        if self.fovea is not None:
+            (o, side), = self.windows(x.shape[-1])[1:]
+            feats.append(self.fovea(x[..., o:o + side, o:o + side]))  # (N, C, h', w')
+        out = []
+        for f in feats:
+            full = f.new_zeros((B, V) + f.shape[1:])
+            full[mask] = f
+            out.append(full)
+        return tuple(out)  # (B, V, C, h, w) each
 
-    def embed_maps(self, maps: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Pooled image feature: maps (B, V, C, h, w) -> (B, E)."""
-        return self.head(self.pool(maps, mask))
+    def embed_maps(self, maps: tuple[torch.Tensor, ...], mask: torch.Tensor) -> torch.Tensor:
+        """Pooled image feature: each stream's maps (B, V, C, h, w) -> (B, E)."""
+        return self.head(tuple(self.pool(m, mask) for m in maps))
 
     def encode(self, views: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """views (B, V, 1, H, W), mask (B, V) -> image feature (B, E)."""
