@@ -1,12 +1,15 @@
 """Latency and throughput of the default model on 2 CPU threads, and the thesis-scale ratio.
 
     python benchmarks/bench_predict.py [--weights weights/grasp_net.pt] [--repeats 30]
+                                       [--fovea 64 --context-size 64]
 
 Measures, with random inputs: one prediction (6 views, 128 px, beam 3, n-best 3, preprocessing
 included) and one explanation (Grad-CAM of the best sequence) through ``Predictor``; batch
 throughput of the encoder plus greedy decoding (scenes/s); and the same prediction with a
 randomly initialised VGG16-BN backbone at 224 px (the thesis-scale setup) for the speed ratio.
 Without trained weights a randomly initialised default model is timed (same architecture).
+With ``--fovea F`` a randomly initialised model with that fovea (and ``--context-size``) is timed
+too, in the same run, and its ratio to the default model printed.
 """
 
 from __future__ import annotations
@@ -64,6 +67,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--fovea", type=int, default=0, help="also time a model with this fovea")
+    ap.add_argument("--context-size", type=int, default=0, help="its context size (with --fovea)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -74,6 +79,12 @@ def main() -> int:
         pred = median_ms(lambda: ours.predict(views, beam=3, n_best=3), args.repeats)
         expl = median_ms(lambda: ours.explain(views), max(5, args.repeats // 3))
         tput = throughput(ours, args.batch, S)
+        if args.fovea:
+            fov = predictor_for(GraspNetConfig(fovea=args.fovea, context_size=args.context_size),
+                                None, Path(tmp) / "fovea")
+            fov_pred = median_ms(lambda: fov.predict(views, beam=3, n_best=3), args.repeats)
+            fov_expl = median_ms(lambda: fov.explain(views), max(5, args.repeats // 3))
+            fov_tput = throughput(fov, args.batch, S)
         vgg = predictor_for(GraspNetConfig(backbone="vgg16_bn", image_size=224), None, Path(tmp))
         big = [rng.integers(0, 256, (224, 224), dtype=np.uint8) for _ in range(6)]
         vgg_ms = median_ms(lambda: vgg.predict(big, beam=3, n_best=3), max(3, args.repeats // 10),
@@ -86,6 +97,11 @@ def main() -> int:
     print(f"throughput (batch {args.batch}, greedy):        {tput:8.1f} scenes/s")
     print(f"VGG16-BN 224 px predict (thesis scale): {vgg_ms:8.1f} ms median")
     print(f"speed-up over the thesis scale:       {vgg_ms / pred:8.1f} x  (target >= 10)")
+    if args.fovea:
+        print(f"fovea {args.fovea} px, context {args.context_size or S} px (random init):")
+        print(f"  predict {fov_pred:8.1f} ms ({fov_pred / pred:.2f} x the model above), "
+              f"explain {fov_expl:8.1f} ms ({fov_expl / expl:.2f} x), "
+              f"throughput {fov_tput:8.1f} scenes/s ({fov_tput / tput:.2f} x)")
     return 0
 
 

@@ -9,8 +9,10 @@ from grasp_demo.checkpoint import CheckpointError, load_checkpoint, save_checkpo
 from model_support import tiny_net
 
 
-def test_round_trip(tmp_path):
-    net = tiny_net(1, pool="mean", seed_mode="state").eval()
+@pytest.mark.parametrize("kw", [dict(pool="mean", seed_mode="state"),
+                                dict(fovea=16, context_size=16)])
+def test_round_trip(tmp_path, kw):
+    net = tiny_net(1, **kw).eval()
     path = save_checkpoint(tmp_path / "a" / "w.pt", net, metrics={"val": {"valid_rate": 0.5}},
                            data_recipe={"source": "generate", "seed": 3})
     ck = load_checkpoint(path)
