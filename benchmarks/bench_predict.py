@@ -61,6 +61,13 @@ def throughput(p: Predictor, batch: int, size: int, seconds: float = 5.0) -> flo
     return n / (time.perf_counter() - t0)
 
 
+def timings(p: Predictor, views: list, repeats: int, batch: int) -> tuple[float, float, float]:
+    """Median predict ms, median explain ms and greedy batch throughput (scenes/s) of one model."""
+    pred = median_ms(lambda: p.predict(views, beam=3, n_best=3), repeats)
+    expl = median_ms(lambda: p.explain(views), max(5, repeats // 3))
+    return pred, expl, throughput(p, batch, p.size)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
@@ -76,15 +83,11 @@ def main() -> int:
         ours = predictor_for(GraspNetConfig(), args.weights, Path(tmp))
         S = ours.size
         views = [rng.integers(0, 256, (S, S), dtype=np.uint8) for _ in range(6)]
-        pred = median_ms(lambda: ours.predict(views, beam=3, n_best=3), args.repeats)
-        expl = median_ms(lambda: ours.explain(views), max(5, args.repeats // 3))
-        tput = throughput(ours, args.batch, S)
+        pred, expl, tput = timings(ours, views, args.repeats, args.batch)
         if args.fovea:
             fov = predictor_for(GraspNetConfig(fovea=args.fovea, context_size=args.context_size),
                                 None, Path(tmp) / "fovea")
-            fov_pred = median_ms(lambda: fov.predict(views, beam=3, n_best=3), args.repeats)
-            fov_expl = median_ms(lambda: fov.explain(views), max(5, args.repeats // 3))
-            fov_tput = throughput(fov, args.batch, S)
+            fov_pred, fov_expl, fov_tput = timings(fov, views, args.repeats, args.batch)
         vgg = predictor_for(GraspNetConfig(backbone="vgg16_bn", image_size=224), None, Path(tmp))
         big = [rng.integers(0, 256, (224, 224), dtype=np.uint8) for _ in range(6)]
         vgg_ms = median_ms(lambda: vgg.predict(big, beam=3, n_best=3), max(3, args.repeats // 10),

@@ -130,7 +130,7 @@ class GraspNet(nn.Module):
         self.fovea = (build_backbone(config.backbone, config.in_channels, full_resolution=True)
                       if config.fovea else None)
         self.pool = ViewPool(config.pool)
-        self.head = Head(out_channels(self.backbone), config, len(self.windows(config.image_size)))
+        self.head = Head(out_channels(self.backbone), config, 1 if self.fovea is None else 2)
         self.decoder = Decoder(config)
         # Auxiliary head: the scene's w, l, h, e, g from the pooled feature (training signal only).
         self.geometry = nn.Linear(config.embed_dim, N_TARGETS) if config.aux_weight > 0 else None
@@ -172,7 +172,7 @@ class GraspNet(nn.Module):
                                   align_corners=False)
         feats = [self.backbone(whole)]  # (N, C, h, w)
         if self.fovea is not None:
-            (o, side), = self.windows(x.shape[-1])[1:]
+            o, side = self.windows(x.shape[-1])[1]
             feats.append(self.fovea(x[..., o:o + side, o:o + side]))  # (N, C, h', w')
         out = []
         for f in feats:
