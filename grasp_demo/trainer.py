@@ -112,7 +112,8 @@ def autocast(device: torch.device, precision: str):
     """The forward pass's autocast context: bf16 matmuls and convs (AMX / tensor cores), or none.
 
     Weights, optimizer state and the loss reduction stay fp32; only the activations of convs,
-    linears and the LSTM run in bf16.
+    linears and the LSTM run in bf16 (the LSTM stays fp32 on CPUs where oneDNN has no bf16 LSTM,
+    those without AVX-512 or AMX: ``Decoder._lstm``).
     """
     if precision not in PRECISIONS:
         raise TrainError(f"precision {precision!r}; choose one of {PRECISIONS}")

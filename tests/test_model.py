@@ -258,3 +258,27 @@ def test_head_loads_checkpoints_written_before_the_head_class():
     other = tiny_net(seed=1)
     other.load_state_dict(old)
     assert torch.equal(other.head.proj[0].weight, net.head.proj[0].weight)
+
+
+@pytest.mark.parametrize("has_bf16_lstm", [False, True])
+def test_bf16_autocast_runs_the_lstm_in_fp32_where_onednn_has_no_bf16_lstm(monkeypatch, has_bf16_lstm):
+    import grasp_demo.model.net as net_module
+    if has_bf16_lstm and not net_module._cpu_has_bf16_lstm():
+        pytest.skip("this CPU has no oneDNN bf16 LSTM (no AVX-512 or AMX)")
+    monkeypatch.setattr(net_module, "_cpu_has_bf16_lstm", lambda: has_bf16_lstm)
+    net = tiny_net().eval()
+    views, mask = torch.rand(2, 3, 1, 32, 32), torch.ones(2, 3, dtype=torch.bool)
+    tokens, index, weights = pack_targets(TARGETS)
+    with torch.no_grad():
+        ref, _ = net(views, mask, tokens, index, weights)
+    seen = []
+    hook = net.decoder.lstm.register_forward_hook(lambda m, a, out: seen.append(out[0].dtype))
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        logits, loss = net(views, mask, tokens, index, weights)
+    hook.remove()
+    loss.backward()
+    assert set(seen) == {torch.bfloat16 if has_bf16_lstm else torch.float32}
+    assert torch.isfinite(loss)
+    finite = torch.isfinite(ref)
+    assert torch.equal(finite, torch.isfinite(logits))  # the same tokens are allowed
+    assert torch.allclose(logits.float()[finite], ref[finite], atol=0.1)

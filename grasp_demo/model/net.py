@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from functools import cache
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -11,6 +13,12 @@ from .config import GraspNetConfig
 from .geometry import N_PREDICATES, N_TARGETS, geometry_loss, predicate_loss
 from .pooling import ViewPool
 from .vocab import PAD_ID, constrain
+
+
+@cache
+def _cpu_has_bf16_lstm() -> bool:
+    """Whether oneDNN can run the LSTM in bf16 on this CPU (it needs AVX-512 or AMX)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 class Decoder(nn.Module):
@@ -37,6 +45,14 @@ class Decoder(nn.Module):
         self.drop = nn.Dropout(config.dropout)
         self.out = nn.Linear(Hd, len(config.vocab))
 
+    def _lstm(self, x: torch.Tensor, state: tuple[torch.Tensor, ...] | None = None):
+        """The LSTM; in fp32 under CPU autocast where oneDNN has no bf16 LSTM (no AVX-512 or AMX),
+        which would otherwise fail with "could not create a primitive descriptor"."""
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu") and not _cpu_has_bf16_lstm():
+            with torch.autocast("cpu", enabled=False):
+                return self.lstm(x.float(), None if state is None else tuple(s.float() for s in state))
+        return self.lstm(x, state)
+
     def seed(self, feat: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Decoder state after seeing the image: feat (N, E) -> (h, c[, m]).
 
@@ -46,7 +62,7 @@ class Decoder(nn.Module):
         if self.seed_mode == "state":
             state = (torch.tanh(self.init_h(feat)).unsqueeze(0), self.init_c(feat).unsqueeze(0))
         else:
-            _, state = self.lstm(feat.unsqueeze(1))  # the image is the LSTM's first input
+            _, state = self._lstm(feat.unsqueeze(1))  # the image is the LSTM's first input
         if self.merge is not None:
             state = (*state, self.merge(feat).unsqueeze(0))
         return state
@@ -60,13 +76,13 @@ class Decoder(nn.Module):
     def forward(self, feat: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
         """Teacher forcing: feat (N, E), inputs (N, T) ids starting with <bos> -> logits (N, T, V)."""
         state = self.seed(feat)
-        out, _ = self.lstm(self.embed(inputs), state[:2])  # (N, T, Hd)
+        out, _ = self._lstm(self.embed(inputs), state[:2])  # (N, T, Hd)
         return constrain(self._logits(out, state))  # (N, T, V), disallowed tokens at -inf
 
     def step(self, prev: torch.Tensor, state: tuple[torch.Tensor, ...], t: int
              ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
         """One decoding step: prev (N,) ids -> log-probs (N, V) of output step t, new state."""
-        out, hc = self.lstm(self.embed(prev).unsqueeze(1), state[:2])  # (N, 1, Hd)
+        out, hc = self._lstm(self.embed(prev).unsqueeze(1), state[:2])  # (N, 1, Hd)
         state = (*hc, *state[2:])
         logits = constrain(self._logits(out, state)[:, 0], step=t)  # (N, V)
         return F.log_softmax(logits, dim=-1), state
