@@ -17,8 +17,12 @@ from .vocab import PAD_ID, constrain
 
 @cache
 def _cpu_has_bf16_lstm() -> bool:
-    """Whether oneDNN can run the LSTM in bf16 on this CPU (it needs AVX-512 or AMX)."""
-    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    """Whether oneDNN can run the LSTM in bf16 on this CPU (it needs AVX-512 or AMX).
+
+    PyTorch has no public query for this; a build without the private op answers False (fp32).
+    """
+    query = getattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", None)
+    return bool(query()) if query is not None else False
 
 
 class Decoder(nn.Module):
