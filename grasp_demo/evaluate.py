@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from .metrics import compute_metrics
+from .metrics import compute_metrics, strategy_breakdown
 from .model.batch import SceneSet
 from .model.decode import LSTMStepper, beam_search, greedy
 from .model.net import sequence_nll
@@ -111,6 +111,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--batch-size", type=int, default=64, help="scenes per batch (default 64)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    parser.add_argument("--by-strategy", action="store_true",
+                        help="also give the valid rate by canonical strategy and the commonest "
+                             "wrong answers (keys by_strategy, confusions)")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -122,6 +125,9 @@ def run(args: argparse.Namespace) -> dict:
         raise EvaluationError(f"--views must be from 1 to 12, got {args.views}")
     if args.beam < 1:
         raise EvaluationError(f"--beam must be at least 1, got {args.beam}")
+    if args.by_strategy and args.model == "markov":
+        raise EvaluationError("--by-strategy needs --model lstm: the Markov baseline gives every "
+                              "scene the same answer")
     if args.model == "markov":  # image-blind: the manifest is all it needs
         from .data.dataset_io import read_manifest
         weights = Path(args.weights or DEFAULT_MARKOV)
@@ -134,9 +140,14 @@ def run(args: argparse.Namespace) -> dict:
         scenes = load_scene_set(args.data, ckpt.config.image_size)
         if args.views:
             scenes = scenes.first_views(args.views)
-        m = evaluate(ckpt.model, scenes, beam=args.beam, batch_size=args.batch_size)
+        preds, nlls = predict_scenes(ckpt.model, scenes, beam=args.beam,
+                                     batch_size=args.batch_size)
+        m = _metrics(scenes.valids, preds, nlls)
     m = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.items()}
-    return {**{k: m[k] for k in JSON_KEYS[:6]}, "model": args.model, "weights": str(weights)}
+    out = {**{k: m[k] for k in JSON_KEYS[:6]}, "model": args.model, "weights": str(weights)}
+    if args.by_strategy:
+        out.update(strategy_breakdown(preds, scenes.valids))
+    return out
 
 
 def main(args: argparse.Namespace) -> int:
@@ -155,4 +166,8 @@ def main(args: argparse.Namespace) -> int:
         for k in JSON_KEYS:
             v = out[k]
             print(f"{k:>15}: {v:.4f}" if isinstance(v, float) else f"{k:>15}: {v}")
+        for name, r in out.get("by_strategy", {}).items():
+            print(f"{name:>15}: valid {r['valid_rate']:.3f} of {r['n']}")
+        for c, q, k in out.get("confusions", []):
+            print(f"{c + ' as ' + q:>15}: {k}")
     return 0

@@ -62,3 +62,30 @@ def compute_metrics(preds: Sequence[Sequence[str]], valids: Sequence[dict[str, f
         "nll": (sum(nlls) / len(nlls)) if nlls else float("nan"),
         "final_accuracy": final / n,
     }
+
+
+def strategy_breakdown(preds: Sequence[Sequence[str]], valids: Sequence[dict[str, float]],
+                       top: int = 8) -> dict:
+    """Where a model errs: valid rate by canonical strategy, and the commonest wrong answers.
+
+    Returns {"by_strategy": {canonical strategy: {"n", "valid_rate"}}, "confusions":
+    [[canonical strategy, predicted strategy, count], ...]} with at most ``top`` confusions,
+    commonest first; a predicted sequence that is no strategy of §1 is named "other".
+    """
+    from collections import Counter
+
+    from .spec import strategy_name
+
+    if len(preds) != len(valids):
+        raise ValueError(f"{len(preds)} predictions for {len(valids)} scenes")
+    total, right, wrong = Counter(), Counter(), Counter()
+    for p, v in zip(preds, valids):
+        c = strategy_name(canonical_key(v).split()) or "other"
+        total[c] += 1
+        if " ".join(p) in v:
+            right[c] += 1
+        else:
+            wrong[(c, strategy_name(p) or "other")] += 1
+    return {"by_strategy": {c: {"n": total[c], "valid_rate": right[c] / total[c]}
+                            for c in sorted(total)},
+            "confusions": [[c, q, k] for (c, q), k in wrong.most_common(top)]}

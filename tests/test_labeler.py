@@ -56,3 +56,21 @@ def test_metrics_on_known_predictions():
     assert wrong["valid_rate"] == 0.0 and wrong["edit_distance"] == 1.0
     assert wrong["final_accuracy"] == 0.0
     assert normalised_edit(["reach:top"], valid[0]) == 0.5
+
+
+def test_strategy_breakdown_counts_by_canonical_strategy_and_names_the_wrong_answers():
+    from grasp_demo.metrics import strategy_breakdown
+    top, pinch = " ".join(STRATEGIES["TOP"]), " ".join(STRATEGIES["PINCH"])
+    edge, flip = " ".join(STRATEGIES["EDGE"]), " ".join(STRATEGIES["FLIP"])
+    valids = [{top: 1.0}] * 3 + [{edge: 0.75, flip: 0.25}] * 2
+    preds = [STRATEGIES["TOP"], STRATEGIES["PINCH"], ("reach:side", "fail"),
+             STRATEGIES["FLIP"], STRATEGIES["TOP"]]  # FLIP is valid for an EDGE scene
+    out = strategy_breakdown(preds, valids)
+    assert out["by_strategy"] == {"EDGE": {"n": 2, "valid_rate": 0.5},
+                                  "TOP": {"n": 3, "valid_rate": pytest.approx(1 / 3)}}
+    assert sorted(map(tuple, out["confusions"])) == [("EDGE", "TOP", 1), ("TOP", "PINCH", 1),
+                                                     ("TOP", "other", 1)]
+    more = strategy_breakdown([*preds, STRATEGIES["PINCH"]], [*valids, {top: 1.0}], top=1)
+    assert more["confusions"] == [["TOP", "PINCH", 2]]  # the commonest only
+    with pytest.raises(ValueError):
+        strategy_breakdown(preds[:2], valids)

@@ -116,6 +116,17 @@ def test_evaluate_json_keys(trained, tiny_dataset):
         assert 0 <= out["valid_rate"] <= 1 and out["nll"] > 0
     r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--views", "13")
     assert r.returncode == 2 and "--views" in r.stderr
+    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--beam", "1",
+             "--by-strategy", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert tuple(out)[:len(JSON_KEYS)] == JSON_KEYS
+    assert sum(s["n"] for s in out["by_strategy"].values()) == 8
+    wrong = sum(k for _, _, k in out["confusions"])
+    right = sum(s["n"] * s["valid_rate"] for s in out["by_strategy"].values())
+    assert right == pytest.approx(8 * out["valid_rate"]) and wrong <= 8 - round(right)
+    r = _cli("evaluate", "--data", str(tiny_dataset), "--model", "markov", "--by-strategy")
+    assert r.returncode == 2 and "--model lstm" in r.stderr and "Traceback" not in r.stderr
 
 
 def test_torchrun_two_processes(tiny_dataset, tmp_path):

@@ -54,7 +54,8 @@ class Decoder(nn.Module):
         which would otherwise fail with "could not create a primitive descriptor"."""
         if x.device.type == "cpu" and torch.is_autocast_enabled("cpu") and not _cpu_has_bf16_lstm():
             with torch.autocast("cpu", enabled=False):
-                return self.lstm(x.float(), None if state is None else tuple(s.float() for s in state))
+                hc = None if state is None else tuple(s.float() for s in state)
+                return self.lstm(x.float(), hc)
         return self.lstm(x, state)
 
     def seed(self, feat: torch.Tensor) -> tuple[torch.Tensor, ...]:
