@@ -4,9 +4,10 @@
                                        [--fovea 64 --context-size 64]
 
 Measures, with random inputs: one prediction (6 views, 128 px, beam 3, n-best 3, preprocessing
-included) and one explanation (Grad-CAM of the best sequence) through ``Predictor``; batch
-throughput of the encoder plus greedy decoding (scenes/s); and the same prediction with a
-randomly initialised VGG16-BN backbone at 224 px (the thesis-scale setup) for the speed ratio.
+included) and one explanation (Grad-CAM of the best sequence) through ``Predictor``, as the app
+and the CLIs run it (mirror averaging on) and in one pass (``--no-mirror``); batch throughput of
+the encoder plus greedy decoding (scenes/s); and the same prediction in one pass with a randomly
+initialised VGG16-BN backbone at 224 px (the thesis-scale setup) for the speed ratio.
 Without trained weights a randomly initialised default model is timed (same architecture).
 With ``--fovea F`` a randomly initialised model with that fovea (and ``--context-size``) is timed
 too, in the same run, and its ratio to the default model printed.
@@ -42,11 +43,13 @@ def median_ms(fn, repeats: int, warmup: int = 3) -> float:
     return 1e3 * statistics.median(times)
 
 
-def predictor_for(config: GraspNetConfig, weights: Path | None, tmp: Path) -> Predictor:
+def predictor_for(config: GraspNetConfig, weights: Path | None, tmp: Path,
+                  mirror: bool = True) -> Predictor:
     if weights is not None and weights.exists():
-        return Predictor(weights)
+        return Predictor(weights, mirror=mirror)
     torch.manual_seed(0)
-    return Predictor(save_checkpoint(tmp / f"{config.backbone}.pt", GraspNet(config)))
+    return Predictor(save_checkpoint(tmp / f"{config.backbone}.pt", GraspNet(config)),
+                     mirror=mirror)
 
 
 def throughput(p: Predictor, batch: int, size: int, seconds: float = 5.0) -> float:
@@ -56,7 +59,8 @@ def throughput(p: Predictor, batch: int, size: int, seconds: float = 5.0) -> flo
     n, t0 = 0, time.perf_counter()
     with torch.inference_mode():
         while time.perf_counter() - t0 < seconds:
-            greedy(LSTMStepper(p.model.decoder, p.model.encode(x, mask)), batch)
+            greedy(LSTMStepper(p.model.decoder, p.model.encode(x, mask, mirror=p.mirror)),
+                   batch)
             n += batch
     return n / (time.perf_counter() - t0)
 
@@ -84,11 +88,15 @@ def main() -> int:
         S = ours.size
         views = [rng.integers(0, 256, (S, S), dtype=np.uint8) for _ in range(6)]
         pred, expl, tput = timings(ours, views, args.repeats, args.batch)
+        ours.mirror = False
+        one_pred, one_expl, one_tput = timings(ours, views, args.repeats, args.batch)
+        ours.mirror = True
         if args.fovea:
             fov = predictor_for(GraspNetConfig(fovea=args.fovea, context_size=args.context_size),
                                 None, Path(tmp) / "fovea")
             fov_pred, fov_expl, fov_tput = timings(fov, views, args.repeats, args.batch)
-        vgg = predictor_for(GraspNetConfig(backbone="vgg16_bn", image_size=224), None, Path(tmp))
+        vgg = predictor_for(GraspNetConfig(backbone="vgg16_bn", image_size=224), None, Path(tmp),
+                            mirror=False)
         big = [rng.integers(0, 256, (224, 224), dtype=np.uint8) for _ in range(6)]
         vgg_ms = median_ms(lambda: vgg.predict(big, beam=3, n_best=3), max(3, args.repeats // 10),
                            warmup=1)
@@ -98,6 +106,8 @@ def main() -> int:
     print(f"predict  (6 views, {S} px, beam 3): {pred:8.1f} ms median  (target <= 30)")
     print(f"explain  (Grad-CAM, 6 views):        {expl:8.1f} ms median  (target <= 150)")
     print(f"throughput (batch {args.batch}, greedy):        {tput:8.1f} scenes/s")
+    print(f"one pass (--no-mirror): predict {one_pred:.1f} ms, explain {one_expl:.1f} ms, "
+          f"throughput {one_tput:.1f} scenes/s (mirror averaging costs {pred / one_pred:.2f} x)")
     print(f"VGG16-BN 224 px predict (thesis scale): {vgg_ms:8.1f} ms median")
     print(f"speed-up over the thesis scale:       {vgg_ms / pred:8.1f} x  (target >= 10)")
     if args.fovea:

@@ -35,9 +35,12 @@ def _decode_best(stepper, B: int, beam: int) -> list:
 
 @torch.no_grad()
 def predict_scenes(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1,
-                   batch_size: int = 64, device: str | torch.device = "cpu"
-                   ) -> tuple[list[list[str]], list[float]]:
-    """Best sequence per scene and the NLL (nats) of each labelled scene's drawn label."""
+                   batch_size: int = 64, device: str | torch.device = "cpu",
+                   mirror: bool = False) -> tuple[list[list[str]], list[float]]:
+    """Best sequence per scene and the NLL (nats) of each labelled scene's drawn label.
+
+    ``mirror`` decodes from the feature averaged with the mirrored views' (``GraspNet.encode``).
+    """
     net = getattr(model, "module", model)
     was_training = net.training
     net.eval()
@@ -45,7 +48,7 @@ def predict_scenes(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1,
     for start in range(0, len(scenes), batch_size):
         idx = torch.arange(start, min(start + batch_size, len(scenes)))
         b = scenes.batch(idx, targets=False)
-        feat = net.encode(b.views.to(device), b.mask.to(device))  # (B, E)
+        feat = net.encode(b.views.to(device), b.mask.to(device), mirror=mirror)  # (B, E)
         hyps = _decode_best(LSTMStepper(net.decoder, feat), len(idx), beam)
         preds += [decode(h.ids, scenes.vocab) for h in hyps]
         have = [i for i in idx.tolist() if scenes.labels[i] is not None]
@@ -65,9 +68,10 @@ def _metrics(valids: list[dict | None], preds: list[list[str]], nlls: list[float
 
 
 def evaluate(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1, batch_size: int = 64,
-             device: str | torch.device = "cpu") -> dict:
+             device: str | torch.device = "cpu", mirror: bool = False) -> dict:
     """§5 metrics of a GraspNet on a scene set: {"n", "valid_rate", ..., "nll", ...}."""
-    preds, nlls = predict_scenes(model, scenes, beam=beam, batch_size=batch_size, device=device)
+    preds, nlls = predict_scenes(model, scenes, beam=beam, batch_size=batch_size, device=device,
+                                 mirror=mirror)
     return _metrics(scenes.valids, preds, nlls)
 
 
@@ -108,6 +112,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="keep only the first K views of each scene (1..12; default all)")
     parser.add_argument("--beam", type=int, default=3, metavar="K",
                         help="beam width; 1 = greedy (default 3)")
+    parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
+                        help="average the image feature with that of the views mirrored "
+                             "left-right, as predict and the app do (default on)")
     parser.add_argument("--batch-size", type=int, default=64, help="scenes per batch (default 64)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -141,10 +148,12 @@ def run(args: argparse.Namespace) -> dict:
         if args.views:
             scenes = scenes.first_views(args.views)
         preds, nlls = predict_scenes(ckpt.model, scenes, beam=args.beam,
-                                     batch_size=args.batch_size)
+                                     batch_size=args.batch_size, mirror=args.mirror)
         m = _metrics(scenes.valids, preds, nlls)
     m = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.items()}
     out = {**{k: m[k] for k in JSON_KEYS[:6]}, "model": args.model, "weights": str(weights)}
+    if args.model == "lstm":
+        out["mirror"] = args.mirror
     if args.by_strategy:
         out.update(strategy_breakdown(preds, scenes.valids))
     return out

@@ -110,10 +110,16 @@ def _heat_to_view(heat: torch.Tensor, hw: tuple[int, int]) -> np.ndarray:
 
 
 class Predictor:
-    """A checkpoint loaded once; ``predict`` and ``explain`` for one object's views."""
+    """A checkpoint loaded once; ``predict`` and ``explain`` for one object's views.
+
+    ``mirror`` (default on) encodes the views together with their mirror images and averages the
+    two features (``GraspNet.encode``): the same answer for a view set and its mirror image, and
+    on the test sets a few errors fewer (docs/model.md). ``explain`` explains that same model.
+    """
 
     def __init__(self, weights: str | os.PathLike | Checkpoint = DEFAULT_WEIGHTS,
-                 markov: str | os.PathLike | None = None) -> None:
+                 markov: str | os.PathLike | None = None, mirror: bool = True) -> None:
+        self.mirror = mirror
         self.ckpt = weights if isinstance(weights, Checkpoint) else load_checkpoint(weights)
         self.model = self.ckpt.model.eval()
         self.size = self.ckpt.config.image_size
@@ -143,7 +149,7 @@ class Predictor:
         x, _ = self.prepare(views)
         t1 = time.perf_counter()
         mask = torch.ones(x.shape[:2], dtype=torch.bool)
-        feat = self.model.encode(x, mask)  # (1, E)
+        feat = self.model.encode(x, mask, mirror=self.mirror)  # (1, E)
         hyps = beam_search(LSTMStepper(self.model.decoder, feat), 1, beam=beam, n_best=n_best)[0]
         t2 = time.perf_counter()
         markov = None
@@ -181,7 +187,8 @@ class Predictor:
         x, sizes = self.prepare(views)
         if tokens is None:
             with torch.inference_mode():
-                feat = self.model.encode(x, torch.ones(x.shape[:2], dtype=torch.bool))
+                feat = self.model.encode(x, torch.ones(x.shape[:2], dtype=torch.bool),
+                                         mirror=self.mirror)
                 best = beam_search(LSTMStepper(self.model.decoder, feat), 1, beam=3, n_best=1)
             tokens = decode(best[0][0].ids, self.vocab)
         if token_index is not None and not 0 <= token_index <= len(tokens):
@@ -190,7 +197,7 @@ class Predictor:
             ids = torch.tensor(encode(tokens, self.vocab))
         except ValueError as exc:
             raise InputError(str(exc)) from None
-        e = grad_cam(self.model, x, ids, token_index)
+        e = grad_cam(self.model, x, ids, token_index, mirror=self.mirror)
         heat = [_heat_to_view(e.heat[v], sizes[v]) for v in range(len(sizes))]
         return ViewExplanation(list(tokens), token_index, heat, e.share.tolist(),
                                1e3 * (time.perf_counter() - t0))

@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="beam width; 1 = greedy (default 3)")
     parser.add_argument("--n-best", type=int, default=3, metavar="N",
                         help="how many sequences to list (default 3)")
+    parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
+                        help="average the image feature with that of the views mirrored "
+                             "left-right (default on; --no-mirror: one pass)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
@@ -35,13 +38,14 @@ def main(args: argparse.Namespace) -> int:
         return 2
     weights = args.weights or str(DEFAULT_WEIGHTS)
     try:
-        predictor = Predictor(weights)
+        predictor = Predictor(weights, mirror=args.mirror)
         result = predictor.predict(list(args.views), beam=args.beam, n_best=args.n_best)
     except (CheckpointError, InputError, OSError, UnidentifiedImageError) as exc:
         print(f"python -m grasp_demo predict: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({**result.to_dict(), "weights": weights, "n_views": len(args.views)}))
+        print(json.dumps({**result.to_dict(), "weights": weights, "n_views": len(args.views),
+                          "mirror": args.mirror}))
         return 0
     for rank, s in enumerate(result.sequences, 1):
         name = s.strategy or "(not a known strategy)"

@@ -58,6 +58,18 @@ def test_any_input_format_gives_the_same_answer_for_the_same_gray(weights):
         assert got.tokens == base.tokens and got.prob == pytest.approx(base.prob, rel=1e-4)
 
 
+def test_mirror_averaging_answers_a_view_set_and_its_mirror_image_alike(weights):
+    views = _views(3, size=40, seed=4)
+    on, off = Predictor(weights), Predictor(weights, mirror=False)
+    assert on.mirror and not off.mirror
+    a = on.predict(views).sequences
+    b = on.predict([v[:, ::-1] for v in views]).sequences
+    assert [s.tokens for s in a] == [s.tokens for s in b]
+    assert [s.prob for s in a] == pytest.approx([s.prob for s in b], rel=1e-5)
+    c = off.predict(views).sequences
+    assert [s.prob for s in a] != pytest.approx([s.prob for s in c], rel=1e-3)
+
+
 def test_bad_inputs(weights):
     p = Predictor(weights)
     with pytest.raises(InputError):
@@ -95,6 +107,7 @@ def test_predict_command_json(weights, tmp_path):
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["n_views"] == 2 and len(out["sequences"]) == 3 and out["markov"]["tokens"]
+    assert out["mirror"] is True
     r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", str(tmp_path / "no.png"),
                         "--weights", str(weights)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no.png" in r.stderr and "Traceback" not in r.stderr

@@ -203,6 +203,22 @@ def test_permuting_views_leaves_the_output_unchanged(pool):
     assert [h.ids for h in ha] == [h.ids for h in hb]
 
 
+@pytest.mark.parametrize("fovea", [0, 16])
+def test_mirror_averaging_is_the_mean_of_both_passes_and_mirror_invariant(fovea):
+    net = tiny_net(fovea=fovea).eval()
+    views = torch.rand(2, 4, 1, 32, 32)
+    mask = torch.tensor([[True] * 4, [True, True, False, False]])
+    with torch.no_grad():
+        plain, flipped = net.encode(views, mask), net.encode(views.flip(-1), mask)
+        both = net.encode(views, mask, mirror=True)
+        assert not torch.allclose(plain, flipped, atol=1e-4)  # the net itself is not symmetric
+        assert torch.allclose(both, (plain + flipped) / 2, atol=1e-6)
+        assert torch.allclose(both, net.encode(views.flip(-1), mask, mirror=True), atol=1e-6)
+        # padded views stay inert: the second scene's answer is that of its two real views
+        assert torch.allclose(both[1:], net.encode(views[1:, :2], mask[1:, :2], mirror=True),
+                              atol=1e-6)
+
+
 @pytest.mark.parametrize("V", list(range(1, 13)))
 def test_any_number_of_views_and_padding_is_inert(V):
     net = tiny_net().eval()

@@ -157,6 +157,25 @@ def test_grad_cam_gives_a_map_for_at_least_one_view(overfit_net):
     assert one.heat.shape == e.heat.shape and float(one.heat.max()) > 0
 
 
+@pytest.mark.parametrize("fovea", [0, 16])
+def test_grad_cam_of_the_mirror_averaged_model_mirrors_with_the_views(fovea):
+    net = tiny_net(seed=2, fovea=fovea)
+    views = synthetic_scenes(1, seed=6).batch(torch.arange(1), targets=False).views
+    views[..., :, :12] *= 0.3  # an asymmetric scene
+    tokens = torch.tensor(encode(["reach:top", "close:power"]))
+    e = grad_cam(net, views, tokens, mirror=True)
+    m = grad_cam(net, views.flip(-1), tokens, mirror=True)
+    assert float(e.heat.max()) == 1 and float(e.share.sum()) == pytest.approx(1.0, abs=1e-5)
+    assert torch.allclose(m.heat, e.heat.flip(-1), atol=1e-5)
+    assert torch.allclose(m.share, e.share, atol=1e-6) and m.score == pytest.approx(e.score)
+    plain = grad_cam(net, views, tokens)
+    assert not torch.allclose(plain.heat, e.heat, atol=1e-3)  # it explains another model
+    with torch.no_grad():
+        feat = net.eval().encode(views, torch.ones(1, 3, dtype=torch.bool), mirror=True)
+        logits = net.decoder(feat, tokens[None, :-1])[0]
+    assert e.score == pytest.approx(float(logits.gather(1, tokens[1:, None]).sum()), rel=1e-5)
+
+
 def _silence(net, stream: int):
     """The net with one stream's columns of the head's input zeroed (0: context, 1: fovea)."""
     w = net.head.proj[0].weight

@@ -112,8 +112,16 @@ def test_evaluate_json_keys(trained, tiny_dataset):
                  "--model", model, "--views", "2", "--beam", "2", "--json")
         assert r.returncode == 0, r.stderr
         out = json.loads(r.stdout)
-        assert tuple(out) == JSON_KEYS and out["n"] == 8 and out["model"] == model
+        assert tuple(out)[:len(JSON_KEYS)] == JSON_KEYS and out["n"] == 8
+        assert out["model"] == model and out.get("mirror") is (True if model == "lstm" else None)
         assert 0 <= out["valid_rate"] <= 1 and out["nll"] > 0
+    nll = {}
+    for flag in ("--mirror", "--no-mirror"):
+        r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), flag, "--json")
+        assert r.returncode == 0, r.stderr
+        out = json.loads(r.stdout)
+        nll[out["mirror"]] = out["nll"]
+    assert set(nll) == {True, False} and nll[True] != nll[False]  # two different models
     r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--views", "13")
     assert r.returncode == 2 and "--views" in r.stderr
     r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--beam", "1",

@@ -206,9 +206,20 @@ class GraspNet(nn.Module):
         """Pooled image feature: each stream's maps (B, V, C, h, w) -> (B, E)."""
         return self.head(tuple(self.pool(m, mask) for m in maps))
 
-    def encode(self, views: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """views (B, V, 1, H, W), mask (B, V) -> image feature (B, E)."""
-        return self.embed_maps(self.view_features(views, mask), mask)
+    def encode(self, views: torch.Tensor, mask: torch.Tensor, mirror: bool = False
+               ) -> torch.Tensor:
+        """views (B, V, 1, H, W), mask (B, V) -> image feature (B, E).
+
+        ``mirror`` averages the feature with that of the views mirrored left-right (one pass over
+        2B scenes). A mirrored view is a view of the scene mirrored in x = 0, which has the same
+        w, l, h, e and g and so the same label (§4; training mirrors views for that reason), so
+        the average is a free two-member ensemble, and the answer is exactly the same for a view
+        set and its mirror image.
+        """
+        if not mirror:
+            return self.embed_maps(self.view_features(views, mask), mask)
+        both = torch.cat([views, views.flip(-1)]), torch.cat([mask, mask])
+        return mirror_mean(self.embed_maps(self.view_features(*both), both[1]))
 
     def forward(self, views: torch.Tensor, mask: torch.Tensor, tokens: torch.Tensor,
                 scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None,
@@ -243,6 +254,11 @@ class GraspNet(nn.Module):
             loss = loss + self.config.predicate_weight * predicate_loss(self.predicates(img), dims,
                                                                         dims_known)
         return logits, loss
+
+
+def mirror_mean(feat: torch.Tensor) -> torch.Tensor:
+    """(2B, E) features of B scenes then of their mirror images -> their mean (B, E)."""
+    return 0.5 * (feat[: feat.shape[0] // 2] + feat[feat.shape[0] // 2:])
 
 
 def sequence_nll(logits: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
