@@ -210,8 +210,9 @@ class Retrainer:
             held_set = SceneSet.from_items(
                 [(common_size(g), toks, {seq_key(toks): 1.0}) for g, toks, _ in held],
                 int(old.config.image_size))
-            metrics["corrections"] = {"old": evaluate(old.model, held_set),
-                                      "new": evaluate(new.model, held_set)}
+            # as the app answers them: with mirror averaging (Predictor's default)
+            metrics["corrections"] = {"old": evaluate(old.model, held_set, mirror=True),
+                                      "new": evaluate(new.model, held_set, mirror=True)}
         metrics = _clean(metrics)
         recipe = {"corrections_train": [i for *_, i in train],
                   "corrections_heldout": [i for *_, i in held], "generated": params.n_generated,
