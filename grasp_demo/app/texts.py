@@ -36,6 +36,8 @@ the model's answer most. Choose a single step under *Explain* (or click its row 
 mattered for that token.
 Views are combined by taking, for every feature, the strongest view; the bar plot shows each
 view's share of the pooled features. A view with no heat and a small share barely counted.
+The model also reads the mirror image of every view (a mirrored scene has the same grasp) and
+averages the two readings, so the maps and shares cover both.
 
 **Model version** says which model answered (version 1 is the shipped model) and how long it took.
 
