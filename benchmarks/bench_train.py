@@ -1,13 +1,16 @@
 """Training throughput of the default model: fp32 against bf16 autocast, side by side in one run.
 
     python benchmarks/bench_train.py [--steps 12] [--batch-size 32] [--threads 2]
+                                     [--fovea 24 --context-size 32]
 
 Times the project's one optimizer-step path (``trainer.train_one_epoch``: augmentation, forward,
 backward, AdamW) on random 6-view scenes at 128 px, the default GraspNet, after a warm-up, for
 each precision, with the weights in channels-last layout as ``fit`` keeps them (and, for the
 ratio, fp32 in the default layout). Prints scenes/s and the speed-up over plain fp32. bf16 is fast
 where the CPU has AMX or AVX-512 BF16 (``lscpu | grep -o amx_bf16``); elsewhere it is emulated and
-slower, which this benchmark shows too.
+slower, which this benchmark shows too. With ``--fovea F --context-size C`` it also times, fp32
+channels-last, that fovea model as trained by default (pseudo-colour the 128 px view, then resize
+it to C) against ``--resize-first`` (resize the gray view, then colour it), with the ratio.
 """
 
 from __future__ import annotations
@@ -38,9 +41,9 @@ def random_scenes(n: int, size: int = 128, views: int = 6) -> SceneSet:
 
 
 def scenes_per_s(precision: str, channels_last: bool, scenes: SceneSet, steps: int,
-                 batch: int) -> float:
+                 batch: int, config: GraspNetConfig | None = None) -> float:
     torch.manual_seed(0)
-    net = GraspNet(GraspNetConfig())
+    net = GraspNet(config or GraspNetConfig())
     if channels_last:
         net = net.to(memory_format=torch.channels_last)
     opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
@@ -62,6 +65,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fovea", type=int, default=0, help="also time this fovea model (fp32)")
+    ap.add_argument("--context-size", type=int, default=32, help="its context size")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scenes = random_scenes(args.batch_size * (args.steps + 2))
@@ -73,6 +78,16 @@ def main() -> None:
         base = base or r
         layout = "channels-last" if cl else "default layout"
         print(f"  {precision} {layout:15s} {r:6.1f} scenes/s  x{r / base:.2f}")
+    if args.fovea:
+        print(f"fovea {args.fovea} px, context {args.context_size} px, fp32 channels-last:")
+        first = None
+        for resize_first in (False, True):
+            cfg = GraspNetConfig(fovea=args.fovea, context_size=args.context_size,
+                                 predicate_weight=1.0, resize_first=resize_first)
+            r = scenes_per_s("fp32", True, scenes, args.steps, args.batch_size, cfg)
+            first = first or r
+            name = "resize, then colour" if resize_first else "colour, then resize"
+            print(f"  {name:20s} {r:6.1f} scenes/s  x{r / first:.2f}")
 
 
 if __name__ == "__main__":

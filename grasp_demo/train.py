@@ -126,6 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "backbone (a compact cfg without its stem's stride; default 0: off)")
     a("--context-size", type=int, default=0, metavar="PX",
       help="resize the whole view to PX for the main backbone (default 0: --image-size)")
+    a("--resize-first", action="store_true",
+      help="with --context-size: resize the gray view, then pseudo-colour it (cheaper: the "
+           "full-resolution view is never coloured; default off: colour, then resize)")
     a("--head-max", action="store_true",
       help="also feed the spatial max of each pooled channel to the head (default off)")
     a("--aux-weight", type=float, default=0.5,
@@ -174,7 +177,7 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               embed_dim=args.embed_dim, hidden_dim=args.hidden_dim,
                               head_grid=args.head_grid, head_max=args.head_max,
                               coords=args.coords, fovea=args.fovea,
-                              context_size=args.context_size,
+                              context_size=args.context_size, resize_first=args.resize_first,
                               freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, predicate_weight=args.predicate_weight,
                               merge=not args.no_merge)

@@ -167,6 +167,32 @@ def test_fovea_stream_reads_the_centre_at_full_resolution():
             tiny_config(**bad)
 
 
+def test_resize_first_colours_the_resized_view_and_leaves_the_fovea_as_it_was():
+    import torch.nn.functional as F
+    ref = tiny_net(seed=3, fovea=16, context_size=16).eval()
+    net = tiny_net(seed=4, fovea=16, context_size=16, resize_first=True).eval()
+    net.load_state_dict(ref.state_dict())  # the same parameters: only the order differs
+    with torch.no_grad():
+        net.color.mix.weight.normal_()  # a tone curve far from linear, so the order shows
+        ref.color.mix.weight.copy_(net.color.mix.weight)
+        views, mask = torch.rand(2, 3, 1, 32, 32), torch.tensor([[1, 1, 1], [1, 0, 0]]).bool()
+        (w_ref, c_ref), (w, c) = ref.view_features(views, mask), net.view_features(views, mask)
+        assert torch.allclose(c, c_ref, atol=1e-6)  # colour-then-crop == crop-then-colour
+        assert not torch.allclose(w, w_ref, atol=1e-3)
+        small = F.interpolate(views[mask], size=(16, 16), mode="bilinear", antialias=True,
+                              align_corners=False)
+        assert torch.allclose(w[mask], net.backbone(net.color(small)), atol=1e-6)
+    net.train()
+    tokens, index, weights = pack_targets(TARGETS)
+    _, loss = net(views, mask, tokens, index, weights)
+    loss.backward()
+    assert float(net.color.mix.weight.grad.abs().sum()) > 0  # the colouring still learns
+    assert GraspNetConfig.from_dict(net.config.to_dict()).resize_first
+    assert not GraspNetConfig.from_dict({"fovea": 16}).resize_first  # older checkpoints
+    with pytest.raises(ConfigError, match="coords"):
+        tiny_config(resize_first=True, coords=True)
+
+
 def test_config_errors_list_the_choices():
     with pytest.raises(ConfigError, match="max"):
         GraspNetConfig(pool="median")

@@ -85,6 +85,16 @@ def test_bf16_weight_average_and_new_model_options_train_and_resume(tiny_dataset
     assert r.returncode == 2 and "bf16" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_model_flags_set_the_config():
+    from grasp_demo.train import TrainError, get_args_parser, model_config
+    parse = lambda *a: get_args_parser().parse_args(["--generate", "10", *a])  # noqa: E731
+    cfg = model_config(parse("--fovea", "24", "--context-size", "32", "--resize-first"))
+    assert (cfg.fovea, cfg.context_size, cfg.resize_first) == (24, 32, True)
+    assert not model_config(parse("--fovea", "24")).resize_first
+    with pytest.raises(TrainError, match="coords"):
+        model_config(parse("--resize-first", "--coords"))
+
+
 def test_aug_key_value_sets_the_augmentation():
     from grasp_demo.train import augment_config, get_args_parser
     parse = lambda *a: get_args_parser().parse_args(["--generate", "10", *a])  # noqa: E731

@@ -36,6 +36,7 @@ class GraspNetConfig:
     coords: bool = False             # append x, y coordinate planes to the backbone's input
     fovea: int = 0                   # side (px) of a centred crop read at full resolution (0: off)
     context_size: int = 0            # side the whole view is resized to for the backbone (0: S)
+    resize_first: bool = False       # resize the gray view to context_size, then pseudo-colour it
     embed_dim: int = 128             # token embedding and image feature size
     hidden_dim: int = 256            # LSTM hidden size
     seed_mode: str = "input"         # "input": Show and Tell; "state": image sets (h0, c0)
@@ -63,6 +64,9 @@ class GraspNetConfig:
         if self.context_size and not 16 <= self.context_size <= self.image_size:
             raise ConfigError(f"context_size={self.context_size}: choose 16..image_size "
                               f"({self.image_size}) px, or 0 for image_size")
+        if self.resize_first and self.coords:
+            raise ConfigError("resize_first and coords cannot be combined: the coordinate "
+                              "planes are laid over the full-resolution view")
         if self.vocab[:3] != DEFAULT_VOCAB[:3]:
             raise ConfigError(f"the vocabulary must start with {DEFAULT_VOCAB[:3]}")
 

@@ -183,18 +183,26 @@ class GraspNet(nn.Module):
         """
         B, V = mask.shape
         x = views[mask]  # (N, 1, H, W), N real views
-        x = self.color(x)  # (N, 3 or 1, H, W), normalised
-        if self.config.coords:
-            x = coordinate_planes(x)  # (N, +2, H, W)
-        whole = x
-        if self.config.context_size and self.config.context_size != x.shape[-1]:
-            size = (self.config.context_size,) * 2
-            whole = F.interpolate(x, size=size, mode="bilinear", antialias=True,
-                                  align_corners=False)
+        o, side = self.windows(x.shape[-1])[-1]  # the fovea's crop, if any
+        resize = bool(self.config.context_size) and self.config.context_size != x.shape[-1]
+        size = (self.config.context_size,) * 2
+        if self.config.resize_first and resize:
+            # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
+            # crop equals cropping the coloured view, and only the resize order changes the
+            # model: it colours the resized view, never the full-resolution one.
+            whole = self.color(F.interpolate(x, size=size, mode="bilinear", antialias=True,
+                                             align_corners=False))
+            crop = self.color(x[..., o:o + side, o:o + side]) if self.fovea is not None else None
+        else:
+            x = self.color(x)  # (N, 3 or 1, H, W), normalised
+            if self.config.coords:
+                x = coordinate_planes(x)  # (N, +2, H, W)
+            whole = (F.interpolate(x, size=size, mode="bilinear", antialias=True,
+                                   align_corners=False) if resize else x)
+            crop = x[..., o:o + side, o:o + side]
         feats = [self.backbone(whole)]  # (N, C, h, w)
         if self.fovea is not None:
-            o, side = self.windows(x.shape[-1])[1]
-            feats.append(self.fovea(x[..., o:o + side, o:o + side]))  # (N, C, h', w')
+            feats.append(self.fovea(crop))  # (N, C, h', w')
         out = []
         for f in feats:
             full = f.new_zeros((B, V) + f.shape[1:])
