@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .net import GraspNet, mirror_mean
+from .net import GraspNet, mirror_mean, with_mirror
 
 
 @dataclass
@@ -40,9 +40,9 @@ def grad_cam(model: GraspNet, views: torch.Tensor, tokens: torch.Tensor,
     """
     _, V, _, H, W = views.shape
     copies = 2 if mirror else 1  # the scene, then its mirror image
+    mask = torch.ones(1, V, dtype=torch.bool)
     if mirror:
-        views = torch.cat([views, views.flip(-1)])
-    mask = torch.ones(copies, V, dtype=torch.bool)
+        views, mask = with_mirror(views, mask)
     was_training = model.training
     model.eval()
     try:

@@ -185,20 +185,21 @@ class GraspNet(nn.Module):
         x = views[mask]  # (N, 1, H, W), N real views
         o, side = self.windows(x.shape[-1])[-1]  # the fovea's crop, if any
         resize = bool(self.config.context_size) and self.config.context_size != x.shape[-1]
-        size = (self.config.context_size,) * 2
+        def shrink(t: torch.Tensor) -> torch.Tensor:
+            return F.interpolate(t, size=(self.config.context_size,) * 2, mode="bilinear",
+                                 antialias=True, align_corners=False)
+
         if self.config.resize_first and resize:
             # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
             # crop equals cropping the coloured view, and only the resize order changes the
             # model: it colours the resized view, never the full-resolution one.
-            whole = self.color(F.interpolate(x, size=size, mode="bilinear", antialias=True,
-                                             align_corners=False))
+            whole = self.color(shrink(x))
             crop = self.color(x[..., o:o + side, o:o + side]) if self.fovea is not None else None
         else:
             x = self.color(x)  # (N, 3 or 1, H, W), normalised
             if self.config.coords:
                 x = coordinate_planes(x)  # (N, +2, H, W)
-            whole = (F.interpolate(x, size=size, mode="bilinear", antialias=True,
-                                   align_corners=False) if resize else x)
+            whole = shrink(x) if resize else x
             crop = x[..., o:o + side, o:o + side]
         feats = [self.backbone(whole)]  # (N, C, h, w)
         if self.fovea is not None:
@@ -226,8 +227,8 @@ class GraspNet(nn.Module):
         """
         if not mirror:
             return self.embed_maps(self.view_features(views, mask), mask)
-        both = torch.cat([views, views.flip(-1)]), torch.cat([mask, mask])
-        return mirror_mean(self.embed_maps(self.view_features(*both), both[1]))
+        views, mask = with_mirror(views, mask)
+        return mirror_mean(self.embed_maps(self.view_features(views, mask), mask))
 
     def forward(self, views: torch.Tensor, mask: torch.Tensor, tokens: torch.Tensor,
                 scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None,
@@ -262,6 +263,11 @@ class GraspNet(nn.Module):
             loss = loss + self.config.predicate_weight * predicate_loss(self.predicates(img), dims,
                                                                         dims_known)
         return logits, loss
+
+
+def with_mirror(views: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """B scenes -> 2B: the scenes, then their views mirrored left-right (same masks)."""
+    return torch.cat([views, views.flip(-1)]), torch.cat([mask, mask])
 
 
 def mirror_mean(feat: torch.Tensor) -> torch.Tensor:
