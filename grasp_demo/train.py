@@ -126,6 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "backbone (a compact cfg without its stem's stride; default 0: off)")
     a("--context-size", type=int, default=0, metavar="PX",
       help="resize the whole view to PX for the main backbone (default 0: --image-size)")
+    a("--middle", type=int, default=0, metavar="PX",
+      help="also read the centred PX x PX crop of each view, resized to --context-size, with a "
+           "third backbone (the whole view's cfg; default 0: off)")
     a("--resize-first", action="store_true",
       help="with --context-size: resize the gray view, then pseudo-colour it (cheaper: the "
            "full-resolution view is never coloured; default off: colour, then resize)")
@@ -178,6 +181,7 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               head_grid=args.head_grid, head_max=args.head_max,
                               coords=args.coords, fovea=args.fovea,
                               context_size=args.context_size, resize_first=args.resize_first,
+                              middle=args.middle,
                               freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, predicate_weight=args.predicate_weight,
                               merge=not args.no_merge)

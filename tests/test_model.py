@@ -167,6 +167,43 @@ def test_fovea_stream_reads_the_centre_at_full_resolution():
             tiny_config(**bad)
 
 
+@pytest.mark.parametrize("resize_first", [False, True])
+def test_middle_stream_reads_the_centre_crop_at_the_context_size(resize_first):
+    import torch.nn.functional as F
+    net = tiny_net(seed=5, fovea=16, context_size=16, middle=24, resize_first=resize_first).eval()
+    assert net.windows(32) == [(0, 32), (8, 16), (4, 24)]
+    views = torch.rand(2, 3, 1, 32, 32)
+    mask = torch.tensor([[1, 1, 1], [1, 0, 0]], dtype=torch.bool)
+    with torch.no_grad():
+        whole, centre, middle = net.view_features(views, mask)
+        assert middle.shape == whole.shape == (2, 3, 16, 2, 2) and centre.shape[-1] == 4
+        assert bool((middle[1, 1:] == 0).all())
+        crop = views[mask][..., 4:28, 4:28]
+        def small(t):
+            return F.interpolate(t, size=(16, 16), mode="bilinear", antialias=True,
+                                 align_corners=False)
+        expect = net.middle(net.color(small(crop)) if resize_first else small(net.color(crop)))
+        assert torch.allclose(middle[mask], expect, atol=1e-6)
+        edited = views.clone()
+        edited[..., :4, :] = 0.5  # outside the middle crop: only the whole view sees it
+        w2, c2, m2 = net.view_features(edited, mask)
+        assert torch.equal(m2, middle) and torch.equal(c2, centre) and not torch.allclose(w2, whole)
+        edited[..., 4:8, 4:28] = 0.5  # inside the middle crop, outside the fovea
+        w3, c3, m3 = net.view_features(edited, mask)
+        assert torch.equal(c3, centre) and not torch.allclose(m3, middle)
+    assert net.head.proj[0].in_features == 3 * 16 * 2 * 2  # three streams
+    net.train()
+    tokens, index, weights = pack_targets(TARGETS)
+    _, loss = net(views, mask, tokens, index, weights)
+    loss.backward()
+    assert all(p.grad is not None for p in net.middle.parameters())
+    assert GraspNetConfig.from_dict(net.config.to_dict()).middle == 24
+    assert GraspNetConfig.from_dict({"fovea": 16}).middle == 0  # older checkpoints
+    for bad in (dict(middle=24), dict(middle=16, context_size=16), dict(middle=64, context_size=16)):
+        with pytest.raises(ConfigError, match="middle"):
+            tiny_config(**bad)
+
+
 def test_resize_first_colours_the_resized_view_and_leaves_the_fovea_as_it_was():
     import torch.nn.functional as F
     ref = tiny_net(seed=3, fovea=16, context_size=16).eval()
@@ -229,9 +266,10 @@ def test_permuting_views_leaves_the_output_unchanged(pool):
     assert [h.ids for h in ha] == [h.ids for h in hb]
 
 
-@pytest.mark.parametrize("fovea", [0, 16])
-def test_mirror_averaging_is_the_mean_of_both_passes_and_mirror_invariant(fovea):
-    net = tiny_net(fovea=fovea).eval()
+@pytest.mark.parametrize("streams", [dict(), dict(fovea=16),
+                                     dict(fovea=16, context_size=16, middle=24)])
+def test_mirror_averaging_is_the_mean_of_both_passes_and_mirror_invariant(streams):
+    net = tiny_net(**streams).eval()
     views = torch.rand(2, 4, 1, 32, 32)
     mask = torch.tensor([[True] * 4, [True, True, False, False]])
     with torch.no_grad():

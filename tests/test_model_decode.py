@@ -157,9 +157,10 @@ def test_grad_cam_gives_a_map_for_at_least_one_view(overfit_net):
     assert one.heat.shape == e.heat.shape and float(one.heat.max()) > 0
 
 
-@pytest.mark.parametrize("fovea", [0, 16])
-def test_grad_cam_of_the_mirror_averaged_model_mirrors_with_the_views(fovea):
-    net = tiny_net(seed=2, fovea=fovea)
+@pytest.mark.parametrize("streams", [dict(), dict(fovea=16),
+                                     dict(fovea=16, context_size=16, middle=24)])
+def test_grad_cam_of_the_mirror_averaged_model_mirrors_with_the_views(streams):
+    net = tiny_net(seed=2, **streams)
     views = synthetic_scenes(1, seed=6).batch(torch.arange(1), targets=False).views
     views[..., :, :12] *= 0.3  # an asymmetric scene
     tokens = torch.tensor(encode(["reach:top", "close:power"]))
@@ -176,12 +177,14 @@ def test_grad_cam_of_the_mirror_averaged_model_mirrors_with_the_views(fovea):
     assert e.score == pytest.approx(float(logits.gather(1, tokens[1:, None]).sum()), rel=1e-5)
 
 
-def _silence(net, stream: int):
-    """The net with one stream's columns of the head's input zeroed (0: context, 1: fovea)."""
+def _silence(net, *streams: int):
+    """The net with these streams' columns of the head's input zeroed (0: context, 1: fovea,
+    2: middle crop)."""
     w = net.head.proj[0].weight
-    half = w.shape[1] // 2
+    part = w.shape[1] // len(net.streams())
     with torch.no_grad():
-        w[:, stream * half:(stream + 1) * half] = 0
+        for stream in streams:
+            w[:, stream * part:(stream + 1) * part] = 0
     return net
 
 
@@ -197,6 +200,18 @@ def test_grad_cam_adds_the_fovea_over_the_crop_it_reads():
     assert float(fovea_only.heat[:, ~out].max()) == 1
     context_only = grad_cam(_silence(tiny_net(seed=1, fovea=16), 1), views, tokens)
     assert float(context_only.heat[:, out].max()) > 0  # the context covers the whole view
+
+
+def test_grad_cam_adds_the_middle_crop_over_the_square_it_reads():
+    views = synthetic_scenes(1, seed=5).batch(torch.arange(1), targets=False).views
+    tokens = torch.tensor(encode(["reach:top", "close:power"]))
+    out = torch.ones(32, 32, dtype=torch.bool)
+    out[4:28, 4:28] = False  # the middle crop of a 32 px view is its centre 24 x 24
+    net = tiny_net(seed=1, fovea=16, context_size=16, middle=24)
+    middle_only = grad_cam(_silence(net, 0, 1), views, tokens)
+    assert float(middle_only.heat[:, out].abs().max()) == 0
+    assert float(middle_only.heat[:, ~out].max()) == 1
+    assert float(middle_only.share.sum()) == pytest.approx(1.0, abs=1e-5)
 
 
 @pytest.mark.parametrize("color", ["learned", "gray1"])

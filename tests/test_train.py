@@ -91,6 +91,10 @@ def test_model_flags_set_the_config():
     cfg = model_config(parse("--fovea", "24", "--context-size", "32", "--resize-first"))
     assert (cfg.fovea, cfg.context_size, cfg.resize_first) == (24, 32, True)
     assert not model_config(parse("--fovea", "24")).resize_first
+    assert model_config(parse("--fovea", "24", "--context-size", "32", "--middle", "64")).middle == 64
+    assert model_config(parse("--fovea", "24")).middle == 0
+    with pytest.raises(TrainError, match="middle"):
+        model_config(parse("--middle", "64"))  # the crop is resized to --context-size
     with pytest.raises(TrainError, match="coords"):
         model_config(parse("--resize-first", "--coords"))
 

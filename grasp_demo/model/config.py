@@ -37,6 +37,8 @@ class GraspNetConfig:
     fovea: int = 0                   # side (px) of a centred crop read at full resolution (0: off)
     context_size: int = 0            # side the whole view is resized to for the backbone (0: S)
     resize_first: bool = False       # resize the gray view to context_size, then pseudo-colour it
+    middle: int = 0                  # side (px) of a centred crop resized to context_size for a
+                                     # third backbone (0: off)
     embed_dim: int = 128             # token embedding and image feature size
     hidden_dim: int = 256            # LSTM hidden size
     seed_mode: str = "input"         # "input": Show and Tell; "state": image sets (h0, c0)
@@ -64,6 +66,12 @@ class GraspNetConfig:
         if self.context_size and not 16 <= self.context_size <= self.image_size:
             raise ConfigError(f"context_size={self.context_size}: choose 16..image_size "
                               f"({self.image_size}) px, or 0 for image_size")
+        if self.middle and not (self.context_size and
+                                self.context_size < self.middle <= self.image_size):
+            raise ConfigError(f"middle={self.middle}: the middle crop is resized to context_size, "
+                              f"so set context_size and choose middle in context_size+1.."
+                              f"image_size ({self.context_size or 'unset'}, {self.image_size}), "
+                              f"or 0 for off")
         if self.resize_first and self.coords:
             raise ConfigError("resize_first and coords cannot be combined: the coordinate "
                               "planes are laid over the full-resolution view")

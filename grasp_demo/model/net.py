@@ -150,8 +150,10 @@ class GraspNet(nn.Module):
         self.backbone = build_backbone(config.backbone, config.in_channels)
         self.fovea = (build_backbone(config.backbone, config.in_channels, full_resolution=True)
                       if config.fovea else None)
+        self.middle = (build_backbone(config.backbone, config.in_channels)
+                       if config.middle else None)
         self.pool = ViewPool(config.pool)
-        self.head = Head(out_channels(self.backbone), config, 1 if self.fovea is None else 2)
+        self.head = Head(out_channels(self.backbone), config, len(self.streams()))
         self.decoder = Decoder(config)
         # Auxiliary head: the scene's w, l, h, e, g from the pooled feature (training signal only).
         self.geometry = nn.Linear(config.embed_dim, N_TARGETS) if config.aux_weight > 0 else None
@@ -167,43 +169,49 @@ class GraspNet(nn.Module):
             self.backbone.eval()  # frozen means frozen BatchNorm statistics too
         return self
 
+    def streams(self) -> list[tuple[nn.Sequential, int, bool]]:
+        """(backbone, crop side or 0 for the whole view, resized to context_size?) per stream, in
+        the order of their maps: the whole view, then the fovea, then the middle crop."""
+        out = [(self.backbone, 0, True)]
+        if self.fovea is not None:
+            out.append((self.fovea, self.config.fovea, False))
+        if self.middle is not None:
+            out.append((self.middle, self.config.middle, True))
+        return out
+
     def windows(self, size: int) -> list[tuple[int, int]]:
         """The square each stream reads of an S = ``size`` view: (offset, side) in input pixels."""
-        out = [(0, size)]
-        if self.fovea is not None:
-            out.append(((size - self.config.fovea) // 2, self.config.fovea))
-        return out
+        return [((size - side) // 2, side) if side else (0, size) for _, side, _ in self.streams()]
 
     def view_features(self, views: torch.Tensor, mask: torch.Tensor
                       ) -> tuple[torch.Tensor, ...]:
         """Each stream's maps of the real views: (B, V, 1, H, W) -> one (B, V, C, h, w) a stream
-        (the whole view, then the fovea if any), zeros where padded.
+        (the whole view, then the fovea and the middle crop if any), zeros where padded.
 
         Only real views go through the backbones, so padding never touches BatchNorm statistics.
         """
         B, V = mask.shape
         x = views[mask]  # (N, 1, H, W), N real views
-        o, side = self.windows(x.shape[-1])[-1]  # the fovea's crop, if any
-        resize = bool(self.config.context_size) and self.config.context_size != x.shape[-1]
-        def shrink(t: torch.Tensor) -> torch.Tensor:
-            return F.interpolate(t, size=(self.config.context_size,) * 2, mode="bilinear",
-                                 antialias=True, align_corners=False)
+        size = self.config.context_size
 
-        if self.config.resize_first and resize:
-            # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
-            # crop equals cropping the coloured view, and only the resize order changes the
-            # model: it colours the resized view, never the full-resolution one.
-            whole = self.color(shrink(x))
-            crop = self.color(x[..., o:o + side, o:o + side]) if self.fovea is not None else None
-        else:
+        def shrink(t: torch.Tensor) -> torch.Tensor:
+            if not size or size == t.shape[-1]:
+                return t
+            return F.interpolate(t, size=(size, size), mode="bilinear", antialias=True,
+                                 align_corners=False)
+
+        if not self.config.resize_first:
             x = self.color(x)  # (N, 3 or 1, H, W), normalised
             if self.config.coords:
                 x = coordinate_planes(x)  # (N, +2, H, W)
-            whole = shrink(x) if resize else x
-            crop = x[..., o:o + side, o:o + side]
-        feats = [self.backbone(whole)]  # (N, C, h, w)
-        if self.fovea is not None:
-            feats.append(self.fovea(crop))  # (N, C, h', w')
+        feats = []
+        for (net, _, resized), (o, side) in zip(self.streams(), self.windows(x.shape[-1])):
+            t = x[..., o:o + side, o:o + side]
+            t = shrink(t) if resized else t
+            # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
+            # crop equals cropping the coloured view, and only the resize order changes the
+            # model: with resize_first it colours the resized view, never the full-resolution one.
+            feats.append(net(self.color(t) if self.config.resize_first else t))  # (N, C, h, w)
         out = []
         for f in feats:
             full = f.new_zeros((B, V) + f.shape[1:])
