@@ -1,7 +1,7 @@
 """Training throughput of the default model: fp32 against bf16 autocast, side by side in one run.
 
     python benchmarks/bench_train.py [--steps 12] [--batch-size 32] [--threads 2]
-                                     [--fovea 24 --context-size 32]
+                                     [--fovea 24 --context-size 32 [--middle 64]]
 
 Times the project's one optimizer-step path (``trainer.train_one_epoch``: augmentation, forward,
 backward, AdamW) on random 6-view scenes at 128 px, the default GraspNet, after a warm-up, for
@@ -10,7 +10,8 @@ ratio, fp32 in the default layout). Prints scenes/s and the speed-up over plain 
 where the CPU has AMX or AVX-512 BF16 (``lscpu | grep -o amx_bf16``); elsewhere it is emulated and
 slower, which this benchmark shows too. With ``--fovea F --context-size C`` it also times, fp32
 channels-last, that fovea model as trained by default (pseudo-colour the 128 px view, then resize
-it to C) against ``--resize-first`` (resize the gray view, then colour it), with the ratio.
+it to C) against ``--resize-first`` (resize the gray view, then colour it), with the ratio; and
+with ``--middle M`` also ``--resize-first`` with a third stream on the centred M px crop.
 """
 
 from __future__ import annotations
@@ -67,6 +68,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--fovea", type=int, default=0, help="also time this fovea model (fp32)")
     ap.add_argument("--context-size", type=int, default=32, help="its context size")
+    ap.add_argument("--middle", type=int, default=0,
+                    help="with --fovea: also time --resize-first with this middle crop (fp32)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scenes = random_scenes(args.batch_size * (args.steps + 2))
@@ -81,13 +84,15 @@ def main() -> None:
     if args.fovea:
         print(f"fovea {args.fovea} px, context {args.context_size} px, fp32 channels-last:")
         first = None
-        for resize_first in (False, True):
+        variants = [("colour, then resize", False, 0), ("resize, then colour", True, 0)]
+        if args.middle:
+            variants.append((f"the same + middle {args.middle}", True, args.middle))
+        for name, resize_first, middle in variants:
             cfg = GraspNetConfig(fovea=args.fovea, context_size=args.context_size,
-                                 predicate_weight=1.0, resize_first=resize_first)
+                                 predicate_weight=1.0, resize_first=resize_first, middle=middle)
             r = scenes_per_s("fp32", True, scenes, args.steps, args.batch_size, cfg)
             first = first or r
-            name = "resize, then colour" if resize_first else "colour, then resize"
-            print(f"  {name:20s} {r:6.1f} scenes/s  x{r / first:.2f}")
+            print(f"  {name:24s} {r:6.1f} scenes/s  x{r / first:.2f}")
 
 
 if __name__ == "__main__":

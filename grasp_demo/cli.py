@@ -66,6 +66,12 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
                    help="shape families to use, comma-separated (default all): "
                         + ", ".join(family_names()))
     p.add_argument("--jitter", action="store_true", help="jitter the cameras as §3 allows")
+    p.add_argument("--near", type=float, default=0.0, metavar="P",
+                   help="draw this share of the scenes (0..1) again until they lie within "
+                        "--near-band of a threshold that decides their label (a training-set "
+                        "option; default 0)")
+    p.add_argument("--near-band", type=float, default=0.3, metavar="B",
+                   help="relative distance to a threshold counted as near (default 0.3)")
     p.add_argument("--workers", type=_int_in(1, gen.MAX_WORKERS), default=2, metavar="W",
                    help="worker processes (default 2); the output does not depend on it")
     p.add_argument("--overwrite", action="store_true",
@@ -98,7 +104,7 @@ def _run_generate(args: argparse.Namespace) -> int:
 
     options = SamplerOptions(balanced=args.balanced, margins=args.margins,
                              families=_parse_families(args.families, args.parser),
-                             jitter=args.jitter)
+                             jitter=args.jitter, near=args.near, near_band=args.near_band)
     try:
         records = generate_dataset(args.out, args.n, seed=args.seed, n_views=args.views,
                                    size=args.size, options=options, workers=args.workers,

@@ -39,13 +39,15 @@ def load_scene_set(data_dir: str | os.PathLike, size: int) -> SceneSet:
 
 def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, families=None,
                         jitter: bool = False, margins: bool = False, balanced: bool = False,
-                        workers: int = 2, progress: bool = True) -> SceneSet:
+                        near: float = 0.0, near_band: float = 0.3, workers: int = 2,
+                        progress: bool = True) -> SceneSet:
     """``n`` freshly generated scenes (deterministic in the arguments) as a SceneSet."""
     from .data.generate import generate
     from .world.sampler import SamplerOptions
 
     options = SamplerOptions(balanced=balanced, margins=margins,
-                             families=tuple(families) if families else None, jitter=jitter)
+                             families=tuple(families) if families else None, jitter=jitter,
+                             near=near, near_band=near_band)
     items = generate(n, seed, n_views=n_views, size=size, options=options, workers=workers,
                      progress=progress)
     return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in items), size)
@@ -62,10 +64,12 @@ def load_data(args: argparse.Namespace, size: int, progress: bool
         recipe = {"source": "data", "path": str(args.data), "n": len(train)}
     else:
         train = generated_scene_set(args.generate, args.seed, balanced=args.balanced,
-                                    margins=args.margins, **gen)
+                                    margins=args.margins, near=args.near,
+                                    near_band=args.near_band, **gen)
         recipe = {"source": "generate", "n": args.generate, "seed": args.seed,
                   "n_views": args.n_views, "size": size, "families": fam, "jitter": args.jitter,
-                  "balanced": args.balanced, "margins": args.margins}
+                  "balanced": args.balanced, "margins": args.margins, "near": args.near,
+                  "near_band": args.near_band}
     if args.val_data:
         val = load_scene_set(args.val_data, size)
         recipe["val"] = {"source": "data", "path": str(args.val_data), "n": len(val)}
@@ -105,6 +109,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--balanced", action="store_true", help="balance the canonical strategies when generating")
     a("--margins", action="store_true",
       help="leave scenes within the spec's margins (§4) out of the generated training data")
+    a("--near", type=float, default=0.0, metavar="P",
+      help="draw this share (0..1) of the generated training scenes again until they lie within "
+           "--near-band of a threshold that decides their label; validation stays as drawn "
+           "(default 0)")
+    a("--near-band", type=float, default=0.3, metavar="B",
+      help="relative distance to a threshold counted as near (default 0.3)")
     a("--n-views", type=int, default=6, help="views per generated scene (default 6)")
     a("--workers", type=int, default=2, help="generator worker processes (default 2)")
     a("--backbone", default="compact", help=" | ".join(BACKBONES) + " (default compact)")
@@ -226,6 +236,9 @@ def _check(args: argparse.Namespace) -> None:
                                    for f, v in bad))
     if not 0 < args.val_fraction < 1:
         raise TrainError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
+    if not 0 <= args.near <= 1 or not 0 < args.near_band < 1:
+        raise TrainError(f"--near must be in [0, 1] and --near-band in (0, 1), got "
+                         f"{args.near} and {args.near_band}")
     augment_config(args)  # a bad --aug fails before the data is made
     if args.backbone_weights and not Path(args.backbone_weights).is_file():
         raise TrainError(f"--backbone-weights {args.backbone_weights}: no such file")

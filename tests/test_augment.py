@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from grasp_demo.model import AugmentConfig, augment_batch
-from grasp_demo.model.augment import geometric, view_subsets
+from grasp_demo.model.augment import geometric, view_subsets, zoom_grid
 
 OFF = dict(brightness=0.0, contrast=0.0, gamma=0.0, noise=0.0, blur=0.0, shift=0.0, scale=0.0)
 
@@ -48,3 +49,15 @@ def test_hflip_mirrors_whole_views_and_nothing_else():
     mirrored = [bool(torch.allclose(h, v.flip(-1), atol=1e-6)) for h, v in zip(half, x)]
     kept = [bool(torch.allclose(h, v, atol=1e-6)) for h, v in zip(half, x)]
     assert all(m or k for m, k in zip(mirrored, kept)) and any(mirrored) and any(kept)
+
+
+@pytest.mark.parametrize("H,W", [(128, 128), (5, 7)])
+def test_zoom_grid_is_affine_grid_without_the_rotation(H, W):
+    import torch.nn.functional as F
+    g = torch.Generator().manual_seed(1)
+    scale, shift = 0.9 + 0.2 * torch.rand(6, generator=g), torch.rand(6, 2, generator=g) - 0.5
+    theta = torch.zeros(6, 2, 3)
+    theta[:, 0, 0] = theta[:, 1, 1] = scale
+    theta[:, :, 2] = shift
+    ref = F.affine_grid(theta, [6, 1, H, W], align_corners=False)
+    assert torch.allclose(zoom_grid(scale, shift, H, W), ref, atol=1e-6)

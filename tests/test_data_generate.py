@@ -99,6 +99,8 @@ def test_families_restrict_shapes_and_unknown_ones_are_refused() -> None:
 @pytest.mark.parametrize("kwargs, message", [
     ({"n": 0}, "at least 1"), ({"n_views": 13}, "from 1 to 12"), ({"n_views": 0}, "from 1 to 12"),
     ({"size": 0}, "view size"), ({"seed": -1}, "non-negative"), ({"workers": 0}, "workers"),
+    ({"options": SamplerOptions(near=1.5)}, "near-threshold share"),
+    ({"options": SamplerOptions(near=0.5, near_band=0)}, "near-threshold band"),
 ])
 def test_bad_arguments_are_refused_before_work(kwargs: dict, message: str) -> None:
     args = {"n": 2, **kwargs}

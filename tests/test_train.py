@@ -196,3 +196,24 @@ def test_margins_flag_leaves_in_margin_scenes_out_of_generated_training_data():
     plain = generated_scene_set(6, 3, size=32, margins=False, workers=1, progress=False)
     assert torch.equal(train.views, same.views) and train.valids == same.valids
     assert train.valids != plain.valids  # seed 3 draws in-margin scenes that --margins skips
+
+
+def test_near_flag_shapes_the_training_scenes_and_not_the_validation_set():
+    import torch
+
+    from grasp_demo.train import TrainError, _check, generated_scene_set, get_args_parser, load_data
+    from grasp_demo.world.labeler import near_boundary
+    from grasp_demo.world.sampler import SamplerOptions, sample_scene
+    parse = get_args_parser().parse_args
+    base = ["--generate", "4", "--margins", "--val-n", "3", "--workers", "1", "--seed", "3"]
+    train, val, recipe = load_data(parse([*base, "--near", "1"]), 32, progress=False)
+    assert recipe["near"] == 1.0 and recipe["near_band"] == 0.3 and "near" not in recipe["val"]
+    same = generated_scene_set(4, 3, size=32, margins=True, near=1.0, workers=1, progress=False)
+    assert torch.equal(train.views, same.views)
+    near = SamplerOptions(margins=True, near=1.0)
+    assert all(near_boundary(sample_scene(3, i, near).dims, 0.3) for i in range(4))
+    _, plain_val, _ = load_data(parse(base), 32, progress=False)
+    assert torch.equal(val.views, plain_val.views)  # validation is drawn as always
+    for bad in (["--near", "2"], ["--near", "0.5", "--near-band", "1"]):
+        with pytest.raises(TrainError, match="--near"):
+            _check(parse([*base, *bad]))

@@ -10,7 +10,7 @@ from PIL import Image
 
 from grasp_demo.spec import RANGES, STRATEGY_ORDER
 from grasp_demo.world.camera import look_at_camera, nominal_azimuths, ring
-from grasp_demo.world.labeler import canonical, in_margin
+from grasp_demo.world.labeler import Dims, canonical, in_margin, near_boundary
 from grasp_demo.world.render import layout, render_views
 from grasp_demo.world.sampler import SamplerOptions, family_names, sample_scene
 from grasp_demo.world.scene import Appearance, Scene
@@ -180,3 +180,32 @@ def test_unknown_family_and_impossible_balance_are_clear_errors():
     with pytest.raises(ValueError, match="FLIP"):
         sample_scene(0, 5, SamplerOptions(balanced=True, families=("sphere",)))
     assert "box" in family_names()
+
+
+def test_near_boundary_finds_the_thresholds_within_the_band():
+    small_top = Dims(w=0.04, l=0.04, h=0.06, e=0.25)  # 20 % above the 5 cm of PINCH
+    assert canonical(small_top) == "TOP" and not in_margin(small_top)
+    assert near_boundary(small_top, 0.3) and not near_boundary(small_top, 0.1)
+    far_top = Dims(w=0.05, l=0.08, h=0.09, e=0.25)  # every threshold over 30 % away
+    assert canonical(far_top) == "TOP" and not near_boundary(far_top, 0.3)
+    coaster = Dims(w=0.05, l=0.06, h=0.01, e=0.23)  # flat, 15 % past the 20 cm of EDGE
+    assert canonical(coaster) == "FAIL" and not in_margin(coaster)
+    assert near_boundary(coaster, 0.2) and not near_boundary(coaster, 0.1)
+
+
+def test_near_draws_scenes_close_to_a_threshold_and_leaves_other_sets_as_they_were():
+    nine = ("box", "cylinder", "lying_cylinder", "sphere", "ellipsoid", "plate", "cone", "bottle",
+            "bracket")
+    plain = SamplerOptions(balanced=True, margins=True, jitter=True, families=nine)
+    # the first scenes of the README's iid test set (seed 10001), made before ``near`` existed
+    assert [(s.shape, s.w, s.h, s.e) for s in (sample_scene(10001, i, plain) for i in range(3))] == [
+        ("bottle", 0.045931, 0.068908, 0.09703), ("cone", 0.031379, 0.036789, 0.106565),
+        ("box", 0.011987, 0.148969, 0.193065)]
+    every = replace(plain, near=1.0)
+    scenes = [sample_scene(2, i, every) for i in range(28)]
+    assert all(near_boundary(s.dims, 0.3) and not in_margin(s.dims) for s in scenes)
+    assert {canonical(s.dims) for s in scenes} == set(STRATEGY_ORDER)  # still balanced
+    half = replace(plain, near=0.5)
+    share = np.mean([near_boundary(sample_scene(3, i, half).dims, 0.3) for i in range(140)])
+    natural = np.mean([near_boundary(sample_scene(3, i, plain).dims, 0.3) for i in range(140)])
+    assert share > natural + 0.05

@@ -59,6 +59,11 @@ def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptio
         raise ValueError(f"the view size must be from {MIN_SIZE} to {MAX_SIZE} pixels, got {size}")
     if not 1 <= workers <= MAX_WORKERS:
         raise ValueError(f"the number of workers must be from 1 to {MAX_WORKERS}, got {workers}")
+    if not 0.0 <= options.near <= 1.0:
+        raise ValueError(f"the near-threshold share must be from 0 to 1, got {options.near}")
+    if not 0.0 < options.near_band < 1.0:
+        raise ValueError(f"the near-threshold band must be above 0 and below 1, got "
+                         f"{options.near_band}")
     if options.families is not None:
         known = family_names()
         unknown = [f for f in options.families if f not in known]
@@ -110,7 +115,7 @@ def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
         seed: the set's seed; scene ``i`` depends only on (seed, i) and the options.
         n_views: views per scene (1..12), at the nominal azimuths of §3.
         size: view size in pixels.
-        options: sampler options (balanced, margins, families, jitter).
+        options: sampler options (balanced, margins, families, jitter, near).
         workers: processes rendering in parallel (1: render in this process).
         progress: show a tqdm progress bar on stderr.
     Raises:

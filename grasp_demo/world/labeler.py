@@ -57,23 +57,40 @@ def canonical(d: Dims) -> str:
     return max((n for n in STRATEGY_ORDER if n in p), key=lambda n: (p[n], -STRATEGY_ORDER.index(n)))
 
 
-def _perturbed(d: Dims):
-    """Every scene with one of w, l, h, e, g (where not null) multiplied by 0.9 or 1.1."""
+def _perturbed(d: Dims, factors: tuple[float, ...] = (0.9, 1.1)):
+    """Every scene with one of w, l, h, e, g (where not null) multiplied by one of ``factors``."""
     for name in ("w", "l", "h", "e", "g"):
         value = getattr(d, name)
         if value is None:
             continue
-        for f in (0.9, 1.1):
+        for f in factors:
             fields = {"w": d.w, "l": d.l, "h": d.h, "e": d.e, "g": d.g, name: value * f}
             w, l = sorted((fields["w"], fields["l"]))  # sort again if they swap
             fields["w"], fields["l"] = w, l
             yield Dims(**fields)
 
 
+def _label_changes(d: Dims, factors: tuple[float, ...]) -> bool:
+    """Whether scaling one of w, l, h, e, g by one of ``factors`` changes the valid set or the
+    canonical strategy."""
+    base_valid, base_canon = set(strategy_probs(d)), canonical(d)
+    return any(set(strategy_probs(q)) != base_valid or canonical(q) != base_canon
+               for q in _perturbed(d, factors))
+
+
 def in_margin(d: Dims) -> bool:
     """True when the scene lies in the margins of §4 (evaluation sets leave it out)."""
     if H_BAND[0] <= d.h <= H_BAND[1]:
         return True
-    base_valid, base_canon = set(strategy_probs(d)), canonical(d)
-    return any(set(strategy_probs(q)) != base_valid or canonical(q) != base_canon
-               for q in _perturbed(d))
+    return _label_changes(d, (0.9, 1.1))
+
+
+def near_boundary(d: Dims, band: float = 0.3, steps: int = 6) -> bool:
+    """True when a change of one of w, l, h, e, g by at most ``band`` (relative) changes the
+    label: the scene lies within ``band`` of one of §4's thresholds that decides it.
+
+    The factors 1 +- band * k / steps (k = 1..steps) are tried, so a threshold crossed and
+    crossed back within the band (two thresholds close together) is still found.
+    """
+    factors = tuple(1 + band * k / steps for k in range(-steps, steps + 1) if k)
+    return _label_changes(d, factors)

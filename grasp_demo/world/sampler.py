@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..spec import RANGES, STRATEGY_ORDER, K
-from .labeler import Dims, canonical, in_margin, strategy_probs
+from .labeler import Dims, canonical, in_margin, near_boundary, strategy_probs
 from .scene import Appearance, Scene
 from .shapes import FAMILIES, build_object
 
@@ -22,12 +22,16 @@ MAX_TRIES = 400
 class SamplerOptions:
     """balanced: cycle the canonical strategy through the seven (each 1/7 of a set);
     margins: leave out scenes in the §4 margins; families: allowed shape families (None: all);
-    jitter: jitter the cameras when rendering (§3)."""
+    jitter: jitter the cameras when rendering (§3); near: the share of scenes drawn again until
+    they lie within ``near_band`` (relative) of a threshold that decides their label
+    (``labeler.near_boundary``; a training-set option: 0 leaves the sampler as it always was)."""
 
     balanced: bool = False
     margins: bool = False
     families: tuple[str, ...] | None = None
     jitter: bool = False
+    near: float = 0.0
+    near_band: float = 0.3
 
     def family_list(self) -> tuple[str, ...]:
         if self.families is None:
@@ -130,6 +134,8 @@ def sample_scene(seed: int, index: int, options: SamplerOptions = SamplerOptions
     families = options.family_list()
     target = STRATEGY_ORDER[index % len(STRATEGY_ORDER)] if options.balanced else None
     rng = np.random.default_rng([seed, index])
+    # drawn only when asked for, so sets made without ``near`` keep their scenes
+    near = options.near > 0 and rng.random() < options.near
     for _ in range(MAX_TRIES):
         w, l, h, e, g = _target_dims(rng, target)
         name = families[int(rng.integers(len(families)))]
@@ -145,10 +151,13 @@ def sample_scene(seed: int, index: int, options: SamplerOptions = SamplerOptions
             continue
         if options.margins and in_margin(dims):
             continue
+        if near and not near_boundary(dims, options.near_band):
+            continue
         return Scene(shape=name, params=params, w=dims.w, l=dims.l, h=dims.h,
                      yaw_deg=round(float(rng.uniform(0, 360)), 4), e=dims.e, g=dims.g,
                      seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
                      appearance=sample_appearance(rng))
     what = f"strategy {target}" if target else "a scene"
+    what += f" within {options.near_band:g} of a threshold" if near else ""
     raise ValueError(f"could not sample {what} within the spec's ranges from families "
                      f"{', '.join(families)} in {MAX_TRIES} tries; add families or drop --balanced")
