@@ -236,9 +236,11 @@ def _check(args: argparse.Namespace) -> None:
                                    for f, v in bad))
     if not 0 < args.val_fraction < 1:
         raise TrainError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
-    if not 0 <= args.near <= 1 or not 0 < args.near_band < 1:
-        raise TrainError(f"--near must be in [0, 1] and --near-band in (0, 1), got "
-                         f"{args.near} and {args.near_band}")
+    from .world.sampler import SamplerOptions
+    try:
+        SamplerOptions(near=args.near, near_band=args.near_band).check_near()
+    except ValueError as exc:
+        raise TrainError(f"--near {args.near} --near-band {args.near_band}: {exc}") from None
     augment_config(args)  # a bad --aug fails before the data is made
     if args.backbone_weights and not Path(args.backbone_weights).is_file():
         raise TrainError(f"--backbone-weights {args.backbone_weights}: no such file")

@@ -59,11 +59,7 @@ def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptio
         raise ValueError(f"the view size must be from {MIN_SIZE} to {MAX_SIZE} pixels, got {size}")
     if not 1 <= workers <= MAX_WORKERS:
         raise ValueError(f"the number of workers must be from 1 to {MAX_WORKERS}, got {workers}")
-    if not 0.0 <= options.near <= 1.0:
-        raise ValueError(f"the near-threshold share must be from 0 to 1, got {options.near}")
-    if not 0.0 < options.near_band < 1.0:
-        raise ValueError(f"the near-threshold band must be above 0 and below 1, got "
-                         f"{options.near_band}")
+    options.check_near()
     if options.families is not None:
         known = family_names()
         unknown = [f for f in options.families if f not in known]

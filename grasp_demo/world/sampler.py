@@ -33,6 +33,15 @@ class SamplerOptions:
     near: float = 0.0
     near_band: float = 0.3
 
+    def check_near(self) -> None:
+        """Raise ValueError, with a message a user can act on, for a near share or band out of
+        bounds (the one place both ``generate`` and ``train`` check them)."""
+        if not 0.0 <= self.near <= 1.0:
+            raise ValueError(f"the near-threshold share must be from 0 to 1, got {self.near}")
+        if not 0.0 < self.near_band < 1.0:
+            raise ValueError(f"the near-threshold band must be above 0 and below 1, got "
+                             f"{self.near_band}")
+
     def family_list(self) -> tuple[str, ...]:
         if self.families is None:
             return tuple(FAMILIES)
