@@ -21,8 +21,10 @@ import torch.distributed as dist
 from .model import AugmentConfig, GraspNet, GraspNetConfig
 from .model.batch import SceneSet
 from .model.config import BACKBONES
+from .spec import STRATEGY_ORDER
 from .trainer import (PRECISIONS, Dist, FitOptions, TrainError, TrainState, fit,  # noqa: F401
                       fit_markov, init_distributed, train_one_epoch)
+from .world.sampler import parse_strategies
 
 
 # --------------------------------------------------------------------------- data
@@ -39,7 +41,8 @@ def load_scene_set(data_dir: str | os.PathLike, size: int) -> SceneSet:
 
 def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, families=None,
                         jitter: bool = False, margins: bool = False, balanced: bool = False,
-                        near: float = 0.0, near_band: float = 0.3, workers: int = 2,
+                        near: float = 0.0, near_band: float = 0.3,
+                        near_strategies: tuple[str, ...] | None = None, workers: int = 2,
                         progress: bool = True) -> SceneSet:
     """``n`` freshly generated scenes (deterministic in the arguments) as a SceneSet."""
     from .data.generate import generate
@@ -47,7 +50,7 @@ def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, famil
 
     options = SamplerOptions(balanced=balanced, margins=margins,
                              families=tuple(families) if families else None, jitter=jitter,
-                             near=near, near_band=near_band)
+                             near=near, near_band=near_band, near_strategies=near_strategies)
     items = generate(n, seed, n_views=n_views, size=size, options=options, workers=workers,
                      progress=progress)
     return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in items), size)
@@ -65,11 +68,13 @@ def load_data(args: argparse.Namespace, size: int, progress: bool
     else:
         train = generated_scene_set(args.generate, args.seed, balanced=args.balanced,
                                     margins=args.margins, near=args.near,
-                                    near_band=args.near_band, **gen)
+                                    near_band=args.near_band,
+                                    near_strategies=parse_strategies(args.near_strategies), **gen)
         recipe = {"source": "generate", "n": args.generate, "seed": args.seed,
                   "n_views": args.n_views, "size": size, "families": fam, "jitter": args.jitter,
                   "balanced": args.balanced, "margins": args.margins, "near": args.near,
-                  "near_band": args.near_band}
+                  "near_band": args.near_band,
+                  "near_strategies": parse_strategies(args.near_strategies)}
     if args.val_data:
         val = load_scene_set(args.val_data, size)
         recipe["val"] = {"source": "data", "path": str(args.val_data), "n": len(val)}
@@ -115,6 +120,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "(default 0)")
     a("--near-band", type=float, default=0.3, metavar="B",
       help="relative distance to a threshold counted as near (default 0.3)")
+    a("--near-strategies", metavar="A,B,...",
+      help="apply --near only to scenes of these canonical strategies, comma-separated "
+           "(default all): " + ", ".join(STRATEGY_ORDER))
     a("--n-views", type=int, default=6, help="views per generated scene (default 6)")
     a("--workers", type=int, default=2, help="generator worker processes (default 2)")
     a("--backbone", default="compact", help=" | ".join(BACKBONES) + " (default compact)")
@@ -238,9 +246,12 @@ def _check(args: argparse.Namespace) -> None:
         raise TrainError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
     from .world.sampler import SamplerOptions
     try:
-        SamplerOptions(near=args.near, near_band=args.near_band).check_near()
+        SamplerOptions(near=args.near, near_band=args.near_band,
+                       near_strategies=parse_strategies(args.near_strategies)).check_near()
     except ValueError as exc:
-        raise TrainError(f"--near {args.near} --near-band {args.near_band}: {exc}") from None
+        given = f" --near-strategies {args.near_strategies}" if args.near_strategies else ""
+        raise TrainError(f"--near {args.near} --near-band {args.near_band}{given}: {exc}"
+                         ) from None
     augment_config(args)  # a bad --aug fails before the data is made
     if args.backbone_weights and not Path(args.backbone_weights).is_file():
         raise TrainError(f"--backbone-weights {args.backbone_weights}: no such file")

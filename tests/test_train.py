@@ -214,6 +214,10 @@ def test_near_flag_shapes_the_training_scenes_and_not_the_validation_set():
     assert all(near_boundary(sample_scene(3, i, near).dims, 0.3) for i in range(4))
     _, plain_val, _ = load_data(parse(base), 32, progress=False)
     assert torch.equal(val.views, plain_val.views)  # validation is drawn as always
-    for bad in (["--near", "2"], ["--near", "0.5", "--near-band", "1"]):
+    listed = load_data(parse([*base, "--near", "1", "--near-strategies", "top"]), 32,
+                       progress=False)[2]
+    assert listed["near_strategies"] == ("TOP",) and recipe["near_strategies"] is None
+    for bad in (["--near", "2"], ["--near", "0.5", "--near-band", "1"],
+                ["--near", "0.5", "--near-strategies", "TOP,GRASP"]):
         with pytest.raises(TrainError, match="--near"):
             _check(parse([*base, *bad]))

@@ -12,7 +12,7 @@ from grasp_demo.spec import RANGES, STRATEGY_ORDER
 from grasp_demo.world.camera import look_at_camera, nominal_azimuths, ring
 from grasp_demo.world.labeler import Dims, canonical, in_margin, near_boundary
 from grasp_demo.world.render import layout, render_views
-from grasp_demo.world.sampler import SamplerOptions, family_names, sample_scene
+from grasp_demo.world.sampler import SamplerOptions, family_names, parse_strategies, sample_scene
 from grasp_demo.world.scene import Appearance, Scene
 from grasp_demo.world.shapes import FAMILIES, build_object
 
@@ -209,3 +209,23 @@ def test_near_draws_scenes_close_to_a_threshold_and_leaves_other_sets_as_they_we
     share = np.mean([near_boundary(sample_scene(3, i, half).dims, 0.3) for i in range(140)])
     natural = np.mean([near_boundary(sample_scene(3, i, plain).dims, 0.3) for i in range(140)])
     assert share > natural + 0.05
+
+
+def test_near_strategies_limit_the_redraw_to_the_listed_strategies():
+    plain = SamplerOptions(balanced=True, margins=True, jitter=True)
+    tops = replace(plain, near=1.0, near_strategies=("TOP", "PINCH"))
+    # a scene of another strategy is the scene drawn as if it were not near: the same random
+    # stream (whether to be near is drawn first) and no redraw
+    never = replace(plain, near=1e-12)
+    for i in range(21):
+        scene, as_drawn = sample_scene(4, i, tops), sample_scene(4, i, never)
+        if canonical(scene.dims) in ("TOP", "PINCH"):
+            assert near_boundary(scene.dims, 0.3)
+        else:
+            assert scene == as_drawn
+    assert tops.near_applies("PINCH") and not tops.near_applies("FAIL") and plain.near_applies("FAIL")
+    assert parse_strategies(" top,PINCH,top ") == ("TOP", "PINCH") and parse_strategies(None) is None
+    with pytest.raises(ValueError, match="unknown near-threshold strategy GRASP; choose from: TOP"):
+        replace(tops, near_strategies=("TOP", "GRASP")).check_near()
+    with pytest.raises(ValueError, match="none given"):
+        replace(tops, near_strategies=()).check_near()

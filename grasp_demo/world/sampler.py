@@ -24,7 +24,9 @@ class SamplerOptions:
     margins: leave out scenes in the §4 margins; families: allowed shape families (None: all);
     jitter: jitter the cameras when rendering (§3); near: the share of scenes drawn again until
     they lie within ``near_band`` (relative) of a threshold that decides their label
-    (``labeler.near_boundary``; a training-set option: 0 leaves the sampler as it always was)."""
+    (``labeler.near_boundary``; a training-set option: 0 leaves the sampler as it always was);
+    near_strategies: the canonical strategies the near redraw applies to (None: all; a scene of
+    another strategy is accepted as drawn)."""
 
     balanced: bool = False
     margins: bool = False
@@ -32,6 +34,7 @@ class SamplerOptions:
     jitter: bool = False
     near: float = 0.0
     near_band: float = 0.3
+    near_strategies: tuple[str, ...] | None = None
 
     def check_near(self) -> None:
         """Raise ValueError, with a message a user can act on, for a near share or band out of
@@ -41,6 +44,17 @@ class SamplerOptions:
         if not 0.0 < self.near_band < 1.0:
             raise ValueError(f"the near-threshold band must be above 0 and below 1, got "
                              f"{self.near_band}")
+        if self.near_strategies is not None:
+            unknown = [s for s in self.near_strategies if s not in STRATEGY_ORDER]
+            if unknown or not self.near_strategies:
+                raise ValueError(f"unknown near-threshold strateg"
+                                 f"{'y' if len(unknown) == 1 else 'ies'} "
+                                 f"{', '.join(unknown) or '(none given)'}; choose from: "
+                                 f"{', '.join(STRATEGY_ORDER)}")
+
+    def near_applies(self, strategy: str) -> bool:
+        """Whether the near redraw applies to a scene of canonical ``strategy``."""
+        return self.near_strategies is None or strategy in self.near_strategies
 
     def family_list(self) -> tuple[str, ...]:
         if self.families is None:
@@ -50,6 +64,14 @@ class SamplerOptions:
             raise ValueError(f"unknown shape families {unknown or '(none given)'}; "
                              f"choose from: {', '.join(FAMILIES)}")
         return tuple(self.families)
+
+
+def parse_strategies(text: str | None) -> tuple[str, ...] | None:
+    """``"top,PINCH"`` -> ("TOP", "PINCH") (upper-cased, order kept, repeats dropped); None (all)
+    stays None. ``SamplerOptions.check_near`` checks the names."""
+    if text is None:
+        return None
+    return tuple(dict.fromkeys(s.strip().upper() for s in text.split(",") if s.strip()))
 
 
 def family_names() -> list[str]:
@@ -160,7 +182,8 @@ def sample_scene(seed: int, index: int, options: SamplerOptions = SamplerOptions
             continue
         if options.margins and in_margin(dims):
             continue
-        if near and not near_boundary(dims, options.near_band):
+        if (near and options.near_applies(canonical(dims))
+                and not near_boundary(dims, options.near_band)):
             continue
         return Scene(shape=name, params=params, w=dims.w, l=dims.l, h=dims.h,
                      yaw_deg=round(float(rng.uniform(0, 360)), 4), e=dims.e, g=dims.g,
