@@ -61,3 +61,12 @@ def test_zoom_grid_is_affine_grid_without_the_rotation(H, W):
     theta[:, :, 2] = shift
     ref = F.affine_grid(theta, [6, 1, H, W], align_corners=False)
     assert torch.allclose(zoom_grid(scale, shift, H, W), ref, atol=1e-6)
+
+
+def test_gaussian_blur_with_zero_sigma_is_the_identity_and_blurs_otherwise():
+    from grasp_demo.model.augment import gaussian_blur
+    x = torch.rand(3, 1, 12, 12, generator=torch.Generator().manual_seed(2))
+    assert gaussian_blur(x, torch.zeros(3)) is x  # nothing blurred: skipped
+    mixed = gaussian_blur(x, torch.tensor([0.0, 1.0, 0.0]))
+    assert torch.equal(mixed[0], x[0]) and torch.equal(mixed[2], x[2])  # exact, not skipped
+    assert not torch.allclose(mixed[1], x[1]) and abs(float(mixed[1].mean() - x[1].mean())) < 0.05

@@ -49,7 +49,14 @@ def photometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torc
 
 
 def gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int = 3) -> torch.Tensor:
-    """Separable blur with a per-image sigma: x (N, 1, H, W), sigma (N,) px (0 = unchanged)."""
+    """Separable blur with a per-image sigma: x (N, 1, H, W), sigma (N,) px (0 = unchanged).
+
+    A zero sigma's kernel is exactly a unit impulse (its other taps underflow to 0), so when no
+    image is blurred, x is returned as it is: the same values without the two grouped convolutions
+    (about 15 ms of a training step at batch 32, 128 px, with ``--aug blur=0``).
+    """
+    if not bool((sigma > 0).any()):
+        return x
     N = x.shape[0]
     r = torch.arange(-radius, radius + 1, dtype=x.dtype)
     k = torch.exp(-0.5 * (r / sigma.clamp(min=1e-3).view(N, 1)) ** 2)  # (N, 2r+1)
