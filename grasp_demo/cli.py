@@ -45,7 +45,7 @@ def _int_in(lo: int, hi: int | None = None) -> Callable[[str], int]:
 def _add_generate(sub: argparse._SubParsersAction) -> None:
     from .data import generate as gen
     from .spec import STRATEGY_ORDER
-    from .world.sampler import family_names
+    from .world.sampler import family_names, parse_strategies
 
     p = sub.add_parser(
         "generate", help="generate a labelled dataset of rendered scenes (spec §6 format)",
@@ -73,7 +73,7 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
                         "option; default 0)")
     p.add_argument("--near-band", type=float, default=0.3, metavar="B",
                    help="relative distance to a threshold counted as near (default 0.3)")
-    p.add_argument("--near-strategies", metavar="A,B,...",
+    p.add_argument("--near-strategies", type=parse_strategies, metavar="A,B,...",
                    help="apply --near only to scenes of these canonical strategies, "
                         "comma-separated (default all): " + ", ".join(STRATEGY_ORDER))
     p.add_argument("--workers", type=_int_in(1, gen.MAX_WORKERS), default=2, metavar="W",
@@ -104,12 +104,12 @@ def _parse_families(text: str | None, parser: argparse.ArgumentParser) -> tuple[
 def _run_generate(args: argparse.Namespace) -> int:
     from .data.dataset_io import DatasetError
     from .data.generate import generate_dataset
-    from .world.sampler import SamplerOptions, parse_strategies
+    from .world.sampler import SamplerOptions
 
     options = SamplerOptions(balanced=args.balanced, margins=args.margins,
                              families=_parse_families(args.families, args.parser),
                              jitter=args.jitter, near=args.near, near_band=args.near_band,
-                             near_strategies=parse_strategies(args.near_strategies))
+                             near_strategies=args.near_strategies)
     try:
         records = generate_dataset(args.out, args.n, seed=args.seed, n_views=args.views,
                                    size=args.size, options=options, workers=args.workers,

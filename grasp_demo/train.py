@@ -69,12 +69,12 @@ def load_data(args: argparse.Namespace, size: int, progress: bool
         train = generated_scene_set(args.generate, args.seed, balanced=args.balanced,
                                     margins=args.margins, near=args.near,
                                     near_band=args.near_band,
-                                    near_strategies=parse_strategies(args.near_strategies), **gen)
+                                    near_strategies=args.near_strategies, **gen)
         recipe = {"source": "generate", "n": args.generate, "seed": args.seed,
                   "n_views": args.n_views, "size": size, "families": fam, "jitter": args.jitter,
                   "balanced": args.balanced, "margins": args.margins, "near": args.near,
                   "near_band": args.near_band,
-                  "near_strategies": parse_strategies(args.near_strategies)}
+                  "near_strategies": args.near_strategies}
     if args.val_data:
         val = load_scene_set(args.val_data, size)
         recipe["val"] = {"source": "data", "path": str(args.val_data), "n": len(val)}
@@ -120,7 +120,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "(default 0)")
     a("--near-band", type=float, default=0.3, metavar="B",
       help="relative distance to a threshold counted as near (default 0.3)")
-    a("--near-strategies", metavar="A,B,...",
+    a("--near-strategies", type=parse_strategies, metavar="A,B,...",
       help="apply --near only to scenes of these canonical strategies, comma-separated "
            "(default all): " + ", ".join(STRATEGY_ORDER))
     a("--n-views", type=int, default=6, help="views per generated scene (default 6)")
@@ -247,9 +247,10 @@ def _check(args: argparse.Namespace) -> None:
     from .world.sampler import SamplerOptions
     try:
         SamplerOptions(near=args.near, near_band=args.near_band,
-                       near_strategies=parse_strategies(args.near_strategies)).check_near()
+                       near_strategies=args.near_strategies).check_near()
     except ValueError as exc:
-        given = f" --near-strategies {args.near_strategies}" if args.near_strategies else ""
+        given = (f" --near-strategies {','.join(args.near_strategies)}"
+                 if args.near_strategies is not None else "")
         raise TrainError(f"--near {args.near} --near-band {args.near_band}{given}: {exc}"
                          ) from None
     augment_config(args)  # a bad --aug fails before the data is made
