@@ -1,7 +1,8 @@
 """Training throughput of the default model: fp32 against bf16 autocast, side by side in one run.
 
     python benchmarks/bench_train.py [--steps 12] [--batch-size 32] [--threads 2]
-                                     [--fovea 24 --context-size 32 [--middle 64]]
+                                     [--fovea 24 --context-size 32 [--middle 64] [--patch]
+                                      [--fovea-only]]
 
 Times the project's one optimizer-step path (``trainer.train_one_epoch``: augmentation, forward,
 backward, AdamW) on random 6-view scenes at 128 px, the default GraspNet, after a warm-up, for
@@ -11,7 +12,8 @@ where the CPU has AMX or AVX-512 BF16 (``lscpu | grep -o amx_bf16``); elsewhere 
 slower, which this benchmark shows too. With ``--fovea F --context-size C`` it also times, fp32
 channels-last, that fovea model as trained by default (pseudo-colour the 128 px view, then resize
 it to C) against ``--resize-first`` (resize the gray view, then colour it), with the ratio; and
-with ``--middle M`` also ``--resize-first`` with a third stream on the centred M px crop.
+with ``--middle M`` also ``--resize-first`` with a third stream on the centred M px crop, and with
+``--patch`` the context stream's patchify stem (``--context-stem patch``) on the coloured view.
 """
 
 from __future__ import annotations
@@ -70,13 +72,18 @@ def main() -> None:
     ap.add_argument("--context-size", type=int, default=32, help="its context size")
     ap.add_argument("--middle", type=int, default=0,
                     help="with --fovea: also time --resize-first with this middle crop (fp32)")
+    ap.add_argument("--patch", action="store_true",
+                    help="with --fovea: also time the context stream's patchify stem (fp32)")
+    ap.add_argument("--fovea-only", action="store_true",
+                    help="skip the default model's precisions; time only the fovea variants")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     scenes = random_scenes(args.batch_size * (args.steps + 2))
     print(f"training throughput, default GraspNet, 6 views at 128 px, batch {args.batch_size}, "
           f"{args.steps} steps, {args.threads} threads, torch {torch.__version__}")
     base = None
-    for precision, cl in (("fp32", False), ("fp32", True), ("bf16", True)):
+    for precision, cl in () if args.fovea_only else (("fp32", False), ("fp32", True),
+                                                     ("bf16", True)):
         r = scenes_per_s(precision, cl, scenes, args.steps, args.batch_size)
         base = base or r
         layout = "channels-last" if cl else "default layout"
@@ -84,12 +91,16 @@ def main() -> None:
     if args.fovea:
         print(f"fovea {args.fovea} px, context {args.context_size} px, fp32 channels-last:")
         first = None
-        variants = [("colour, then resize", False, 0), ("resize, then colour", True, 0)]
+        variants = [("colour, then resize", False, 0, "resize"),
+                    ("resize, then colour", True, 0, "resize")]
         if args.middle:
-            variants.append((f"the same + middle {args.middle}", True, args.middle))
-        for name, resize_first, middle in variants:
+            variants.append((f"the same + middle {args.middle}", True, args.middle, "resize"))
+        if args.patch:
+            variants.append(("colour, patchify stem", False, 0, "patch"))
+        for name, resize_first, middle, stem in variants:
             cfg = GraspNetConfig(fovea=args.fovea, context_size=args.context_size,
-                                 predicate_weight=1.0, resize_first=resize_first, middle=middle)
+                                 predicate_weight=1.0, resize_first=resize_first, middle=middle,
+                                 context_stem=stem)
             r = scenes_per_s("fp32", True, scenes, args.steps, args.batch_size, cfg)
             first = first or r
             print(f"  {name:24s} {r:6.1f} scenes/s  x{r / first:.2f}")

@@ -76,6 +76,12 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--near-strategies", type=parse_strategies, metavar="A,B,...",
                    help="apply --near only to scenes of these canonical strategies, "
                         "comma-separated (default all): " + ", ".join(STRATEGY_ORDER))
+    p.add_argument("--supersample", type=_int_in(1, 4), default=1, metavar="K",
+                   help="renderer variant: K x K rays a pixel, averaged (antialiased edges; "
+                        "default 1). The scenes and labels do not change, only their views")
+    p.add_argument("--object-texture", action="store_true",
+                   help="renderer variant: the faint texture on the object too (default: on "
+                        "the table, wall and floor only)")
     p.add_argument("--workers", type=_int_in(1, gen.MAX_WORKERS), default=2, metavar="W",
                    help="worker processes (default 2); the output does not depend on it")
     p.add_argument("--overwrite", action="store_true",
@@ -109,7 +115,8 @@ def _run_generate(args: argparse.Namespace) -> int:
     options = SamplerOptions(balanced=args.balanced, margins=args.margins,
                              families=_parse_families(args.families, args.parser),
                              jitter=args.jitter, near=args.near, near_band=args.near_band,
-                             near_strategies=args.near_strategies)
+                             near_strategies=args.near_strategies,
+                             supersample=args.supersample, object_texture=args.object_texture)
     try:
         records = generate_dataset(args.out, args.n, seed=args.seed, n_views=args.views,
                                    size=args.size, options=options, workers=args.workers,

@@ -20,7 +20,7 @@ import torch.distributed as dist
 
 from .model import AugmentConfig, GraspNet, GraspNetConfig
 from .model.batch import SceneSet
-from .model.config import BACKBONES
+from .model.config import BACKBONES, CONTEXT_STEMS
 from .spec import STRATEGY_ORDER
 from .trainer import (PRECISIONS, Dist, FitOptions, TrainError, TrainState, fit,  # noqa: F401
                       fit_markov, init_distributed, train_one_epoch)
@@ -147,6 +147,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--middle", type=int, default=0, metavar="PX",
       help="also read the centred PX x PX crop of each view, resized to --context-size, with a "
            "third backbone (the whole view's cfg; default 0: off)")
+    a("--context-stem", default="resize", choices=CONTEXT_STEMS,
+      help="with --context-size: how the whole view gets there: 'resize' it (bilinear, "
+           "antialiased), or 'patch': a patchify stem (a stride-P conv, P = 2 x image size / "
+           "context size) reads it at full resolution, to the same map size (default resize)")
     a("--resize-first", action="store_true",
       help="with --context-size: resize the gray view, then pseudo-colour it (cheaper: the "
            "full-resolution view is never coloured; default off: colour, then resize)")
@@ -199,7 +203,7 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               head_grid=args.head_grid, head_max=args.head_max,
                               coords=args.coords, fovea=args.fovea,
                               context_size=args.context_size, resize_first=args.resize_first,
-                              middle=args.middle,
+                              middle=args.middle, context_stem=args.context_stem,
                               freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, predicate_weight=args.predicate_weight,
                               merge=not args.no_merge)

@@ -51,6 +51,21 @@ def test_generate_is_byte_identical_across_runs_and_workers(tmp_path: Path) -> N
     assert a == _tree_bytes(tmp_path / "b")
 
 
+def test_renderer_variants_change_the_views_and_nothing_else(tmp_path: Path) -> None:
+    import json
+    base = ["generate", "--n", "3", "--size", "24", "--views", "2", "--seed", "4", "--quiet",
+            "--workers", "1"]
+    assert cli.main([*base, "--out", str(tmp_path / "a")]) == 0
+    assert cli.main([*base, "--out", str(tmp_path / "b"), "--supersample", "2",
+                     "--object-texture"]) == 0
+    assert read_manifest(tmp_path / "a") == read_manifest(tmp_path / "b")  # scenes and labels
+    a, b = _tree_bytes(tmp_path / "a"), _tree_bytes(tmp_path / "b")
+    pngs = [k for k in a if k.endswith(".png")]
+    assert any(a[k] != b[k] for k in pngs)
+    info = json.loads((tmp_path / "b" / "info.json").read_text())
+    assert (info["options"]["supersample"], info["options"]["object_texture"]) == (2, True)
+
+
 @pytest.mark.parametrize("args, message", [
     (["--views", "13"], "argument --views: must be from 1 to 12, got 13"),
     (["--views", "0"], "argument --views: must be from 1 to 12, got 0"),
@@ -59,6 +74,7 @@ def test_generate_is_byte_identical_across_runs_and_workers(tmp_path: Path) -> N
     (["--n", "0"], "argument --n: must be at least 1, got 0"),
     (["--seed", "-3"], "argument --seed: must be at least 0"),
     (["--workers", "0"], "argument --workers: must be from 1"),
+    (["--supersample", "5"], "argument --supersample: must be from 1 to 4, got 5"),
     (["--families", "box,teapot"], "unknown family teapot; choose from: "),
     (["--families", " , "], "no family given; choose from: "),
 ])

@@ -167,6 +167,63 @@ def test_fovea_stream_reads_the_centre_at_full_resolution():
             tiny_config(**bad)
 
 
+def test_patch_conv_is_a_strided_conv_in_values_and_gradients():
+    import torch.nn.functional as F
+    from grasp_demo.model.backbone import PatchConv
+    torch.manual_seed(0)
+    conv = PatchConv(3, 8, 4)
+    for x in (torch.randn(2, 3, 16, 16), torch.randn(2, 3, 16, 16).to(
+            memory_format=torch.channels_last), torch.randn(1, 3, 18, 17)):
+        x.requires_grad_(True)
+        out = conv(x)
+        ref = F.conv2d(x, conv.weight, stride=4)
+        assert out.shape == ref.shape and torch.allclose(out, ref, atol=1e-5)
+        g = torch.randn_like(out)
+        got = torch.autograd.grad(out, (x, conv.weight), g)
+        want = torch.autograd.grad(ref, (x, conv.weight), g)
+        assert all(torch.allclose(a, b, atol=1e-4) for a, b in zip(got, want))
+
+
+def test_patch_stem_reads_the_whole_view_at_full_resolution():
+    from grasp_demo.model.backbone import PatchConv
+    net = tiny_net(fovea=16, context_size=16, context_stem="patch").eval()
+    assert net.config.patch == 4 and isinstance(net.backbone[0], PatchConv)  # 2 x 32 / 16
+    assert net.windows(32) == [(0, 32), (8, 16)] and not net.streams()[0][2]
+    views = torch.rand(2, 3, 1, 32, 32)
+    mask = torch.tensor([[1, 1, 1], [1, 0, 0]], dtype=torch.bool)
+    with torch.no_grad():
+        whole, centre = net.view_features(views, mask)
+        ref = tiny_net(fovea=16, context_size=16).eval().view_features(views, mask)
+        assert whole.shape == ref[0].shape and centre.shape == ref[1].shape  # same map sizes
+        assert torch.allclose(whole[mask], net.backbone(net.color(views[mask])), atol=1e-6)
+    # A one-pixel checkerboard and a flat gray of its mean level: the antialiased resize to the
+    # context size makes them one image, the patch stem tells them apart.
+    ii = torch.arange(32)
+    board = torch.where((ii[:, None] + ii[None, :]) % 2 == 0, 0.0, 254 / 255)
+    pair = (board.expand(1, 2, 1, 32, 32), torch.full((1, 2, 1, 32, 32), 127 / 255))
+    both = torch.ones(1, 2, dtype=torch.bool)
+    for stem, same in (("resize", True), ("patch", False)):
+        model = tiny_net(color="replicate", fovea=16, context_size=16, context_stem=stem).eval()
+        with torch.no_grad():
+            a, b = (model.view_features(v, both)[0] for v in pair)
+        assert torch.allclose(a, b, atol=0.01) == same, stem
+    net.train()
+    tokens, index, weights = pack_targets(TARGETS)
+    _, loss = net(views, mask, tokens, index, weights)
+    loss.backward()
+    assert all(p.grad is not None for p in net.backbone.parameters())
+    assert net.color.mix.weight.grad is not None
+    assert GraspNetConfig.from_dict(net.config.to_dict()).context_stem == "patch"
+    assert GraspNetConfig.from_dict({k: v for k, v in net.config.to_dict().items()
+                                     if k != "context_stem"}).context_stem == "resize"
+    for bad in (dict(context_stem="patch"), dict(context_stem="patch", context_size=20),
+                dict(context_stem="patch", context_size=32),
+                dict(context_stem="patch", context_size=16, backbone="vgg11_bn"),
+                dict(context_stem="conv", context_size=16)):
+        with pytest.raises(ConfigError, match="context_stem"):
+            tiny_config(**bad)
+
+
 @pytest.mark.parametrize("resize_first", [False, True])
 def test_middle_stream_reads_the_centre_crop_at_the_context_size(resize_first):
     import torch.nn.functional as F

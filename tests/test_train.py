@@ -97,6 +97,11 @@ def test_model_flags_set_the_config():
         model_config(parse("--middle", "64"))  # the crop is resized to --context-size
     with pytest.raises(TrainError, match="coords"):
         model_config(parse("--resize-first", "--coords"))
+    cfg = model_config(parse("--fovea", "24", "--context-size", "32", "--context-stem", "patch"))
+    assert (cfg.context_stem, cfg.patch) == ("patch", 8)
+    assert model_config(parse("--fovea", "24")).context_stem == "resize"
+    with pytest.raises(TrainError, match="context_stem"):
+        model_config(parse("--context-stem", "patch"))  # no --context-size to reach
 
 
 def test_aug_key_value_sets_the_augmentation():

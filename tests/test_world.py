@@ -132,6 +132,39 @@ def test_render_is_deterministic_and_seeded():
     assert not np.array_equal(a, render_views(sample_scene(5, 4, SamplerOptions()), 4, 48, True))
 
 
+def test_supersampling_averages_rays_and_keeps_the_scene():
+    """supersample = k renders k x k rays a pixel with the same cameras and averages them: the
+    result is the block mean of the render at k times the size, and differs from one ray a
+    pixel only along edges."""
+    scene = box_scene(yaw=20.0, g=0.1)
+    plain = render_views(scene, 3, 32, jitter=True)
+    ss = render_views(scene, 3, 32, jitter=True, supersample=2)
+    big = render_views(scene, 3, 64, jitter=True).astype(float)  # same jitter draws, 2x rays
+    block = big.reshape(3, 32, 2, 32, 2).mean(axis=(2, 4))
+    assert ss.shape == plain.shape == (3, 32, 32) and ss.dtype == np.uint8
+    assert np.abs(ss - block).max() <= 1.0  # rounding of the 64 px render to 8 bits
+    diff = np.abs(ss.astype(int) - plain.astype(int))
+    assert diff.max() > 20 and (diff <= 2).mean() > 0.7  # edges move; flat areas do not
+    with pytest.raises(ValueError, match="supersample"):
+        render_views(scene, cameras=ring(2, 32), supersample=2)
+
+
+def test_object_texture_changes_only_the_object():
+    app = replace(PLAIN, texture=0.08, texture_seed=3)
+    scene = box_scene(app=app)
+    top_down = [look_at_camera(0.0, 96, elevation_deg=89.0, radius=0.6)]
+    plain = render_views(scene, cameras=top_down)[0].astype(int)
+    tex = render_views(scene, cameras=top_down, object_texture=True)[0].astype(int)
+    changed = tex != plain
+    centre = look_at_camera(0.0, 96, elevation_deg=89.0).project(np.array([[0, 0, 0.08]]))[0]
+    cx, cy = int(centre[0]), int(centre[1])
+    assert changed[cy - 4:cy + 5, cx - 4:cx + 5].any()  # the box's top, seen from above
+    assert not changed[:, :8].any() and not changed[:, -8:].any()  # the table, far from it
+    untextured = box_scene()  # texture amplitude 0: nothing to lay on the object
+    assert np.array_equal(render_views(untextured, cameras=top_down),
+                          render_views(untextured, cameras=top_down, object_texture=True))
+
+
 @pytest.mark.parametrize("views,size", [(1, 16), (12, 24), (3, 97)])
 def test_any_view_count_and_size(views, size):
     out = render_views(sample_scene(0, 0, SamplerOptions()), views, size)

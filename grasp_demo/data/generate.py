@@ -60,6 +60,8 @@ def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptio
     if not 1 <= workers <= MAX_WORKERS:
         raise ValueError(f"the number of workers must be from 1 to {MAX_WORKERS}, got {workers}")
     options.check_near()
+    if not 1 <= options.supersample <= 4:
+        raise ValueError(f"supersample must be from 1 to 4 rays a side, got {options.supersample}")
     if options.families is not None:
         known = family_names()
         unknown = [f for f in options.families if f not in known]
@@ -73,7 +75,8 @@ def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,
                options: SamplerOptions = SamplerOptions()) -> tuple[Record, np.ndarray]:
     """Scene ``index`` of the set made with ``seed``: its record and its (V, S, S) uint8 views."""
     scene = sample_scene(seed, index, options)
-    views = render_views(scene, n_views=n_views, size=size, jitter=options.jitter)
+    views = render_views(scene, n_views=n_views, size=size, jitter=options.jitter,
+                         supersample=options.supersample, object_texture=options.object_texture)
     valid = valid_sequences(scene.dims)
     sid = scene_id(index)
     record = Record(id=sid, views=[f"{sid}/v{k:02d}.png" for k in range(n_views)],

@@ -147,23 +147,68 @@ def stride_free(cfg: list[Union[str, int]]) -> list[Union[str, int]]:
     return [int(v[1:]) if isinstance(v, str) and v.startswith("S") else v for v in cfg]
 
 
-def build_backbone(name: str, in_channels: int = 3, full_resolution: bool = False
-                   ) -> nn.Sequential:
+class PatchConv(nn.Conv2d):
+    """A P x P conv with stride P (non-overlapping patches, no padding), computed as one matrix
+    product over the patches: the same function and parameters as ``nn.Conv2d``, but oneDNN's
+    backward of a large-stride conv on CPU took about 110 ms of a 680 ms training step, and the
+    patches' reshape and the product take a few."""
+
+    def __init__(self, in_channels: int, out_channels: int, patch: int) -> None:
+        super().__init__(in_channels, out_channels, patch, stride=patch, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        N, C, H, W = x.shape
+        p = self.kernel_size[0]
+        h, w = H // p, W // p
+        x = x[..., :h * p, :w * p].permute(0, 2, 3, 1)  # (N, H, W, C); free when channels-last
+        x = x.reshape(N, h, p, w, p, C).permute(0, 1, 3, 2, 4, 5).reshape(N, h, w, p * p * C)
+        weight = self.weight.permute(0, 2, 3, 1).reshape(self.out_channels, -1)  # (out, p p C)
+        return F.linear(x, weight).permute(0, 3, 1, 2)  # (N, out, h, w), channels-last
+
+
+def patch_stem(cfg: list[Union[str, int]], in_channels: int, patch: int) -> nn.Sequential:
+    """The compact cfg with its stride-2 stem "S<n>" replaced by a patchify stem: a ``patch`` x
+    ``patch`` conv with stride ``patch`` (non-overlapping patches, as the stems of ViT and
+    ConvNeXt), BN and ReLU, then the rest of the cfg.
+
+    On a view ``patch / 2`` times the context size it gives the stem's map size, so the layers
+    after it cost what they cost on the resized view; but every output reads the full-resolution
+    pixels of its patch through learned filters, where a resize to the context size averages
+    them away first.
+    """
+    head = cfg[0]
+    if not (isinstance(head, str) and head.startswith("S")):
+        raise ValueError(f"a patch stem replaces a stride-2 stem 'S<n>'; this cfg starts {head!r}")
+    out = int(head[1:])
+    stem = [PatchConv(in_channels, out, patch), nn.BatchNorm2d(out),
+            nn.ReLU(inplace=True)]
+    return nn.Sequential(*stem, *make_layers(cfg[1:], out))
+
+
+def build_backbone(name: str, in_channels: int = 3, full_resolution: bool = False,
+                   patch: int = 0) -> nn.Sequential:
     """A feature extractor (N, in_channels, H, W) -> (N, C, h, w), randomly initialised.
 
     "vgg11_bn"/"vgg16_bn" are torchvision's ``features`` (no classifier, no downloads); for one input
     channel their first conv is rebuilt with one input plane. ``full_resolution`` builds a compact
-    cfg without its stem's stride (``stride_free``), as the fovea stream uses.
+    cfg without its stem's stride (``stride_free``), as the fovea stream uses; ``patch`` = P builds
+    it with a P x P, stride-P patchify stem instead of its stride-2 one (``patch_stem``).
     """
     if name in CFGS:
-        cfg = stride_free(CFGS[name]) if full_resolution else CFGS[name]
-        features = make_layers(cfg, in_channels)
+        if full_resolution and patch:
+            raise ValueError("full_resolution and patch are exclusive: both replace the stem")
+        if patch:
+            features = patch_stem(CFGS[name], in_channels, patch)
+        else:
+            features = make_layers(stride_free(CFGS[name]) if full_resolution else CFGS[name],
+                                   in_channels)
         for m in features.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
         return features
-    if full_resolution:
-        raise ValueError(f"backbone {name!r} has no stride-free variant; use one of {sorted(CFGS)}")
+    if full_resolution or patch:
+        raise ValueError(f"backbone {name!r} has no stride-free or patch-stem variant; use one of "
+                         f"{sorted(CFGS)}")
     from torchvision.models import vgg11_bn, vgg16_bn  # lazy: only the optional path needs it
     features = {"vgg11_bn": vgg11_bn, "vgg16_bn": vgg16_bn}[name](weights=None).features
     if in_channels != 3:

@@ -11,6 +11,7 @@ BACKBONES = ("compact", "deep", "fine", "tiny", "vgg11_bn", "vgg16_bn")
 COLOR_MODES = ("learned", "replicate", "gray1")
 POOL_MODES = ("max", "mean")
 SEED_MODES = ("input", "state")
+CONTEXT_STEMS = ("resize", "patch")
 
 # ImageNet statistics: the pseudo-coloured image is normalised with them so a pretrained VGG sees
 # inputs at its operating point; the 1-channel variant uses their channel mean.
@@ -39,6 +40,8 @@ class GraspNetConfig:
     resize_first: bool = False       # resize the gray view to context_size, then pseudo-colour it
     middle: int = 0                  # side (px) of a centred crop resized to context_size for a
                                      # third backbone (0: off)
+    context_stem: str = "resize"     # how the whole view reaches context_size: "resize" it, or
+                                     # "patch": a patchify stem reads it at full resolution
     embed_dim: int = 128             # token embedding and image feature size
     hidden_dim: int = 256            # LSTM hidden size
     seed_mode: str = "input"         # "input": Show and Tell; "state": image sets (h0, c0)
@@ -53,7 +56,8 @@ class GraspNetConfig:
     def __post_init__(self) -> None:
         self.vocab = tuple(self.vocab)
         for name, choices in (("backbone", BACKBONES), ("color", COLOR_MODES),
-                              ("pool", POOL_MODES), ("seed_mode", SEED_MODES)):
+                              ("pool", POOL_MODES), ("seed_mode", SEED_MODES),
+                              ("context_stem", CONTEXT_STEMS)):
             if getattr(self, name) not in choices:
                 raise ConfigError(f"{name}={getattr(self, name)!r}; choose one of {choices}")
         if self.fovea:
@@ -72,6 +76,15 @@ class GraspNetConfig:
                               f"so set context_size and choose middle in context_size+1.."
                               f"image_size ({self.context_size or 'unset'}, {self.image_size}), "
                               f"or 0 for off")
+        if self.context_stem == "patch":
+            ratio = self.image_size // self.context_size if self.context_size else 0
+            if (self.backbone not in CFGS or not self.context_size
+                    or self.context_size >= self.image_size or ratio * self.context_size
+                    != self.image_size):
+                raise ConfigError(f"context_stem='patch' needs a compact backbone and a "
+                                  f"context_size that divides image_size ({self.image_size}) "
+                                  f"and is smaller; got backbone={self.backbone!r}, "
+                                  f"context_size={self.context_size}")
         if self.resize_first and self.coords:
             raise ConfigError("resize_first and coords cannot be combined: the coordinate "
                               "planes are laid over the full-resolution view")
@@ -81,6 +94,14 @@ class GraspNetConfig:
     @property
     def color_channels(self) -> int:
         return 1 if self.color == "gray1" else 3
+
+    @property
+    def patch(self) -> int:
+        """Side of the context stream's patchify stem (0: none): the stride-2 stem on the view
+        resized to context_size, folded into one stride, so the maps after it keep their size."""
+        if self.context_stem != "patch":
+            return 0
+        return 2 * self.image_size // self.context_size
 
     @property
     def in_channels(self) -> int:

@@ -147,7 +147,7 @@ class GraspNet(nn.Module):
         pre = config.preprocessing()
         self.color = make_color(config.color, tuple(pre["mean"]), tuple(pre["std"]),
                                 config.color_hidden)
-        self.backbone = build_backbone(config.backbone, config.in_channels)
+        self.backbone = build_backbone(config.backbone, config.in_channels, patch=config.patch)
         self.fovea = (build_backbone(config.backbone, config.in_channels, full_resolution=True)
                       if config.fovea else None)
         self.middle = (build_backbone(config.backbone, config.in_channels)
@@ -171,8 +171,9 @@ class GraspNet(nn.Module):
 
     def streams(self) -> list[tuple[nn.Sequential, int, bool]]:
         """(backbone, crop side or 0 for the whole view, resized to context_size?) per stream, in
-        the order of their maps: the whole view, then the fovea, then the middle crop."""
-        out = [(self.backbone, 0, True)]
+        the order of their maps: the whole view, then the fovea, then the middle crop. With a
+        patch stem the whole view is read at full resolution: its stem does the downsizing."""
+        out = [(self.backbone, 0, not self.config.patch)]
         if self.fovea is not None:
             out.append((self.fovea, self.config.fovea, False))
         if self.middle is not None:

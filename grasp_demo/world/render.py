@@ -190,8 +190,11 @@ def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
     return blocked
 
 
-def shade(cam: Camera, lay: Layout, app: Appearance) -> np.ndarray:
-    """Brightness in [0, 1] of every pixel of one view (§3 Lambertian model, shadows)."""
+def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = False) -> np.ndarray:
+    """Brightness in [0, 1] of every pixel of one view (§3 Lambertian model, shadows).
+
+    The faint texture lies on the table, the wall and the floor; ``object_texture`` lays it on
+    the object too (a renderer variant: §3 does not say which surfaces may be textured)."""
     dx, dy, dz = cam.rays_soa()  # float32 for the planes; objects are hit in float64
     ox, oy, oz = map(float, cam.centre)
     light = light_direction(app)
@@ -215,7 +218,7 @@ def shade(cam: Camera, lay: Layout, app: Appearance) -> np.ndarray:
     albedo = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
                        app.albedo_floor], dtype=np.float32)[role]
     if app.texture > 0:
-        env = np.nonzero(hit & (role != OBJECT))[0]
+        env = np.nonzero(hit if object_texture else hit & (role != OBJECT))[0]
         albedo[env] *= _texture(px[env], py[env] + pz[env], app)
     out = albedo * (app.ambient + (1 - app.ambient) * ndotl)
     out[~hit] = app.albedo_background
@@ -238,19 +241,31 @@ def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool = False,
-                 cameras: list[Camera] | None = None) -> np.ndarray:
+                 cameras: list[Camera] | None = None, supersample: int = 1,
+                 object_texture: bool = False) -> np.ndarray:
     """Render the scene's V views as 8-bit grayscale, shape (V, S, S).
 
     Jitter, noise and texture are drawn from ``scene.seed``, so the output is deterministic.
+    Two renderer variants, for measuring how a model copes with renderers other than the one it
+    was trained on (both off by default, both within §3): ``supersample`` = k casts k x k rays a
+    pixel and averages them (antialiased edges, as most rasterisers and path tracers give; the
+    cameras and their jitter are the same, blur and noise are applied after), and
+    ``object_texture`` lays the scene's faint texture on the object as well.
     """
     if size < 1:
         raise ValueError(f"size must be positive, got {size}")
+    if supersample < 1 or (supersample > 1 and cameras is not None):
+        raise ValueError(f"supersample must be a positive integer, and 1 with explicit cameras; "
+                         f"got {supersample}")
     rng = np.random.default_rng([scene.seed, 2])
     if cameras is None:
-        cameras = ring(n_views, size, rng if jitter else None)
+        cameras = ring(n_views, size * supersample, rng if jitter else None)
     lay = layout(scene)
     app = scene.appearance
-    img = np.stack([shade(cam, lay, app) for cam in cameras])
+    img = np.stack([shade(cam, lay, app, object_texture) for cam in cameras])
+    if supersample > 1:
+        V, k = img.shape[0], supersample
+        img = img.reshape(V, size, k, size, k).mean(axis=(2, 4))
     img = gaussian_blur(img, app.blur_sigma)
     if app.noise_sigma > 0:
         img = img + app.noise_sigma * rng.standard_normal(size=img.shape, dtype=np.float32)

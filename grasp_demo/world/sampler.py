@@ -26,7 +26,8 @@ class SamplerOptions:
     they lie within ``near_band`` (relative) of a threshold that decides their label
     (``labeler.near_boundary``; a training-set option: 0 leaves the sampler as it always was);
     near_strategies: the canonical strategies the near redraw applies to (None: all; a scene of
-    another strategy is accepted as drawn)."""
+    another strategy is accepted as drawn); supersample, object_texture: renderer variants
+    (``render.render_views``) that leave the scenes as they are and change only their views."""
 
     balanced: bool = False
     margins: bool = False
@@ -35,6 +36,8 @@ class SamplerOptions:
     near: float = 0.0
     near_band: float = 0.3
     near_strategies: tuple[str, ...] | None = None
+    supersample: int = 1
+    object_texture: bool = False
 
     def check_near(self) -> None:
         """Raise ValueError, with a message a user can act on, for a near share or band out of
