@@ -82,6 +82,10 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object-texture", action="store_true",
                    help="renderer variant: the faint texture on the object too (default: on "
                         "the table, wall and floor only)")
+    p.add_argument("--hard-appearance", action="store_true",
+                   help="every scene at the hardest corner of the spec's appearance bounds: "
+                        "noise 0.03, blur 1 px, ambient 0.5, object albedo 0.15 from the table's "
+                        "(the scenes' geometry and labels do not change)")
     p.add_argument("--workers", type=_int_in(1, gen.MAX_WORKERS), default=2, metavar="W",
                    help="worker processes (default 2); the output does not depend on it")
     p.add_argument("--overwrite", action="store_true",
@@ -116,7 +120,8 @@ def _run_generate(args: argparse.Namespace) -> int:
                              families=_parse_families(args.families, args.parser),
                              jitter=args.jitter, near=args.near, near_band=args.near_band,
                              near_strategies=args.near_strategies,
-                             supersample=args.supersample, object_texture=args.object_texture)
+                             supersample=args.supersample, object_texture=args.object_texture,
+                             hard_appearance=args.hard_appearance)
     try:
         records = generate_dataset(args.out, args.n, seed=args.seed, n_views=args.views,
                                    size=args.size, options=options, workers=args.workers,

@@ -58,12 +58,23 @@ def test_renderer_variants_change_the_views_and_nothing_else(tmp_path: Path) -> 
     assert cli.main([*base, "--out", str(tmp_path / "a")]) == 0
     assert cli.main([*base, "--out", str(tmp_path / "b"), "--supersample", "2",
                      "--object-texture"]) == 0
-    assert read_manifest(tmp_path / "a") == read_manifest(tmp_path / "b")  # scenes and labels
+    assert cli.main([*base, "--out", str(tmp_path / "c"), "--hard-appearance"]) == 0
+    plain = read_manifest(tmp_path / "a")
+    assert plain == read_manifest(tmp_path / "b")  # the same scenes and labels
     a, b = _tree_bytes(tmp_path / "a"), _tree_bytes(tmp_path / "b")
     pngs = [k for k in a if k.endswith(".png")]
     assert any(a[k] != b[k] for k in pngs)
     info = json.loads((tmp_path / "b" / "info.json").read_text())
     assert (info["options"]["supersample"], info["options"]["object_texture"]) == (2, True)
+    hard = read_manifest(tmp_path / "c")  # the same geometry and labels, another appearance
+    for p, q in zip(plain, hard):
+        assert (p.label, p.valid) == (q.label, q.valid)
+        assert {k: v for k, v in p.scene.items() if k != "appearance"} == {
+            k: v for k, v in q.scene.items() if k != "appearance"}
+        app = q.scene["appearance"]
+        assert (app["noise_sigma"], app["blur_sigma"], app["ambient"]) == (0.03, 1.0, 0.5)
+        assert abs(abs(app["albedo_object"] - app["albedo_table"]) - 0.15) < 1e-5
+        assert app["light_azimuth_deg"] == p.scene["appearance"]["light_azimuth_deg"]
 
 
 @pytest.mark.parametrize("args, message", [

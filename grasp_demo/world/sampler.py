@@ -6,7 +6,7 @@ into parts or made by several workers and come out byte-identical.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -27,7 +27,9 @@ class SamplerOptions:
     (``labeler.near_boundary``; a training-set option: 0 leaves the sampler as it always was);
     near_strategies: the canonical strategies the near redraw applies to (None: all; a scene of
     another strategy is accepted as drawn); supersample, object_texture: renderer variants
-    (``render.render_views``) that leave the scenes as they are and change only their views."""
+    (``render.render_views``) that leave the scenes as they are and change only their views;
+    hard_appearance: every scene's appearance moved to the hardest corner of §3's bounds
+    (``hardest_appearance``), its geometry and every random draw left as they were."""
 
     balanced: bool = False
     margins: bool = False
@@ -38,6 +40,7 @@ class SamplerOptions:
     near_strategies: tuple[str, ...] | None = None
     supersample: int = 1
     object_texture: bool = False
+    hard_appearance: bool = False
 
     def check_near(self) -> None:
         """Raise ValueError, with a message a user can act on, for a near share or band out of
@@ -157,6 +160,16 @@ def sample_appearance(rng: np.random.Generator) -> Appearance:
         blur_sigma=float(rng.uniform(0.0, 1.0)), table_thickness=float(rng.uniform(0.04, 0.06)))
 
 
+def hardest_appearance(app: Appearance) -> Appearance:
+    """``app`` at the hardest corner of §3's appearance bounds: the most noise (sigma 0.03) and
+    blur (1 px), the most ambient light (0.5, the flattest shading) and the object's albedo the
+    least that §3 allows from the table's (0.15), on the side it was drawn; the light, shadows,
+    texture and the other albedos stay as drawn."""
+    side = 1.0 if app.albedo_object >= app.albedo_table else -1.0
+    return replace(app, noise_sigma=0.03, blur_sigma=1.0, ambient=0.5,
+                   albedo_object=round(app.albedo_table + side * 0.15, 6))
+
+
 def _within_ranges(d: Dims) -> bool:
     vals = {"w": d.w, "l": d.l, "h": d.h, "e": d.e, "g": d.g}
     return all(v is None or lo <= v <= hi for k, (lo, hi) in RANGES.items()
@@ -188,10 +201,12 @@ def sample_scene(seed: int, index: int, options: SamplerOptions = SamplerOptions
         if (near and options.near_applies(canonical(dims))
                 and not near_boundary(dims, options.near_band)):
             continue
-        return Scene(shape=name, params=params, w=dims.w, l=dims.l, h=dims.h,
-                     yaw_deg=round(float(rng.uniform(0, 360)), 4), e=dims.e, g=dims.g,
+        yaw = round(float(rng.uniform(0, 360)), 4)
+        app = sample_appearance(rng)
+        return Scene(shape=name, params=params, w=dims.w, l=dims.l, h=dims.h, yaw_deg=yaw,
+                     e=dims.e, g=dims.g,
                      seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
-                     appearance=sample_appearance(rng))
+                     appearance=hardest_appearance(app) if options.hard_appearance else app)
     what = f"strategy {target}" if target else "a scene"
     what += f" within {options.near_band:g} of a threshold" if near else ""
     raise ValueError(f"could not sample {what} within the spec's ranges from families "
