@@ -86,6 +86,10 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
                    help="every scene at the hardest corner of the spec's appearance bounds: "
                         "noise 0.03, blur 1 px, ambient 0.5, object albedo 0.15 from the table's "
                         "(the scenes' geometry and labels do not change)")
+    p.add_argument("--hard-appearance-share", type=float, default=0.0, metavar="P",
+                   help="draw the noise, blur, ambient light and object contrast of this share "
+                        "of the scenes (0..1) from the hard quarter of their ranges (a "
+                        "training-set option; default 0)")
     p.add_argument("--workers", type=_int_in(1, gen.MAX_WORKERS), default=2, metavar="W",
                    help="worker processes (default 2); the output does not depend on it")
     p.add_argument("--overwrite", action="store_true",
@@ -121,7 +125,8 @@ def _run_generate(args: argparse.Namespace) -> int:
                              jitter=args.jitter, near=args.near, near_band=args.near_band,
                              near_strategies=args.near_strategies,
                              supersample=args.supersample, object_texture=args.object_texture,
-                             hard_appearance=args.hard_appearance)
+                             hard_appearance=args.hard_appearance,
+                             hard_share=args.hard_appearance_share)
     try:
         records = generate_dataset(args.out, args.n, seed=args.seed, n_views=args.views,
                                    size=args.size, options=options, workers=args.workers,

@@ -42,7 +42,8 @@ def load_scene_set(data_dir: str | os.PathLike, size: int) -> SceneSet:
 def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, families=None,
                         jitter: bool = False, margins: bool = False, balanced: bool = False,
                         near: float = 0.0, near_band: float = 0.3,
-                        near_strategies: tuple[str, ...] | None = None, workers: int = 2,
+                        near_strategies: tuple[str, ...] | None = None,
+                        hard_share: float = 0.0, workers: int = 2,
                         progress: bool = True) -> SceneSet:
     """``n`` freshly generated scenes (deterministic in the arguments) as a SceneSet."""
     from .data.generate import generate
@@ -50,7 +51,8 @@ def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, famil
 
     options = SamplerOptions(balanced=balanced, margins=margins,
                              families=tuple(families) if families else None, jitter=jitter,
-                             near=near, near_band=near_band, near_strategies=near_strategies)
+                             near=near, near_band=near_band, near_strategies=near_strategies,
+                             hard_share=hard_share)
     items = generate(n, seed, n_views=n_views, size=size, options=options, workers=workers,
                      progress=progress)
     return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in items), size)
@@ -69,12 +71,14 @@ def load_data(args: argparse.Namespace, size: int, progress: bool
         train = generated_scene_set(args.generate, args.seed, balanced=args.balanced,
                                     margins=args.margins, near=args.near,
                                     near_band=args.near_band,
-                                    near_strategies=args.near_strategies, **gen)
+                                    near_strategies=args.near_strategies,
+                                    hard_share=args.hard_appearance_share, **gen)
         recipe = {"source": "generate", "n": args.generate, "seed": args.seed,
                   "n_views": args.n_views, "size": size, "families": fam, "jitter": args.jitter,
                   "balanced": args.balanced, "margins": args.margins, "near": args.near,
                   "near_band": args.near_band,
-                  "near_strategies": args.near_strategies}
+                  "near_strategies": args.near_strategies,
+                  "hard_appearance_share": args.hard_appearance_share}
     if args.val_data:
         val = load_scene_set(args.val_data, size)
         recipe["val"] = {"source": "data", "path": str(args.val_data), "n": len(val)}
@@ -123,6 +127,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--near-strategies", type=parse_strategies, metavar="A,B,...",
       help="apply --near only to scenes of these canonical strategies, comma-separated "
            "(default all): " + ", ".join(STRATEGY_ORDER))
+    a("--hard-appearance-share", type=float, default=0.0, metavar="P",
+      help="draw the noise, blur, ambient light and object contrast of this share of the "
+           "generated training scenes from the hard quarter of their ranges (default 0; "
+           "validation is drawn as always)")
     a("--n-views", type=int, default=6, help="views per generated scene (default 6)")
     a("--workers", type=int, default=2, help="generator worker processes (default 2)")
     a("--backbone", default="compact", help=" | ".join(BACKBONES) + " (default compact)")
@@ -257,6 +265,9 @@ def _check(args: argparse.Namespace) -> None:
                  if args.near_strategies is not None else "")
         raise TrainError(f"--near {args.near} --near-band {args.near_band}{given}: {exc}"
                          ) from None
+    if not 0.0 <= args.hard_appearance_share <= 1.0:
+        raise TrainError(f"--hard-appearance-share must be from 0 to 1, got "
+                         f"{args.hard_appearance_share}")
     augment_config(args)  # a bad --aug fails before the data is made
     if args.backbone_weights and not Path(args.backbone_weights).is_file():
         raise TrainError(f"--backbone-weights {args.backbone_weights}: no such file")

@@ -165,6 +165,31 @@ def test_object_texture_changes_only_the_object():
                           render_views(untextured, cameras=top_down, object_texture=True))
 
 
+def test_hard_appearance_share_redraws_the_appearance_only():
+    from grasp_demo.world.sampler import hard_end_appearance
+    plain = SamplerOptions(balanced=True, margins=True)
+    hard = replace(plain, hard_share=1.0)
+    half = replace(plain, hard_share=0.5)
+    n_hard = 0
+    for i in range(14):
+        a, b, c = (sample_scene(2, i, o) for o in (plain, hard, half))
+        assert replace(b, appearance=a.appearance) == a == replace(c, appearance=a.appearance)
+        app = b.appearance
+        assert 0.0225 <= app.noise_sigma <= 0.03 and 0.75 <= app.blur_sigma <= 1.0
+        assert 0.425 <= app.ambient <= 0.5 and 0.15 <= app.albedo_object <= 0.95
+        assert 0.15 - 1e-6 <= abs(app.albedo_object - app.albedo_table) <= 0.25 + 1e-6
+        assert app.light_azimuth_deg == a.appearance.light_azimuth_deg
+        n_hard += c.appearance != a.appearance
+    assert 2 <= n_hard <= 12  # about half
+    dark_table = replace(PLAIN, albedo_table=0.35, albedo_object=0.2)  # the object below it
+    rng = np.random.default_rng(0)
+    for _ in range(20):  # 0.35 - gap can fall below 0.15: then the object goes above the table
+        obj = hard_end_appearance(dark_table, rng).albedo_object
+        assert 0.15 <= obj <= 0.95 and abs(abs(obj - 0.35) - 0.2) <= 0.05 + 1e-6
+    with pytest.raises(ValueError, match="hard-appearance share"):
+        replace(plain, hard_share=1.5).check_near()
+
+
 @pytest.mark.parametrize("views,size", [(1, 16), (12, 24), (3, 97)])
 def test_any_view_count_and_size(views, size):
     out = render_views(sample_scene(0, 0, SamplerOptions()), views, size)

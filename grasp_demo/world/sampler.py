@@ -29,7 +29,10 @@ class SamplerOptions:
     another strategy is accepted as drawn); supersample, object_texture: renderer variants
     (``render.render_views``) that leave the scenes as they are and change only their views;
     hard_appearance: every scene's appearance moved to the hardest corner of §3's bounds
-    (``hardest_appearance``), its geometry and every random draw left as they were."""
+    (``hardest_appearance``), its geometry and every random draw left as they were;
+    hard_share: the share of scenes whose noise, blur, ambient light and object contrast are
+    drawn again from the hard ends of their ranges (``hard_end_appearance``; a training-set
+    option: 0 leaves the sampler as it always was, and any share leaves the geometry as drawn)."""
 
     balanced: bool = False
     margins: bool = False
@@ -41,6 +44,7 @@ class SamplerOptions:
     supersample: int = 1
     object_texture: bool = False
     hard_appearance: bool = False
+    hard_share: float = 0.0
 
     def check_near(self) -> None:
         """Raise ValueError, with a message a user can act on, for a near share or band out of
@@ -50,6 +54,9 @@ class SamplerOptions:
         if not 0.0 < self.near_band < 1.0:
             raise ValueError(f"the near-threshold band must be above 0 and below 1, got "
                              f"{self.near_band}")
+        if not 0.0 <= self.hard_share <= 1.0:
+            raise ValueError(f"the hard-appearance share must be from 0 to 1, got "
+                             f"{self.hard_share}")
         if self.near_strategies is not None:
             unknown = [s for s in self.near_strategies if s not in STRATEGY_ORDER]
             if unknown or not self.near_strategies:
@@ -170,6 +177,21 @@ def hardest_appearance(app: Appearance) -> Appearance:
                    albedo_object=round(app.albedo_table + side * 0.15, 6))
 
 
+def hard_end_appearance(app: Appearance, rng: np.random.Generator) -> Appearance:
+    """``app`` with the four factors ``hardest_appearance`` sets drawn again from the hard
+    quarter of their ranges instead: noise sigma U(0.0225, 0.03), blur U(0.75, 1) px, ambient
+    U(0.425, 0.5), and the object's albedo U(0.15, 0.25) from the table's, on the side it was
+    drawn where that stays within §3's 0.15..0.95 (else on the other)."""
+    noise, blur = float(rng.uniform(0.0225, 0.03)), float(rng.uniform(0.75, 1.0))
+    ambient, gap = float(rng.uniform(0.425, 0.5)), float(rng.uniform(0.15, 0.25))
+    side = 1.0 if app.albedo_object >= app.albedo_table else -1.0
+    obj = app.albedo_table + side * gap
+    if not 0.15 <= obj <= 0.95:
+        obj = app.albedo_table - side * gap
+    return replace(app, noise_sigma=noise, blur_sigma=blur, ambient=ambient,
+                   albedo_object=round(obj, 6))
+
+
 def _within_ranges(d: Dims) -> bool:
     vals = {"w": d.w, "l": d.l, "h": d.h, "e": d.e, "g": d.g}
     return all(v is None or lo <= v <= hi for k, (lo, hi) in RANGES.items()
@@ -203,6 +225,9 @@ def sample_scene(seed: int, index: int, options: SamplerOptions = SamplerOptions
             continue
         yaw = round(float(rng.uniform(0, 360)), 4)
         app = sample_appearance(rng)
+        # drawn last and only when asked for, so the geometry never depends on it
+        if options.hard_share > 0 and rng.random() < options.hard_share:
+            app = hard_end_appearance(app, rng)
         return Scene(shape=name, params=params, w=dims.w, l=dims.l, h=dims.h, yaw_deg=yaw,
                      e=dims.e, g=dims.g,
                      seed=int(np.random.SeedSequence([seed, index]).generate_state(1)[0]),
