@@ -265,9 +265,10 @@ def _check(args: argparse.Namespace) -> None:
                  if args.near_strategies is not None else "")
         raise TrainError(f"--near {args.near} --near-band {args.near_band}{given}: {exc}"
                          ) from None
-    if not 0.0 <= args.hard_appearance_share <= 1.0:
-        raise TrainError(f"--hard-appearance-share must be from 0 to 1, got "
-                         f"{args.hard_appearance_share}")
+    try:  # the sampler's own bound, so generate and train check the same
+        SamplerOptions(hard_share=args.hard_appearance_share).check_near()
+    except ValueError as exc:
+        raise TrainError(f"--hard-appearance-share {args.hard_appearance_share}: {exc}") from None
     augment_config(args)  # a bad --aug fails before the data is made
     if args.backbone_weights and not Path(args.backbone_weights).is_file():
         raise TrainError(f"--backbone-weights {args.backbone_weights}: no such file")

@@ -226,7 +226,7 @@ def test_near_flag_shapes_the_training_scenes_and_not_the_validation_set():
     assert hard[2]["hard_appearance_share"] == 1.0 and recipe["hard_appearance_share"] == 0.0
     assert torch.equal(hard[1].views, plain_val.views)  # validation is drawn as always
     assert not torch.equal(hard[0].views, load_data(parse(base), 32, progress=False)[0].views)
-    with pytest.raises(TrainError, match="--hard-appearance-share must be from 0 to 1"):
+    with pytest.raises(TrainError, match="--hard-appearance-share -0.1: the hard-appearance share must be from 0 to 1"):
         _check(parse([*base, "--hard-appearance-share", "-0.1"]))
     for bad in (["--near", "2"], ["--near", "0.5", "--near-band", "1"],
                 ["--near", "0.5", "--near-strategies", "TOP,GRASP"]):

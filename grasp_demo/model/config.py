@@ -77,10 +77,9 @@ class GraspNetConfig:
                               f"image_size ({self.context_size or 'unset'}, {self.image_size}), "
                               f"or 0 for off")
         if self.context_stem == "patch":
-            ratio = self.image_size // self.context_size if self.context_size else 0
             if (self.backbone not in CFGS or not self.context_size
-                    or self.context_size >= self.image_size or ratio * self.context_size
-                    != self.image_size):
+                    or self.context_size >= self.image_size
+                    or self.image_size % self.context_size):
                 raise ConfigError(f"context_stem='patch' needs a compact backbone and a "
                                   f"context_size that divides image_size ({self.image_size}) "
                                   f"and is smaller; got backbone={self.backbone!r}, "
