@@ -259,14 +259,14 @@ def _check(args: argparse.Namespace) -> None:
     from .world.sampler import SamplerOptions
     try:
         SamplerOptions(near=args.near, near_band=args.near_band,
-                       near_strategies=args.near_strategies).check_near()
+                       near_strategies=args.near_strategies).check()
     except ValueError as exc:
         given = (f" --near-strategies {','.join(args.near_strategies)}"
                  if args.near_strategies is not None else "")
         raise TrainError(f"--near {args.near} --near-band {args.near_band}{given}: {exc}"
                          ) from None
     try:  # the sampler's own bound, so generate and train check the same
-        SamplerOptions(hard_share=args.hard_appearance_share).check_near()
+        SamplerOptions(hard_share=args.hard_appearance_share).check()
     except ValueError as exc:
         raise TrainError(f"--hard-appearance-share {args.hard_appearance_share}: {exc}") from None
     augment_config(args)  # a bad --aug fails before the data is made

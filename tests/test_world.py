@@ -187,7 +187,7 @@ def test_hard_appearance_share_redraws_the_appearance_only():
         obj = hard_end_appearance(dark_table, rng).albedo_object
         assert 0.15 <= obj <= 0.95 and abs(abs(obj - 0.35) - 0.2) <= 0.05 + 1e-6
     with pytest.raises(ValueError, match="hard-appearance share"):
-        replace(plain, hard_share=1.5).check_near()
+        replace(plain, hard_share=1.5).check()
 
 
 @pytest.mark.parametrize("views,size", [(1, 16), (12, 24), (3, 97)])
@@ -284,6 +284,6 @@ def test_near_strategies_limit_the_redraw_to_the_listed_strategies():
     assert tops.near_applies("PINCH") and not tops.near_applies("FAIL") and plain.near_applies("FAIL")
     assert parse_strategies(" top,PINCH,top ") == ("TOP", "PINCH") and parse_strategies(None) is None
     with pytest.raises(ValueError, match="unknown near-threshold strategy GRASP; choose from: TOP"):
-        replace(tops, near_strategies=("TOP", "GRASP")).check_near()
+        replace(tops, near_strategies=("TOP", "GRASP")).check()
     with pytest.raises(ValueError, match="none given"):
-        replace(tops, near_strategies=()).check_near()
+        replace(tops, near_strategies=()).check()

@@ -59,7 +59,7 @@ def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptio
         raise ValueError(f"the view size must be from {MIN_SIZE} to {MAX_SIZE} pixels, got {size}")
     if not 1 <= workers <= MAX_WORKERS:
         raise ValueError(f"the number of workers must be from 1 to {MAX_WORKERS}, got {workers}")
-    options.check_near()
+    options.check()
     if not 1 <= options.supersample <= 4:
         raise ValueError(f"supersample must be from 1 to 4 rays a side, got {options.supersample}")
     if options.families is not None:

@@ -46,9 +46,10 @@ class SamplerOptions:
     hard_appearance: bool = False
     hard_share: float = 0.0
 
-    def check_near(self) -> None:
-        """Raise ValueError, with a message a user can act on, for a near share or band out of
-        bounds (the one place both ``generate`` and ``train`` check them)."""
+    def check(self) -> None:
+        """Raise ValueError, with a message a user can act on, for a near-threshold share, band
+        or strategy list, or a hard-appearance share, out of bounds (the one place both
+        ``generate`` and ``train`` check them)."""
         if not 0.0 <= self.near <= 1.0:
             raise ValueError(f"the near-threshold share must be from 0 to 1, got {self.near}")
         if not 0.0 < self.near_band < 1.0:
@@ -81,7 +82,7 @@ class SamplerOptions:
 
 def parse_strategies(text: str | None) -> tuple[str, ...] | None:
     """``"top,PINCH"`` -> ("TOP", "PINCH") (upper-cased, order kept, repeats dropped); None (all)
-    stays None. ``SamplerOptions.check_near`` checks the names."""
+    stays None. ``SamplerOptions.check`` checks the names."""
     if text is None:
         return None
     return tuple(dict.fromkeys(s.strip().upper() for s in text.split(",") if s.strip()))
