@@ -150,22 +150,32 @@ def _target_dims(rng: np.random.Generator, target: str | None):
     raise ValueError(f"unknown strategy {target!r}; choose from {', '.join(STRATEGY_ORDER)}")
 
 
+# §3's ranges of the four factors that make a view hard to read (the most of each is hardest;
+# for the object's albedo, the least gap from the table's)
+NOISE_SIGMA = (0.0, 0.03)
+BLUR_SIGMA = (0.0, 1.0)
+AMBIENT = (0.2, 0.5)
+ALBEDO_OBJECT = (0.15, 0.95)
+MIN_ALBEDO_GAP = 0.15
+HARD_ALBEDO_GAP = (MIN_ALBEDO_GAP, 0.25)  # the object's least-contrast draws of hard_share
+
+
 def sample_appearance(rng: np.random.Generator) -> Appearance:
     """Appearance drawn across the whole of the spec's bounds (§3)."""
     table = rng.uniform(0.35, 0.65)
     while True:
-        obj = rng.uniform(0.15, 0.95)
-        if abs(obj - table) >= 0.15:
+        obj = rng.uniform(*ALBEDO_OBJECT)
+        if abs(obj - table) >= MIN_ALBEDO_GAP:
             break
     return Appearance(
         light_elevation_deg=float(rng.uniform(30, 80)), light_azimuth_deg=float(rng.uniform(0, 360)),
-        ambient=float(rng.uniform(0.2, 0.5)), albedo_table=float(table),
+        ambient=float(rng.uniform(*AMBIENT)), albedo_table=float(table),
         albedo_wall=float(rng.uniform(0.5, 0.9)), albedo_floor=float(rng.uniform(0.05, 0.25)),
         albedo_object=float(obj), albedo_background=float(rng.uniform(0.0, 0.3)),
         shadows=bool(rng.random() < 0.85),
         texture=float(0.0 if rng.random() < 0.4 else rng.uniform(0.0, 0.08)),
-        texture_seed=int(rng.integers(2**31)), noise_sigma=float(rng.uniform(0.0, 0.03)),
-        blur_sigma=float(rng.uniform(0.0, 1.0)), table_thickness=float(rng.uniform(0.04, 0.06)))
+        texture_seed=int(rng.integers(2**31)), noise_sigma=float(rng.uniform(*NOISE_SIGMA)),
+        blur_sigma=float(rng.uniform(*BLUR_SIGMA)), table_thickness=float(rng.uniform(0.04, 0.06)))
 
 
 def hardest_appearance(app: Appearance) -> Appearance:
@@ -173,21 +183,30 @@ def hardest_appearance(app: Appearance) -> Appearance:
     blur (1 px), the most ambient light (0.5, the flattest shading) and the object's albedo the
     least that §3 allows from the table's (0.15), on the side it was drawn; the light, shadows,
     texture and the other albedos stay as drawn."""
-    side = 1.0 if app.albedo_object >= app.albedo_table else -1.0
-    return replace(app, noise_sigma=0.03, blur_sigma=1.0, ambient=0.5,
-                   albedo_object=round(app.albedo_table + side * 0.15, 6))
+    return _with_hard(app, NOISE_SIGMA[1], BLUR_SIGMA[1], AMBIENT[1], MIN_ALBEDO_GAP)
 
 
 def hard_end_appearance(app: Appearance, rng: np.random.Generator) -> Appearance:
     """``app`` with the four factors ``hardest_appearance`` sets drawn again from the hard
     quarter of their ranges instead: noise sigma U(0.0225, 0.03), blur U(0.75, 1) px, ambient
-    U(0.425, 0.5), and the object's albedo U(0.15, 0.25) from the table's, on the side it was
-    drawn where that stays within §3's 0.15..0.95 (else on the other)."""
-    noise, blur = float(rng.uniform(0.0225, 0.03)), float(rng.uniform(0.75, 1.0))
-    ambient, gap = float(rng.uniform(0.425, 0.5)), float(rng.uniform(0.15, 0.25))
+    U(0.425, 0.5), and the object's albedo U(0.15, 0.25) from the table's."""
+    return _with_hard(app, *(float(rng.uniform(*_hard_quarter(r)))
+                             for r in (NOISE_SIGMA, BLUR_SIGMA, AMBIENT)),
+                      float(rng.uniform(*HARD_ALBEDO_GAP)))
+
+
+def _hard_quarter(bounds: tuple[float, float]) -> tuple[float, float]:
+    lo, hi = bounds
+    return hi - 0.25 * (hi - lo), hi
+
+
+def _with_hard(app: Appearance, noise: float, blur: float, ambient: float, gap: float
+               ) -> Appearance:
+    """``app`` with these noise, blur and ambient light, and the object's albedo ``gap`` from the
+    table's, on the side it was drawn where that stays within §3's range (else on the other)."""
     side = 1.0 if app.albedo_object >= app.albedo_table else -1.0
     obj = app.albedo_table + side * gap
-    if not 0.15 <= obj <= 0.95:
+    if not ALBEDO_OBJECT[0] <= obj <= ALBEDO_OBJECT[1]:
         obj = app.albedo_table - side * gap
     return replace(app, noise_sigma=noise, blur_sigma=blur, ambient=ambient,
                    albedo_object=round(obj, 6))
