@@ -10,10 +10,11 @@ import json
 import math
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
-from .metrics import compute_metrics, strategy_breakdown
+from .metrics import calibration, compute_metrics, strategy_breakdown
 from .model.batch import SceneSet
 from .model.decode import LSTMStepper, beam_search, greedy
 from .model.net import sequence_nll
@@ -33,24 +34,31 @@ def _decode_best(stepper, B: int, beam: int) -> list:
     return [h[0] for h in beam_search(stepper, B, beam=beam, n_best=1)]
 
 
+class ScenePredictions(NamedTuple):
+    preds: list[list[str]]  # the best sequence of each scene (primitive tokens)
+    nlls: list[float]       # NLL (nats) of each labelled scene's drawn label
+    probs: list[float]      # p(best sequence, <eos> | views) of each scene
+
+
 @torch.no_grad()
 def predict_scenes(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1,
                    batch_size: int = 64, device: str | torch.device = "cpu",
-                   mirror: bool = False) -> tuple[list[list[str]], list[float]]:
-    """Best sequence per scene and the NLL (nats) of each labelled scene's drawn label.
+                   mirror: bool = False) -> ScenePredictions:
+    """Best sequence per scene, its probability, and the NLL of each labelled scene's label.
 
     ``mirror`` decodes from the feature averaged with the mirrored views' (``GraspNet.encode``).
     """
     net = getattr(model, "module", model)
     was_training = net.training
     net.eval()
-    preds, nlls = [], []
+    preds, nlls, probs = [], [], []
     for start in range(0, len(scenes), batch_size):
         idx = torch.arange(start, min(start + batch_size, len(scenes)))
         b = scenes.batch(idx, targets=False)
         feat = net.encode(b.views.to(device), b.mask.to(device), mirror=mirror)  # (B, E)
         hyps = _decode_best(LSTMStepper(net.decoder, feat), len(idx), beam)
         preds += [decode(h.ids, scenes.vocab) for h in hyps]
+        probs += [math.exp(h.logprob) for h in hyps]
         have = [i for i in idx.tolist() if scenes.labels[i] is not None]
         if have:
             lb = scenes.label_batch(torch.tensor(have))
@@ -58,7 +66,7 @@ def predict_scenes(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1,
             logits = net.decoder(feat[rows.to(device)], lb.tokens[:, :-1].to(device))
             nlls += sequence_nll(logits, lb.tokens[:, 1:].to(device)).cpu().tolist()
     net.train(was_training)
-    return preds, nlls
+    return ScenePredictions(preds, nlls, probs)
 
 
 def _metrics(valids: list[dict | None], preds: list[list[str]], nlls: list[float]) -> dict:
@@ -70,8 +78,8 @@ def _metrics(valids: list[dict | None], preds: list[list[str]], nlls: list[float
 def evaluate(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1, batch_size: int = 64,
              device: str | torch.device = "cpu", mirror: bool = False) -> dict:
     """§5 metrics of a GraspNet on a scene set: {"n", "valid_rate", ..., "nll", ...}."""
-    preds, nlls = predict_scenes(model, scenes, beam=beam, batch_size=batch_size, device=device,
-                                 mirror=mirror)
+    preds, nlls, _ = predict_scenes(model, scenes, beam=beam, batch_size=batch_size,
+                                    device=device, mirror=mirror)
     return _metrics(scenes.valids, preds, nlls)
 
 
@@ -121,6 +129,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--by-strategy", action="store_true",
                         help="also give the valid rate by canonical strategy and the commonest "
                              "wrong answers (keys by_strategy, confusions)")
+    parser.add_argument("--calibration", action="store_true",
+                        help="also give how often answers given with each probability were valid: "
+                             "ten bins of p, the expected calibration error and the valid rate of "
+                             "the answers with p >= 0.5, 0.7, 0.9 (key calibration)")
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -132,9 +144,11 @@ def run(args: argparse.Namespace) -> dict:
         raise EvaluationError(f"--views must be from 1 to 12, got {args.views}")
     if args.beam < 1:
         raise EvaluationError(f"--beam must be at least 1, got {args.beam}")
-    if args.by_strategy and args.model == "markov":
-        raise EvaluationError("--by-strategy needs --model lstm: the Markov baseline gives every "
-                              "scene the same answer")
+    for flag, wanted in (("--by-strategy", args.by_strategy),
+                         ("--calibration", args.calibration)):
+        if wanted and args.model == "markov":
+            raise EvaluationError(f"{flag} needs --model lstm: the Markov baseline gives every "
+                                  "scene the same answer")
     if args.model == "markov":  # image-blind: the manifest is all it needs
         from .data.dataset_io import read_manifest
         weights = Path(args.weights or DEFAULT_MARKOV)
@@ -147,8 +161,8 @@ def run(args: argparse.Namespace) -> dict:
         scenes = load_scene_set(args.data, ckpt.config.image_size)
         if args.views:
             scenes = scenes.first_views(args.views)
-        preds, nlls = predict_scenes(ckpt.model, scenes, beam=args.beam,
-                                     batch_size=args.batch_size, mirror=args.mirror)
+        preds, nlls, probs = predict_scenes(ckpt.model, scenes, beam=args.beam,
+                                            batch_size=args.batch_size, mirror=args.mirror)
         m = _metrics(scenes.valids, preds, nlls)
     m = {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in m.items()}
     out = {**{k: m[k] for k in JSON_KEYS[:6]}, "model": args.model, "weights": str(weights)}
@@ -156,6 +170,8 @@ def run(args: argparse.Namespace) -> dict:
         out["mirror"] = args.mirror
     if args.by_strategy:
         out.update(strategy_breakdown(preds, scenes.valids))
+    if args.calibration:
+        out.update(calibration(preds, probs, scenes.valids))
     return out
 
 
@@ -179,4 +195,13 @@ def main(args: argparse.Namespace) -> int:
             print(f"{name:>15}: valid {r['valid_rate']:.3f} of {r['n']}")
         for c, q, k in out.get("confusions", []):
             print(f"{c + ' as ' + q:>15}: {k}")
+        if "calibration" in out:
+            cal = out["calibration"]
+            for lo, hi, n, mean_p, rate in cal["bins"]:
+                print(f"{f'p {lo:.1f}-{hi:.1f}':>15}: {n} answers, mean p {mean_p:.3f}, "
+                      f"valid {rate:.3f}")
+            print(f"{'ece':>15}: {cal['ece']:.4f}")
+            for t, share, rate in cal["coverage"]:
+                got = "-" if rate is None else f"{rate:.3f}"
+                print(f"{f'p >= {t}':>15}: {share:.1%} of the answers, valid {got}")
     return 0

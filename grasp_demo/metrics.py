@@ -89,3 +89,43 @@ def strategy_breakdown(preds: Sequence[Sequence[str]], valids: Sequence[dict[str
     return {"by_strategy": {c: {"n": total[c], "valid_rate": right[c] / total[c]}
                             for c in sorted(total)},
             "confusions": [[c, q, k] for (c, q), k in wrong.most_common(top)]}
+
+
+def calibration(preds: Sequence[Sequence[str]], probs: Sequence[float],
+                valids: Sequence[dict[str, float]], bins: int = 10,
+                thresholds: Sequence[float] = (0.5, 0.7, 0.9)) -> dict:
+    """How far the probability of each answer tells whether it is valid.
+
+    ``probs`` are the model's p(sequence, <eos> | views) of the answers given. A scene with
+    several valid strategies shares its probability among them, so a right answer there can have
+    p well below 1: the table reads "answers given with p in this range were valid this often".
+
+    Returns {"calibration": {"bins": [[lo, hi, n, mean_p, valid_rate], ...] for the non-empty of
+    ``bins`` equal ranges of p, "ece": the n-weighted mean |valid_rate - mean_p| over them,
+    "coverage": [[t, share of scenes with p >= t, their valid rate or None], ...]}}.
+    """
+    if not len(preds) == len(probs) == len(valids):
+        raise ValueError(f"{len(preds)} predictions, {len(probs)} probabilities and "
+                         f"{len(valids)} scenes")
+    if not preds:
+        raise ValueError("no scenes to score")
+    if bins < 1:
+        raise ValueError(f"bins must be at least 1, got {bins}")
+    right = [" ".join(p) in v for p, v in zip(preds, valids)]
+    n = len(preds)
+    table, ece = [], 0.0
+    for k in range(bins):
+        lo, hi = k / bins, (k + 1) / bins
+        inside = [i for i, p in enumerate(probs) if lo <= p < hi or (k == bins - 1 and p >= hi)]
+        if not inside:
+            continue
+        mean_p = sum(probs[i] for i in inside) / len(inside)
+        rate = sum(right[i] for i in inside) / len(inside)
+        table.append([lo, hi, len(inside), mean_p, rate])
+        ece += len(inside) / n * abs(rate - mean_p)
+    coverage = []
+    for t in thresholds:
+        above = [i for i, p in enumerate(probs) if p >= t]
+        coverage.append([t, len(above) / n,
+                         sum(right[i] for i in above) / len(above) if above else None])
+    return {"calibration": {"bins": table, "ece": ece, "coverage": coverage}}

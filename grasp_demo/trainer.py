@@ -384,7 +384,7 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
     new.model.eval()
     exact = SceneSet.from_items([(v, list(lab), None) for v, lab in examples], size)
     from .evaluate import predict_scenes
-    preds, _ = predict_scenes(new.model, exact, mirror=True)  # as the app will answer them
+    preds = predict_scenes(new.model, exact, mirror=True).preds  # as the app will answer them
     metrics = {"before": evaluate(base.model, val), "after": result["best"],
                "examples_exact": sum(p == lab for p, lab in zip(preds, exact.labels)) / len(preds),
                "steps": result["steps"], "elapsed_s": result["elapsed_s"]}

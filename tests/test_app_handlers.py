@@ -50,6 +50,14 @@ def test_predict_returns_consistent_probabilities(ctx) -> None:
     assert out["choices"][0] == H.WHOLE and len(out["choices"]) == len(r["sequence"]) + 2
     assert "model version 1" in out["info"]
     assert not {"pseudo", "saliency", "share"} & set(out)  # pictures are visualize's job
+    assert r["low_confidence"] is (r["prob"] < H.LOW_CONFIDENCE)
+    assert ("Low confidence" in out["info"]) is r["low_confidence"]
+
+
+def test_confidence_note_flags_only_answers_below_the_threshold() -> None:
+    assert H.confidence_note(H.LOW_CONFIDENCE) == "" and H.confidence_note(0.99) == ""
+    note = H.confidence_note(0.42)
+    assert "Low confidence" in note and "42.0%" in note and "70%" in note
 
 
 def test_visualize_draws_pseudo_colour_saliency_and_shares(ctx) -> None:

@@ -74,3 +74,27 @@ def test_strategy_breakdown_counts_by_canonical_strategy_and_names_the_wrong_ans
     assert more["confusions"] == [["TOP", "PINCH", 2]]  # the commonest only
     with pytest.raises(ValueError):
         strategy_breakdown(preds[:2], valids)
+
+
+def test_calibration_bins_the_answers_by_probability_and_scores_them():
+    from grasp_demo.metrics import calibration
+    top, pinch = " ".join(STRATEGIES["TOP"]), " ".join(STRATEGIES["PINCH"])
+    valids = [{top: 1.0}] * 5
+    preds = [STRATEGIES["TOP"], STRATEGIES["TOP"], STRATEGIES["PINCH"], STRATEGIES["TOP"],
+             STRATEGIES["PINCH"]]
+    probs = [0.95, 1.0, 0.92, 0.55, 0.3]  # right, right, wrong, right, wrong
+    cal = calibration(preds, probs, valids, bins=10)["calibration"]
+    assert [b[:3] for b in cal["bins"]] == [[0.3, 0.4, 1], [0.5, 0.6, 1], [0.9, 1.0, 3]]
+    assert cal["bins"][0][3:] == [0.3, 0.0] and cal["bins"][1][3:] == [0.55, 1.0]
+    assert cal["bins"][2][3] == pytest.approx((0.95 + 1.0 + 0.92) / 3)  # p = 1 in the last bin
+    assert cal["bins"][2][4] == pytest.approx(2 / 3)
+    want = (abs(0.0 - 0.3) + abs(1.0 - 0.55) + 3 * abs(2 / 3 - 2.87 / 3)) / 5
+    assert cal["ece"] == pytest.approx(want)
+    assert cal["coverage"] == [[0.5, 0.8, 0.75], [0.7, 0.6, pytest.approx(2 / 3)],
+                               [0.9, 0.6, pytest.approx(2 / 3)]]
+    none = calibration(preds, [0.1] * 5, valids, thresholds=(0.9,))["calibration"]
+    assert none["coverage"] == [[0.9, 0.0, None]] and len(none["bins"]) == 1
+    with pytest.raises(ValueError):
+        calibration(preds, probs[:2], valids)
+    with pytest.raises(ValueError):
+        calibration([], [], [])

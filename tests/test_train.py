@@ -154,6 +154,18 @@ def test_evaluate_json_keys(trained, tiny_dataset):
     assert right == pytest.approx(8 * out["valid_rate"]) and wrong <= 8 - round(right)
     r = _cli("evaluate", "--data", str(tiny_dataset), "--model", "markov", "--by-strategy")
     assert r.returncode == 2 and "--model lstm" in r.stderr and "Traceback" not in r.stderr
+    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--beam", "1",
+             "--calibration", "--json")
+    assert r.returncode == 0, r.stderr
+    cal = json.loads(r.stdout)["calibration"]
+    assert sum(b[2] for b in cal["bins"]) == 8 and 0 <= cal["ece"] <= 1
+    right = sum(b[2] * b[4] for b in cal["bins"])
+    assert right == pytest.approx(8 * out["valid_rate"])  # the same greedy answers as above
+    assert all(0 <= b[3] <= 1 and b[0] <= b[3] <= b[1] for b in cal["bins"])
+    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--calibration")
+    assert r.returncode == 0 and "ece" in r.stdout and "p >= 0.9" in r.stdout, r.stderr
+    r = _cli("evaluate", "--data", str(tiny_dataset), "--model", "markov", "--calibration")
+    assert r.returncode == 2 and "--calibration needs --model lstm" in r.stderr
 
 
 def test_torchrun_two_processes(tiny_dataset, tmp_path):

@@ -105,6 +105,21 @@ def token_choices(tokens: list[str]) -> list[str]:
         [f"{len(tokens) + 1}. <eos> (stop)"]
 
 
+# Below this probability the answer is flagged for checking. Measured with the shipped weights
+# (`evaluate --calibration`, beam 3, mirror averaging; docs/model.md, "Calibration"): the answers
+# given with p >= 0.7 were valid at 0.979 on both test sets (88 % and 86 % of the scenes), those
+# below it at 0.82 and 0.81.
+LOW_CONFIDENCE = 0.7
+
+
+def confidence_note(prob: float) -> str:
+    """A warning for the info line when the answer's probability is below LOW_CONFIDENCE."""
+    if prob >= LOW_CONFIDENCE:
+        return ""
+    return (f" **Low confidence** (p = {prob:.1%}, below {LOW_CONFIDENCE:.0%}): check this "
+            "answer and its alternatives against the views before accepting it.")
+
+
 def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
     """Run the model on 1..12 views: the sequence, its alternatives and the baseline's answer.
 
@@ -121,7 +136,7 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
     result = {
         "sequence": best.tokens, "strategy": strategy_name(best.tokens),
         "token_probs": best.token_probs[:-1], "eos_prob": best.token_probs[-1],
-        "prob": best.prob,
+        "prob": best.prob, "low_confidence": best.prob < LOW_CONFIDENCE,
         "alternatives": [{"sequence": a.tokens, "strategy": strategy_name(a.tokens),
                           "prob": a.prob} for a in pred.alternatives],
         "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
@@ -135,7 +150,8 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
         "steps": _steps(pred), "alternatives": _alternatives(pred),
         "markov": f"Image-blind baseline: {base_txt}",
         "info": (f"Answered by **model version {pred.version}** in {pred.ms:.0f} ms of model "
-                 f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."),
+                 f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."
+                 + confidence_note(best.prob)),
         "result": result, "predicted": " ".join(best.tokens),
         "version": pred.version, "choices": token_choices(best.tokens)}
 
