@@ -27,6 +27,12 @@ def normalised_edit(pred: Sequence[str], valid: dict[str, float]) -> float:
     return best
 
 
+def answered_right(preds: Sequence[Sequence[str]], valids: Sequence[dict[str, float]]
+                   ) -> list[bool]:
+    """Whether each predicted sequence is in its scene's valid set."""
+    return [" ".join(p) in v for p, v in zip(preds, valids)]
+
+
 def canonical_key(valid: dict[str, float]) -> str:
     """The canonical sequence: greatest p; ties go to the first listed (the manifest keeps §1 order)."""
     return max(valid, key=lambda k: (valid[k], -list(valid).index(k)))
@@ -50,7 +56,7 @@ def compute_metrics(preds: Sequence[Sequence[str]], valids: Sequence[dict[str, f
     if n == 0:
         raise ValueError("no scenes to score")
     keys = [" ".join(p) for p in preds]
-    valid = sum(k in v for k, v in zip(keys, valids))
+    valid = sum(answered_right(preds, valids))
     canon = sum(k == canonical_key(v) for k, v in zip(keys, valids))
     edit = sum(normalised_edit(list(p), v) for p, v in zip(preds, valids))
     final = sum(bool(p) and p[-1] in {k.split()[-1] for k in v} for p, v in zip(preds, valids))
@@ -79,10 +85,10 @@ def strategy_breakdown(preds: Sequence[Sequence[str]], valids: Sequence[dict[str
     if len(preds) != len(valids):
         raise ValueError(f"{len(preds)} predictions for {len(valids)} scenes")
     total, right, wrong = Counter(), Counter(), Counter()
-    for p, v in zip(preds, valids):
+    for p, v, ok in zip(preds, valids, answered_right(preds, valids)):
         c = strategy_name(canonical_key(v).split()) or "other"
         total[c] += 1
-        if " ".join(p) in v:
+        if ok:
             right[c] += 1
         else:
             wrong[(c, strategy_name(p) or "other")] += 1
@@ -111,17 +117,16 @@ def calibration(preds: Sequence[Sequence[str]], probs: Sequence[float],
         raise ValueError("no scenes to score")
     if bins < 1:
         raise ValueError(f"bins must be at least 1, got {bins}")
-    right = [" ".join(p) in v for p, v in zip(preds, valids)]
+    right = answered_right(preds, valids)
     n = len(preds)
+    members: dict[int, list[int]] = {}
+    for i, p in enumerate(probs):  # p = 1 goes to the last bin
+        members.setdefault(min(int(p * bins), bins - 1), []).append(i)
     table, ece = [], 0.0
-    for k in range(bins):
-        lo, hi = k / bins, (k + 1) / bins
-        inside = [i for i, p in enumerate(probs) if lo <= p < hi or (k == bins - 1 and p >= hi)]
-        if not inside:
-            continue
+    for k, inside in sorted(members.items()):
         mean_p = sum(probs[i] for i in inside) / len(inside)
         rate = sum(right[i] for i in inside) / len(inside)
-        table.append([lo, hi, len(inside), mean_p, rate])
+        table.append([k / bins, (k + 1) / bins, len(inside), mean_p, rate])
         ece += len(inside) / n * abs(rate - mean_p)
     coverage = []
     for t in thresholds:
