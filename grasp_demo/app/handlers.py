@@ -116,8 +116,9 @@ def confidence_note(prob: float) -> str:
     """A warning for the info line when the answer's probability is below LOW_CONFIDENCE."""
     if prob >= LOW_CONFIDENCE:
         return ""
-    return (f" **Low confidence** (p = {prob:.1%}, below {LOW_CONFIDENCE:.0%}): check this "
-            "answer and its alternatives against the views before accepting it.")
+    return (f" **Low confidence** (p = {prob:.1%}, below {LOW_CONFIDENCE:.0%}): the model is "
+            "unsure, or several strategies may suit this object and share the probability; check "
+            "this answer and its alternatives against the views before accepting it.")
 
 
 def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
