@@ -11,9 +11,12 @@ ratio, fp32 in the default layout). Prints scenes/s and the speed-up over plain 
 where the CPU has AMX or AVX-512 BF16 (``lscpu | grep -o amx_bf16``); elsewhere it is emulated and
 slower, which this benchmark shows too. With ``--fovea F --context-size C`` it also times, fp32
 channels-last, that fovea model as trained by default (pseudo-colour the 128 px view, then resize
-it to C) against ``--resize-first`` (resize the gray view, then colour it), with the ratio; and
-with ``--middle M`` also ``--resize-first`` with a third stream on the centred M px crop, and with
-``--patch`` the context stream's patchify stem (``--context-stem patch``) on the coloured view.
+it to C) against ``--resize-first`` (resize the gray view, then colour it), and ``--resize-first``
+with the augmentation made on what the streams read (``augment.augment_streams``, what training
+does since session 17) instead of on the whole views, all with the shipped command's augmentation
+ranges, with the ratios; and with ``--middle M`` also ``--resize-first`` with a third stream on the
+centred M px crop, and with ``--patch`` the context stream's patchify stem (``--context-stem
+patch``) on the coloured view.
 """
 
 from __future__ import annotations
@@ -32,6 +35,10 @@ from grasp_demo.model.batch import SceneSet  # noqa: E402
 from grasp_demo.trainer import TrainState, train_one_epoch  # noqa: E402
 
 
+# The shipped command's --aug flags (README): no blur, so the augmentation can be made by stream.
+SHIPPED_AUG = AugmentConfig(blur=0.0, noise=0.01, scale=0.02, hflip=0.5, gamma=0.1, contrast=0.1)
+
+
 def random_scenes(n: int, size: int = 128, views: int = 6) -> SceneSet:
     """n scenes of random views, each labelled TOP with known geometry (targets are not timed)."""
     g = torch.Generator().manual_seed(0)
@@ -44,7 +51,8 @@ def random_scenes(n: int, size: int = 128, views: int = 6) -> SceneSet:
 
 
 def scenes_per_s(precision: str, channels_last: bool, scenes: SceneSet, steps: int,
-                 batch: int, config: GraspNetConfig | None = None) -> float:
+                 batch: int, config: GraspNetConfig | None = None,
+                 augment: AugmentConfig | None = None, by_stream: bool = False) -> float:
     torch.manual_seed(0)
     net = GraspNet(config or GraspNetConfig())
     if channels_last:
@@ -56,7 +64,8 @@ def scenes_per_s(precision: str, channels_last: bool, scenes: SceneSet, steps: i
         stop = lambda s, _loss: s.step >= n_steps  # noqa: E731
         t = time.perf_counter()
         train_one_epoch(net, opt, scenes, state, batch_size=batch, lr=1e-3,
-                        augment=AugmentConfig(), on_step=stop, precision=precision)
+                        augment=augment or AugmentConfig(), on_step=stop, precision=precision,
+                        by_stream=by_stream)
         return time.perf_counter() - t
 
     run(2)  # warm-up: oneDNN picks its kernels
@@ -89,19 +98,22 @@ def main() -> None:
         layout = "channels-last" if cl else "default layout"
         print(f"  {precision} {layout:15s} {r:6.1f} scenes/s  x{r / base:.2f}")
     if args.fovea:
-        print(f"fovea {args.fovea} px, context {args.context_size} px, fp32 channels-last:")
+        print(f"fovea {args.fovea} px, context {args.context_size} px, fp32 channels-last, "
+              "the shipped command's augmentation:")
         first = None
-        variants = [("colour, then resize", False, 0, "resize"),
-                    ("resize, then colour", True, 0, "resize")]
+        variants = [("colour, then resize", False, 0, "resize", False),
+                    ("resize, then colour", True, 0, "resize", False),
+                    ("the same, augm. by stream", True, 0, "resize", True)]
         if args.middle:
-            variants.append((f"the same + middle {args.middle}", True, args.middle, "resize"))
+            variants.append((f"the same + middle {args.middle}", True, args.middle, "resize", True))
         if args.patch:
-            variants.append(("colour, patchify stem", False, 0, "patch"))
-        for name, resize_first, middle, stem in variants:
+            variants.append(("colour, patchify stem", False, 0, "patch", False))
+        for name, resize_first, middle, stem, by_stream in variants:
             cfg = GraspNetConfig(fovea=args.fovea, context_size=args.context_size,
                                  predicate_weight=1.0, resize_first=resize_first, middle=middle,
                                  context_stem=stem)
-            r = scenes_per_s("fp32", True, scenes, args.steps, args.batch_size, cfg)
+            r = scenes_per_s("fp32", True, scenes, args.steps, args.batch_size, cfg, SHIPPED_AUG,
+                             by_stream)
             first = first or r
             print(f"  {name:24s} {r:6.1f} scenes/s  x{r / first:.2f}")
 

@@ -17,6 +17,7 @@ import torch.distributed as dist
 
 from .evaluate import evaluate
 from .model import AugmentConfig, GraspNet, MarkovModel, augment_batch
+from .model.augment import augment_streams, streams_supported
 from .model.batch import SceneSet
 
 
@@ -124,27 +125,37 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
                     state: TrainState, *, batch_size: int, lr: float, seed: int = 0,
                     augment: AugmentConfig | None = None, d: Dist = Dist(),
                     on_step: Callable[[TrainState, float], bool] | None = None,
-                    clip: float = 5.0, precision: str = "fp32") -> dict:
+                    clip: float = 5.0, precision: str = "fp32", by_stream: bool = True
+                    ) -> dict:
     """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
 
     ``on_step(state, loss)`` runs after every step (progress, evaluation, checkpoints, time
     budget); returning True ends the epoch early. ``precision`` "bf16" runs the forward pass
-    under bf16 autocast. Returns {"loss", "steps", "scenes", "stopped"}.
+    under bf16 autocast. The augmentation is made on what the model's streams read where it
+    can be (``augment.streams_supported``); ``by_stream=False`` makes it on the whole views
+    always (the benchmark compares the two). Returns {"loss", "steps", "scenes", "stopped"}.
     """
     model.train()
     g = torch.Generator().manual_seed(seed * 7919 + state.epoch * 31 + d.rank)
+    net = getattr(model, "module", model)  # the GraspNet inside DistributedDataParallel
+    by_stream = by_stream and augment is not None and streams_supported(
+        augment, net.config.resize_first, net.config.patch)
     total, steps, seen, stopped = 0.0, 0, 0, False
     for idx in epoch_order(len(scenes), state.epoch, seed, d, batch_size):
         b = scenes.batch(idx)
-        views, mask = b.views, b.mask
-        if augment is not None:
+        views, mask, streams = b.views, b.mask, None
+        if by_stream:  # the same augmentation, on what the streams read (a tenth of the pixels)
+            streams, mask = augment_streams(views, mask, augment, g, net)
+            views, streams = None, tuple(t.to(d.device) for t in streams)
+        elif augment is not None:
             views, mask = augment_batch(views, mask, augment, g)
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.progress, lr)
         with autocast(d.device, precision):
-            _, loss = model(views.to(d.device), mask.to(d.device), b.tokens.to(d.device),
-                            b.scene_index.to(d.device), b.weights.to(d.device),
-                            b.dims.to(d.device), b.dims_known.to(d.device))
+            _, loss = model(views if views is None else views.to(d.device), mask.to(d.device),
+                            b.tokens.to(d.device), b.scene_index.to(d.device),
+                            b.weights.to(d.device), b.dims.to(d.device),
+                            b.dims_known.to(d.device), streams=streams)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)

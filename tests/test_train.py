@@ -244,3 +244,37 @@ def test_near_flag_shapes_the_training_scenes_and_not_the_validation_set():
                 ["--near", "0.5", "--near-strategies", "TOP,GRASP"]):
         with pytest.raises(TrainError, match="--near"):
             _check(parse([*base, *bad]))
+
+
+@pytest.mark.parametrize("by_stream", [True, False])
+def test_train_step_augments_by_stream_where_the_model_reads_gray_windows(monkeypatch, by_stream):
+    """A --resize-first fovea model without blur gets its augmentation on what its streams read
+    (augment_streams), unless by_stream=False; both train (finite loss, weights move)."""
+    import torch
+
+    from grasp_demo import trainer
+    from grasp_demo.model import AugmentConfig, GraspNet, GraspNetConfig
+    from grasp_demo.model.batch import SceneSet
+    calls = {"streams": 0, "batch": 0}
+    for name, key in (("augment_streams", "streams"), ("augment_batch", "batch")):
+        real = getattr(trainer, name)
+
+        def spy(*a, _real=real, _key=key, **k):
+            calls[_key] += 1
+            return _real(*a, **k)
+        monkeypatch.setattr(trainer, name, spy)
+    g = torch.Generator().manual_seed(0)
+    items = [(torch.randint(0, 256, (3, 64, 64), generator=g, dtype=torch.uint8).numpy(),
+              ["reach:top", "close:power"], None) for _ in range(4)]
+    scenes = SceneSet.from_items(items, 64)
+    torch.manual_seed(0)
+    net = GraspNet(GraspNetConfig(image_size=64, fovea=16, context_size=16, resize_first=True,
+                                  embed_dim=16, hidden_dim=32))
+    before = [p.detach().clone() for p in net.parameters()]
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    r = trainer.train_one_epoch(net, opt, scenes, trainer.TrainState(total_steps=2),
+                                batch_size=2, lr=1e-3, augment=AugmentConfig(blur=0.0),
+                                by_stream=by_stream)
+    assert r["steps"] == 2 and torch.isfinite(torch.tensor(r["loss"]))
+    assert calls == ({"streams": 2, "batch": 0} if by_stream else {"streams": 0, "batch": 2})
+    assert any(not torch.equal(a, b) for a, b in zip(before, net.parameters()))

@@ -7,6 +7,8 @@ generator it is given, so a run is reproducible.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
+from typing import Protocol
 
 import torch
 import torch.nn.functional as F
@@ -35,17 +37,43 @@ def _u(n: int, lo: float, hi: float, g: torch.Generator) -> torch.Tensor:
     return lo + (hi - lo) * torch.rand(n, generator=g)
 
 
+@dataclass
+class Photometric:
+    """One draw of the photometric perturbation for N views, each field (N,)."""
+
+    gamma: torch.Tensor       # exponent
+    contrast: torch.Tensor    # factor about the view's mean
+    brightness: torch.Tensor  # factor
+    blur: torch.Tensor        # sigma in px (0: none)
+    noise: torch.Tensor       # sigma of the Gaussian noise
+
+
+def draw_photometric(n: int, cfg: AugmentConfig, g: torch.Generator) -> Photometric:
+    return Photometric(torch.exp(_u(n, -cfg.gamma, cfg.gamma, g)),
+                       _u(n, 1 - cfg.contrast, 1 + cfg.contrast, g),
+                       _u(n, 1 - cfg.brightness, 1 + cfg.brightness, g),
+                       _u(n, 0.0, cfg.blur, g) * (torch.rand(n, generator=g) < 0.5),
+                       _u(n, 0.0, cfg.noise, g))
+
+
+def apply_photometric(x: torch.Tensor, p: Photometric, g: torch.Generator,
+                      mean: torch.Tensor | None = None, noise_gain: float = 1.0) -> torch.Tensor:
+    """x (N, C, H, W) in [0, 1] -> same shape: gamma, contrast about ``mean`` (N, 1, 1, 1; by
+    default the mean of x after the gamma), brightness, blur, noise of sigma ``noise_gain`` x
+    ``p.noise``, clamped to [0, 1]."""
+    N = x.shape[0]
+    x = x ** p.gamma.view(N, 1, 1, 1)
+    if mean is None:
+        mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = (x - mean) * p.contrast.view(N, 1, 1, 1) + mean
+    x = gaussian_blur(x * p.brightness.view(N, 1, 1, 1), p.blur)
+    x = x + torch.randn(x.shape, generator=g) * (p.noise * noise_gain).view(N, 1, 1, 1)
+    return x.clamp(0.0, 1.0)
+
+
 def photometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torch.Tensor:
     """x (N, 1, H, W) in [0, 1] -> same shape: brightness, contrast, gamma, blur, noise."""
-    N = x.shape[0]
-    x = x ** torch.exp(_u(N, -cfg.gamma, cfg.gamma, g)).view(N, 1, 1, 1)
-    mean = x.mean(dim=(1, 2, 3), keepdim=True)
-    x = (x - mean) * _u(N, 1 - cfg.contrast, 1 + cfg.contrast, g).view(N, 1, 1, 1) + mean
-    x = x * _u(N, 1 - cfg.brightness, 1 + cfg.brightness, g).view(N, 1, 1, 1)
-    sigma = _u(N, 0.0, cfg.blur, g) * (torch.rand(N, generator=g) < 0.5)
-    x = gaussian_blur(x, sigma)
-    x = x + torch.randn(x.shape, generator=g) * _u(N, 0.0, cfg.noise, g).view(N, 1, 1, 1)
-    return x.clamp(0.0, 1.0)
+    return apply_photometric(x, draw_photometric(x.shape[0], cfg, g), g)
 
 
 def gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int = 3) -> torch.Tensor:
@@ -67,6 +95,17 @@ def gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int = 3) -> torc
     return y.transpose(0, 1)
 
 
+def draw_geometric(n: int, cfg: AugmentConfig, g: torch.Generator
+                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One draw of the geometric perturbation for n views: mirrored (n,) bool, zoom (n,) and
+    shift (n, 2) in normalised coordinates."""
+    flip = (torch.rand(n, generator=g) < cfg.hflip if cfg.hflip > 0
+            else torch.zeros(n, dtype=torch.bool))
+    s = _u(n, 1 - cfg.scale, 1 + cfg.scale, g)
+    t = (torch.rand(n, 2, generator=g) * 2 - 1) * 2 * cfg.shift
+    return flip, s, t
+
+
 def geometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torch.Tensor:
     """Small random zoom and shift (camera jitter beyond the generator's), and mirroring:
     (N, 1, H, W).
@@ -76,13 +115,46 @@ def geometric(x: torch.Tensor, cfg: AugmentConfig, g: torch.Generator) -> torch.
     same label (§4), so mirroring any subset of a scene's views keeps the label exact.
     """
     N = x.shape[0]
+    flip, s, t = draw_geometric(N, cfg, g)
     if cfg.hflip > 0:
-        flip = (torch.rand(N, generator=g) < cfg.hflip).view(N, 1, 1, 1)
-        x = torch.where(flip, x.flip(-1), x)
-    s = _u(N, 1 - cfg.scale, 1 + cfg.scale, g)
-    t = (torch.rand(N, 2, generator=g) * 2 - 1) * 2 * cfg.shift
+        x = torch.where(flip.view(N, 1, 1, 1), x.flip(-1), x)
     return F.grid_sample(x, zoom_grid(1 / s, t, x.shape[-2], x.shape[-1]), mode="bilinear",
                          padding_mode="border", align_corners=False)
+
+
+def window_matrix(coords: torch.Tensor, size: int, resize: torch.Tensor | None = None
+                  ) -> tuple[torch.Tensor, int]:
+    """Bilinear sampling along one axis, then optionally a resize, as matrices over a band of
+    the input: coords (N, n) where a window's n output pixels sample an axis of ``size`` input
+    pixels (normalised, as ``grid_sample`` with align_corners=False and border padding reads
+    them), ``resize`` (m, n) or None (identity) -> (N, m, hi - lo) weights of the input pixels
+    lo..hi-1, and lo. Only the band the samples touch is kept, so a small window costs little."""
+    N, n = coords.shape
+    r = torch.eye(n, dtype=coords.dtype) if resize is None else resize.to(coords.dtype)
+    u = (((coords + 1) * size - 1) / 2).clamp(0, size - 1)  # grid_sample's unnormalised, clipped
+    i0 = u.floor().clamp(max=size - 2).long()
+    w1 = (u - i0).unsqueeze(1)  # (N, 1, n)
+    lo, hi = int(i0.min()), int(i0.max()) + 2
+    idx = (i0 - lo).unsqueeze(1).expand(N, r.shape[0], n)
+    m = coords.new_zeros(N, r.shape[0], hi - lo)
+    m.scatter_add_(2, idx, r * (1 - w1))
+    return m.scatter_add_(2, idx + 1, r * w1), lo
+
+
+@lru_cache(maxsize=None)
+def resize_matrix(src: int, dst: int) -> torch.Tensor:
+    """The antialiased bilinear resize of one axis from src to dst pixels, as the model's streams
+    resize (``F.interpolate``), as a (dst, src) matrix."""
+    # One-hot rows, constant along the width (a width of 1 takes another path in interpolate).
+    basis = torch.eye(src, dtype=torch.float64).view(src, 1, src, 1).expand(src, 1, src, src)
+    w = F.interpolate(basis, size=(dst, dst), mode="bilinear", antialias=True,
+                      align_corners=False)[:, 0, :, 0]  # (src, dst): weight of input j in output i
+    return w.t().float().contiguous()
+
+
+def pixel_centres(n: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """The n pixel centres of an axis in normalised coordinates (align_corners=False)."""
+    return (torch.arange(n, dtype=dtype) * 2 + 1) / n - 1
 
 
 def zoom_grid(scale: torch.Tensor, shift: torch.Tensor, H: int, W: int) -> torch.Tensor:
@@ -93,8 +165,7 @@ def zoom_grid(scale: torch.Tensor, shift: torch.Tensor, H: int, W: int) -> torch
     without its (N, H * W, 3) x (N, 3, 2) batched matrix product, which was the costliest op of
     the augmentation (about 16 ms of a 260 ms training step at batch 32, 128 px).
     """
-    xs = (torch.arange(W, dtype=scale.dtype) * 2 + 1) / W - 1  # pixel centres in [-1, 1]
-    ys = (torch.arange(H, dtype=scale.dtype) * 2 + 1) / H - 1
+    xs, ys = pixel_centres(W, scale.dtype), pixel_centres(H, scale.dtype)
     N = scale.shape[0]
     gx = scale.view(N, 1, 1) * xs.view(1, 1, W) + shift[:, 0].view(N, 1, 1)  # (N, 1, W)
     gy = scale.view(N, 1, 1) * ys.view(1, H, 1) + shift[:, 1].view(N, 1, 1)  # (N, H, 1)
@@ -118,14 +189,87 @@ def view_subsets(mask: torch.Tensor, cfg: AugmentConfig, g: torch.Generator
     return order, new_mask
 
 
+def _kept_views(views: torch.Tensor, mask: torch.Tensor, cfg: AugmentConfig,
+                g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """views (B, V, 1, H, W), mask -> the kept views (N, 1, H, W) in the order ``new_mask[mask]``
+    lists them, and the new mask (``view_subsets``)."""
+    order, mask = view_subsets(mask, cfg, g)
+    rows, cols = mask.nonzero(as_tuple=True)
+    return views[rows, order[rows, cols]], mask
+
+
 def augment_batch(views: torch.Tensor, mask: torch.Tensor, cfg: AugmentConfig,
                   g: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
     """views (B, V, 1, H, W) float, mask (B, V) -> augmented views and mask, same shapes."""
-    order, mask = view_subsets(mask, cfg, g)
-    idx = order.view(*order.shape, 1, 1, 1).expand_as(views)
-    views = views.gather(1, idx)
-    x = views[mask]  # (N, 1, H, W), only the kept views are worth augmenting
+    x, mask = _kept_views(views, mask, cfg, g)  # only the kept views are worth augmenting
     x = photometric(geometric(x, cfg, g), cfg, g)
-    out = torch.zeros_like(views)
+    out = views.new_zeros(views.shape)
     out[mask] = x
     return out, mask
+
+
+class StreamReader(Protocol):
+    """What ``augment_streams`` needs of a model: ``GraspNet`` with ``resize_first``."""
+
+    def stream_windows(self, size: int) -> list[tuple[int, int, int]]: ...
+
+
+def streams_supported(cfg: AugmentConfig, resize_first: bool, patch: bool) -> bool:
+    """Whether ``augment_streams`` gives a model with these settings its augmentation: its
+    streams must read gray windows (``resize_first``, no patch stem), and blur, which would
+    reach across a window's border, must be off."""
+    return resize_first and not patch and cfg.blur == 0
+
+
+def augment_streams(views: torch.Tensor, mask: torch.Tensor, cfg: AugmentConfig,
+                    g: torch.Generator, reader: StreamReader
+                    ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+    """``augment_batch`` for a model whose streams read gray windows of the views: views (B, V,
+    1, H, W), mask -> each stream's input (N, 1, h, w) for the kept views, as
+    ``GraspNet.stream_inputs`` makes them, and the new mask.
+
+    The shipped model's streams read a tenth of a view's pixels (the 24 x 24 fovea and the whole
+    view resized to 32 x 32), so the perturbations are made there:
+    - mirroring, zoom and shift (``geometric``) and the stream's crop and antialiased resize
+      are all separable linear maps of the view, so each stream's input is A_y X A_x^T with two
+      small matrices a view (``window_matrix``, ``resize_matrix``): the same values as
+      ``grid_sample`` on the whole view and then the crop and the resize (tested), without the
+      128 x 128 intermediate;
+    - gamma, contrast and brightness are per-pixel maps about the view's mean (taken over the
+      first stream, the whole view), so on a crop they are what the crop of the perturbed view
+      shows; on a resized stream the gamma and the clamp act after the resize instead of
+      before it, and the noise has the standard deviation white noise keeps through the resize
+      (``resize_noise_gain``): both differences are far below a gray level at the shipped
+      ranges (tested). One photometric draw a view is shared by its streams.
+    Blur is not supported (``streams_supported``).
+    """
+    if cfg.blur > 0:
+        raise ValueError("augment_streams does not blur; use augment_batch")
+    x, mask = _kept_views(views, mask, cfg, g)
+    N, H, W = x.shape[0], x.shape[-2], x.shape[-1]
+    flip, s, t = draw_geometric(N, cfg, g)
+    # zoom_grid's two axes: x depends on the column only, y on the row only.
+    gx = (1 / s).view(N, 1) * pixel_centres(W) + t[:, 0].view(N, 1)  # (N, W)
+    gy = (1 / s).view(N, 1) * pixel_centres(H) + t[:, 1].view(N, 1)  # (N, H)
+    gx = torch.where(flip.view(N, 1), -gx, gx)  # a mirrored view is sampled at -x
+    parts = []
+    for o, side, dst in reader.stream_windows(H):
+        r = resize_matrix(side, dst) if dst != side else None
+        (ay, y0), (ax, x0) = (window_matrix(gy[:, o:o + side], H, r),
+                              window_matrix(gx[:, o:o + side], W, r))
+        band = x[:, 0, y0:y0 + ay.shape[-1], x0:x0 + ax.shape[-1]]
+        parts.append((ay @ band @ ax.transpose(1, 2)).unsqueeze(1))  # (N, 1, dst, dst)
+    p = draw_photometric(N, cfg, g)
+    mean = (parts[0] ** p.gamma.view(-1, 1, 1, 1)).mean(dim=(1, 2, 3), keepdim=True)
+    return tuple(apply_photometric(part, p, g, mean, resize_noise_gain(side, dst))
+                 for part, (_, side, dst) in zip(parts, reader.stream_windows(H))), mask
+
+
+@lru_cache(maxsize=None)
+def resize_noise_gain(src: int, dst: int) -> float:
+    """The standard deviation white noise keeps when a src x src image is resized to dst x dst
+    (antialiased bilinear, as the model's streams are), averaged over the output pixels."""
+    if src == dst:
+        return 1.0
+    w = resize_matrix(src, dst).double()  # (dst, src)
+    return float((w ** 2).sum(dim=1).mean())  # per axis; the 2-D std is its product's root

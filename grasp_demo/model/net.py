@@ -184,35 +184,25 @@ class GraspNet(nn.Module):
         """The square each stream reads of an S = ``size`` view: (offset, side) in input pixels."""
         return [((size - side) // 2, side) if side else (0, size) for _, side, _ in self.streams()]
 
-    def view_features(self, views: torch.Tensor, mask: torch.Tensor
+    def view_features(self, views: torch.Tensor | None, mask: torch.Tensor,
+                      streams: tuple[torch.Tensor, ...] | None = None
                       ) -> tuple[torch.Tensor, ...]:
         """Each stream's maps of the real views: (B, V, 1, H, W) -> one (B, V, C, h, w) a stream
         (the whole view, then the fovea and the middle crop if any), zeros where padded.
 
         Only real views go through the backbones, so padding never touches BatchNorm statistics.
+        ``streams``, what ``stream_inputs`` makes of the real views (training's augmentation can
+        perturb them there, where they are small: ``augment.augment_streams``), replaces
+        ``views``.
         """
         B, V = mask.shape
-        x = views[mask]  # (N, 1, H, W), N real views
-        size = self.config.context_size
-
-        def shrink(t: torch.Tensor) -> torch.Tensor:
-            if not size or size == t.shape[-1]:
-                return t
-            return F.interpolate(t, size=(size, size), mode="bilinear", antialias=True,
-                                 align_corners=False)
-
-        if not self.config.resize_first:
-            x = self.color(x)  # (N, 3 or 1, H, W), normalised
-            if self.config.coords:
-                x = coordinate_planes(x)  # (N, +2, H, W)
-        feats = []
-        for (net, _, resized), (o, side) in zip(self.streams(), self.windows(x.shape[-1])):
-            t = x[..., o:o + side, o:o + side]
-            t = shrink(t) if resized else t
-            # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
-            # crop equals cropping the coloured view, and only the resize order changes the
-            # model: with resize_first it colours the resized view, never the full-resolution one.
-            feats.append(net(self.color(t) if self.config.resize_first else t))  # (N, C, h, w)
+        if streams is None:
+            streams = self.stream_inputs(views[mask])  # of the N real views
+        # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
+        # crop equals cropping the coloured view, and only the resize order changes the
+        # model: with resize_first it colours the resized view, never the full-resolution one.
+        feats = [net(self.color(t) if self.config.resize_first else t)  # (N, C, h, w)
+                 for (net, _, _), t in zip(self.streams(), streams)]
         out = []
         for f in feats:
             full = f.new_zeros((B, V) + f.shape[1:])
@@ -220,28 +210,55 @@ class GraspNet(nn.Module):
             out.append(full)
         return tuple(out)  # (B, V, C, h, w) each
 
+    def stream_inputs(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """What each stream reads of the views x (N, 1, H, W): its window (``windows``), resized
+        to ``context_size`` where the stream is; gray in [0, 1] with ``resize_first``, else
+        pseudo-coloured (and with coordinate planes if ``coords``)."""
+        if not self.config.resize_first:
+            x = self.color(x)  # (N, 3 or 1, H, W), normalised
+            if self.config.coords:
+                x = coordinate_planes(x)  # (N, +2, H, W)
+        size, out = self.config.context_size, []
+        for (_, _, resized), (o, side) in zip(self.streams(), self.windows(x.shape[-1])):
+            t = x[..., o:o + side, o:o + side]
+            if resized and size and size != side:
+                t = F.interpolate(t, size=(size, size), mode="bilinear", antialias=True,
+                                  align_corners=False)
+            out.append(t)
+        return tuple(out)
+
+    def stream_windows(self, size: int) -> list[tuple[int, int, int]]:
+        """(offset, side, read side) a stream: the square it reads of an S = ``size`` view, and
+        the side it is resized to (the side itself where it is not)."""
+        c = self.config.context_size
+        return [(o, side, c if resized and c else side)
+                for (_, _, resized), (o, side) in zip(self.streams(), self.windows(size))]
+
     def embed_maps(self, maps: tuple[torch.Tensor, ...], mask: torch.Tensor) -> torch.Tensor:
         """Pooled image feature: each stream's maps (B, V, C, h, w) -> (B, E)."""
         return self.head(tuple(self.pool(m, mask) for m in maps))
 
-    def encode(self, views: torch.Tensor, mask: torch.Tensor, mirror: bool = False
-               ) -> torch.Tensor:
+    def encode(self, views: torch.Tensor | None, mask: torch.Tensor, mirror: bool = False,
+               streams: tuple[torch.Tensor, ...] | None = None) -> torch.Tensor:
         """views (B, V, 1, H, W), mask (B, V) -> image feature (B, E).
 
         ``mirror`` averages the feature with that of the views mirrored left-right (one pass over
         2B scenes). A mirrored view is a view of the scene mirrored in x = 0, which has the same
         w, l, h, e and g and so the same label (§4; training mirrors views for that reason), so
         the average is a free two-member ensemble, and the answer is exactly the same for a view
-        set and its mirror image.
+        set and its mirror image. ``streams``: see ``view_features`` (not with ``mirror``).
         """
         if not mirror:
-            return self.embed_maps(self.view_features(views, mask), mask)
+            return self.embed_maps(self.view_features(views, mask, streams), mask)
+        if streams is not None:
+            raise ValueError("mirror averaging reads the views, not stream inputs")
         views, mask = with_mirror(views, mask)
         return mirror_mean(self.embed_maps(self.view_features(views, mask), mask))
 
-    def forward(self, views: torch.Tensor, mask: torch.Tensor, tokens: torch.Tensor,
+    def forward(self, views: torch.Tensor | None, mask: torch.Tensor, tokens: torch.Tensor,
                 scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None,
-                dims: torch.Tensor | None = None, dims_known: torch.Tensor | None = None
+                dims: torch.Tensor | None = None, dims_known: torch.Tensor | None = None,
+                streams: tuple[torch.Tensor, ...] | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Teacher-forced logits and the loss.
 
@@ -251,6 +268,7 @@ class GraspNet(nn.Module):
             scene_index: (R,) scene of each row (several valid sequences per scene), default arange.
             weights: (R,) weight of each row within its scene (p of the valid sequence), default 1.
             dims, dims_known: (B, 6) geometry targets and which are known (see ``geometry``).
+            streams: the real views' stream inputs in place of ``views`` (``view_features``).
         Returns:
             logits (R, T-1, V) predicting tokens[:, 1:]; loss = sum over rows of weight x sequence
             NLL (nats, padding ignored), divided by B: the expected NLL per scene; plus
@@ -258,7 +276,7 @@ class GraspNet(nn.Module):
             targets are given.
         """
         B = mask.shape[0]
-        img = self.encode(views, mask)  # (B, E)
+        img = self.encode(views, mask, streams=streams)  # (B, E)
         feat = img[scene_index] if scene_index is not None else img  # (R, E)
         logits = self.decoder(feat, tokens[:, :-1])  # (R, T-1, V)
         nll = sequence_nll(logits, tokens[:, 1:])  # (R,)
