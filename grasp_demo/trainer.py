@@ -152,7 +152,7 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.progress, lr)
         with autocast(d.device, precision):
-            _, loss = model(views if views is None else views.to(d.device), mask.to(d.device),
+            _, loss = model(None if views is None else views.to(d.device), mask.to(d.device),
                             b.tokens.to(d.device), b.scene_index.to(d.device),
                             b.weights.to(d.device), b.dims.to(d.device),
                             b.dims_known.to(d.device), streams=streams)

@@ -139,9 +139,9 @@ def test_resize_noise_gain_is_the_std_white_noise_keeps_through_the_resize():
         assert abs(float(y.std()) / resize_noise_gain(side, dst) - 1) < 0.03
         img = torch.rand(2, 1, side, side)
         r = resize_matrix(side, dst)
-        assert torch.allclose(r @ img[:, 0] @ r.t(), y[:2, 0] * 0 + F.interpolate(
-            img, size=(dst, dst), mode="bilinear", antialias=True, align_corners=False)[:, 0],
-            atol=1e-5)
+        resized = F.interpolate(img, size=(dst, dst), mode="bilinear", antialias=True,
+                                align_corners=False)
+        assert torch.allclose(r @ img[:, 0] @ r.t(), resized[:, 0], atol=1e-5)
     assert resize_noise_gain(24, 24) == 1.0
 
 

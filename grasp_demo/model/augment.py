@@ -165,11 +165,18 @@ def zoom_grid(scale: torch.Tensor, shift: torch.Tensor, H: int, W: int) -> torch
     without its (N, H * W, 3) x (N, 3, 2) batched matrix product, which was the costliest op of
     the augmentation (about 16 ms of a 260 ms training step at batch 32, 128 px).
     """
-    xs, ys = pixel_centres(W, scale.dtype), pixel_centres(H, scale.dtype)
+    gx, gy = zoom_axes(scale, shift, H, W)
+    return torch.stack(torch.broadcast_tensors(gx.unsqueeze(1), gy.unsqueeze(2)), dim=-1)
+
+
+def zoom_axes(scale: torch.Tensor, shift: torch.Tensor, H: int, W: int
+              ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``zoom_grid``'s two axes, which are separable: x (N, W) depends on the column only, y
+    (N, H) on the row only."""
     N = scale.shape[0]
-    gx = scale.view(N, 1, 1) * xs.view(1, 1, W) + shift[:, 0].view(N, 1, 1)  # (N, 1, W)
-    gy = scale.view(N, 1, 1) * ys.view(1, H, 1) + shift[:, 1].view(N, 1, 1)  # (N, H, 1)
-    return torch.stack(torch.broadcast_tensors(gx, gy), dim=-1)  # (N, H, W, 2)
+    gx = scale.view(N, 1) * pixel_centres(W, scale.dtype) + shift[:, 0].view(N, 1)
+    gy = scale.view(N, 1) * pixel_centres(H, scale.dtype) + shift[:, 1].view(N, 1)
+    return gx, gy
 
 
 def view_subsets(mask: torch.Tensor, cfg: AugmentConfig, g: torch.Generator
@@ -248,12 +255,10 @@ def augment_streams(views: torch.Tensor, mask: torch.Tensor, cfg: AugmentConfig,
     x, mask = _kept_views(views, mask, cfg, g)
     N, H, W = x.shape[0], x.shape[-2], x.shape[-1]
     flip, s, t = draw_geometric(N, cfg, g)
-    # zoom_grid's two axes: x depends on the column only, y on the row only.
-    gx = (1 / s).view(N, 1) * pixel_centres(W) + t[:, 0].view(N, 1)  # (N, W)
-    gy = (1 / s).view(N, 1) * pixel_centres(H) + t[:, 1].view(N, 1)  # (N, H)
+    gx, gy = zoom_axes(1 / s, t, H, W)  # (N, W), (N, H)
     gx = torch.where(flip.view(N, 1), -gx, gx)  # a mirrored view is sampled at -x
-    parts = []
-    for o, side, dst in reader.stream_windows(H):
+    windows, parts = reader.stream_windows(H), []
+    for o, side, dst in windows:
         r = resize_matrix(side, dst) if dst != side else None
         (ay, y0), (ax, x0) = (window_matrix(gy[:, o:o + side], H, r),
                               window_matrix(gx[:, o:o + side], W, r))
@@ -262,7 +267,7 @@ def augment_streams(views: torch.Tensor, mask: torch.Tensor, cfg: AugmentConfig,
     p = draw_photometric(N, cfg, g)
     mean = (parts[0] ** p.gamma.view(-1, 1, 1, 1)).mean(dim=(1, 2, 3), keepdim=True)
     return tuple(apply_photometric(part, p, g, mean, resize_noise_gain(side, dst))
-                 for part, (_, side, dst) in zip(parts, reader.stream_windows(H))), mask
+                 for part, (_, side, dst) in zip(parts, windows)), mask
 
 
 @lru_cache(maxsize=None)
