@@ -42,6 +42,17 @@ def _int_in(lo: int, hi: int | None = None) -> Callable[[str], int]:
     return parse
 
 
+def _facets(text: str) -> int:
+    """An argparse type for --facets: 0, or a segment count in the generator's range."""
+    from .data import generate as gen
+
+    value = _int_in(0)(text)
+    if value and not (gen.MIN_FACETS <= value <= gen.MAX_FACETS and value % 4 == 0):
+        raise argparse.ArgumentTypeError(f"must be 0 or a multiple of 4 from {gen.MIN_FACETS} "
+                                         f"to {gen.MAX_FACETS}, got {value}")
+    return value
+
+
 def _add_generate(sub: argparse._SubParsersAction) -> None:
     from .data import generate as gen
     from .spec import STRATEGY_ORDER
@@ -82,6 +93,11 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--object-texture", action="store_true",
                    help="renderer variant: the faint texture on the object too (default: on "
                         "the table, wall and floor only)")
+    p.add_argument("--facets", type=_facets, default=0, metavar="K",
+                   help="renderer variant: curved surfaces drawn as flat-shaded meshes of K "
+                        f"segments around (a multiple of 4, {gen.MIN_FACETS}..{gen.MAX_FACETS}), "
+                        "as a mesh renderer would (default 0: exact surfaces). The scenes, "
+                        "their dimensions and labels do not change, only their views")
     p.add_argument("--hard-appearance", action="store_true",
                    help="every scene at the hardest corner of the spec's appearance bounds: "
                         "noise 0.03, blur 1 px, ambient 0.5, object albedo 0.15 from the table's "
@@ -125,7 +141,7 @@ def _run_generate(args: argparse.Namespace) -> int:
                              jitter=args.jitter, near=args.near, near_band=args.near_band,
                              near_strategies=args.near_strategies,
                              supersample=args.supersample, object_texture=args.object_texture,
-                             hard_appearance=args.hard_appearance,
+                             facets=args.facets, hard_appearance=args.hard_appearance,
                              hard_share=args.hard_appearance_share)
     try:
         records = generate_dataset(args.out, args.n, seed=args.seed, n_views=args.views,

@@ -57,7 +57,7 @@ def test_renderer_variants_change_the_views_and_nothing_else(tmp_path: Path) -> 
             "--workers", "1"]
     assert cli.main([*base, "--out", str(tmp_path / "a")]) == 0
     assert cli.main([*base, "--out", str(tmp_path / "b"), "--supersample", "2",
-                     "--object-texture"]) == 0
+                     "--object-texture", "--facets", "12"]) == 0
     assert cli.main([*base, "--out", str(tmp_path / "c"), "--hard-appearance"]) == 0
     plain = read_manifest(tmp_path / "a")
     assert plain == read_manifest(tmp_path / "b")  # the same scenes and labels
@@ -65,7 +65,8 @@ def test_renderer_variants_change_the_views_and_nothing_else(tmp_path: Path) -> 
     pngs = [k for k in a if k.endswith(".png")]
     assert any(a[k] != b[k] for k in pngs)
     info = json.loads((tmp_path / "b" / "info.json").read_text())
-    assert (info["options"]["supersample"], info["options"]["object_texture"]) == (2, True)
+    assert (info["options"]["supersample"], info["options"]["object_texture"],
+            info["options"]["facets"]) == (2, True, 12)
     hard = read_manifest(tmp_path / "c")  # the same geometry and labels, another appearance
     for p, q in zip(plain, hard):
         assert (p.label, p.valid) == (q.label, q.valid)
@@ -86,6 +87,8 @@ def test_renderer_variants_change_the_views_and_nothing_else(tmp_path: Path) -> 
     (["--seed", "-3"], "argument --seed: must be at least 0"),
     (["--workers", "0"], "argument --workers: must be from 1"),
     (["--supersample", "5"], "argument --supersample: must be from 1 to 4, got 5"),
+    (["--facets", "4"], "argument --facets: must be 0 or a multiple of 4 from 8 to 64, got 4"),
+    (["--facets", "10"], "argument --facets: must be 0 or a multiple of 4 from 8 to 64, got 10"),
     (["--families", "box,teapot"], "unknown family teapot; choose from: "),
     (["--families", " , "], "no family given; choose from: "),
 ])

@@ -101,6 +101,7 @@ def test_families_restrict_shapes_and_unknown_ones_are_refused() -> None:
     ({"size": 0}, "view size"), ({"seed": -1}, "non-negative"), ({"workers": 0}, "workers"),
     ({"options": SamplerOptions(near=1.5)}, "near-threshold share"),
     ({"options": SamplerOptions(near=0.5, near_band=0)}, "near-threshold band"),
+    ({"options": SamplerOptions(facets=10)}, "facets must be 0 .exact surfaces. or a multiple of 4"),
 ])
 def test_bad_arguments_are_refused_before_work(kwargs: dict, message: str) -> None:
     args = {"n": 2, **kwargs}

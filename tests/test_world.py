@@ -37,7 +37,9 @@ def test_at_least_eight_families_with_the_required_ones():
 @pytest.mark.parametrize("name", list(FAMILIES))
 def test_family_dimensions_are_exact(name):
     """After placement the footprint rectangle is axis-aligned and centred, and w, l, h are the
-    extents of the object's own points."""
+    extents of the object's own points; drawn as a mesh (``faceted``, k a multiple of 4, as
+    ``generate --facets`` allows) it has the same extents, so the same w, l, h."""
+    from grasp_demo.world.geometry import faceted
     rng = np.random.default_rng(0)
     for _ in range(5):
         w, l = sorted(rng.uniform(0.02, 0.3, size=2))
@@ -52,6 +54,10 @@ def test_family_dimensions_are_exact(name):
         assert pts[:, :2].max(0) + pts[:, :2].min(0) == pytest.approx([0, 0], abs=1e-6)
         assert pts[:, 2].min() == pytest.approx(0, abs=1e-9)
         assert pts[:, 2].max() == pytest.approx(obj.h, abs=1e-9)
+        for k in (8, 12):  # to 0.1 mm: points() samples a round outline every 2 degrees
+            mesh = np.concatenate([faceted(p, k).points() for p in obj.primitives])
+            assert mesh.min(0) == pytest.approx(pts.min(0), abs=1e-4)
+            assert mesh.max(0) == pytest.approx(pts.max(0), abs=1e-4)
 
 
 def test_camera_ring_follows_the_spec():
@@ -163,6 +169,66 @@ def test_object_texture_changes_only_the_object():
     untextured = box_scene()  # texture amplitude 0: nothing to lay on the object
     assert np.array_equal(render_views(untextured, cameras=top_down),
                           render_views(untextured, cameras=top_down, object_texture=True))
+
+
+def test_faceted_primitives_are_meshes_on_the_exact_surface():
+    """``faceted`` turns an ellipsoid into a k x k/2 latitude-longitude mesh and a frustum into
+    k segments around, vertices on the exact surface; the polytope lies inside the primitive,
+    so a ray that meets the mesh meets the surface no later, and no more than the mesh's
+    sagitta away. Boxes stay as they are."""
+    from grasp_demo.world.geometry import Ellipsoid, Frustum, Polytope, faceted, yaw_matrix
+    rot, c = yaw_matrix(30.0), np.array([0.02, -0.01, 0.03])
+    ell = Ellipsoid(c, rot, np.array([0.10, 0.05, 0.03]))
+    mesh = faceted(ell, 16)
+    assert isinstance(mesh, Polytope) and len(mesh.normals) == 16 * 8  # quads and polar fans
+    local = ((mesh.verts - c) @ rot) / ell.radii
+    assert np.allclose((local ** 2).sum(axis=1), 1.0)
+    cyl = Frustum(c, rot, 0.04, 0.04, 0.05)
+    assert len(faceted(cyl, 12).normals) == 12 + 2
+    assert len(faceted(Frustum(c, rot, 0.04, 0.0, 0.05), 12).normals) == 12 + 1  # a cone
+    box = Polytope.box([0, 0, 0], [0.1, 0.1, 0.1])
+    assert faceted(box, 12) is box
+    with pytest.raises(ValueError, match="at least 3"):
+        faceted(ell, 2)
+    rng = np.random.default_rng(0)
+    sag = {16: np.cos(np.pi / 16) ** 2, 12: np.cos(np.pi / 12)}  # the mesh's least radius
+    for prim, k in ((ell, 16), (cyl, 12)):
+        mesh = faceted(prim, k)
+        o = rng.normal(size=(2000, 3)) * 0.02 + np.array([0.0, -0.5, 0.3])
+        d = prim.center + rng.normal(size=(2000, 3)) * 0.04 - o
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        t_exact, _ = prim.hit(o, d)
+        t_mesh, n_mesh = mesh.hit(o, d)
+        hit = np.isfinite(t_mesh)
+        assert 200 < hit.sum() and np.isfinite(t_exact[hit]).all()  # inside the primitive
+        assert (t_mesh[hit] >= t_exact[hit] - 1e-9).all()
+        assert np.allclose(np.linalg.norm(n_mesh[hit], axis=1), 1.0)
+        p = ((o + t_mesh[:, None] * d)[hit] - c) @ rot  # hit points, in the primitive's frame
+        if prim is ell:  # between the mesh's innermost point and the surface
+            r = np.linalg.norm(p / ell.radii, axis=1)
+        else:  # on a cap, or on the sides between the flats' middles and the rims
+            r = np.where(np.abs(np.abs(p[:, 2]) - cyl.hz) < 1e-9, 1.0,
+                         np.hypot(p[:, 0], p[:, 1]) / cyl.r0)
+        assert r.min() >= sag[k] - 1e-9 and r.max() <= 1 + 1e-9
+
+
+def test_facets_flat_shade_the_object_and_leave_the_rest():
+    """A faceted render draws a sphere with a few flat facets (few distinct gray levels where
+    the exact one has a smooth gradient), changes nothing far from the object, and keeps the
+    scene: the table edge stays where the exact object puts it."""
+    params = FAMILIES["sphere"].params(0.16, 0.16, 0.16, None)
+    scene = Scene("sphere", params, 0.16, 0.16, 0.16, 0.0, 0.1, None, 1, PLAIN)
+    top_down = [look_at_camera(0.0, 128, elevation_deg=89.0, radius=0.6)]
+    exact = render_views(scene, cameras=top_down)[0]
+    mesh = render_views(scene, cameras=top_down, facets=8)[0]
+    on_object = exact > 0.35 * 255 + 1  # brighter than any table pixel (PLAIN)
+    assert on_object.sum() > 200
+    assert len(np.unique(exact[on_object])) > 3 * len(np.unique(mesh[on_object]))
+    assert np.array_equal(exact[:, :8], mesh[:, :8]) and np.array_equal(exact[:, -8:], mesh[:, -8:])
+    assert layout(scene, facets=8).y_edge == layout(scene).y_edge
+    assert np.array_equal(render_views(scene, cameras=top_down, facets=0), exact[None])
+    with pytest.raises(ValueError, match="facets"):
+        render_views(scene, cameras=top_down, facets=2)
 
 
 def test_hard_appearance_share_redraws_the_appearance_only():

@@ -30,6 +30,9 @@ MAX_VIEWS = 12          # §3: every component accepts 1..12 views
 MIN_SIZE = 1            # §3: any S is accepted (a tiny view shows next to nothing)
 MAX_SIZE = 2048         # a guard against typos (6 views at 2048 px are 25 MB a scene)
 MAX_WORKERS = 64
+# --facets: a coarse mesh to a fine one (0: exact surfaces); a multiple of 4, so that the mesh
+# has vertices at the object's extremes along its axes and keeps its w, l and h exactly.
+MIN_FACETS, MAX_FACETS = 8, 64
 LABEL_STREAM = 1        # the label's random stream is default_rng([seed, index, LABEL_STREAM])
 
 
@@ -62,6 +65,10 @@ def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptio
     options.check()
     if not 1 <= options.supersample <= 4:
         raise ValueError(f"supersample must be from 1 to 4 rays a side, got {options.supersample}")
+    if options.facets and not (MIN_FACETS <= options.facets <= MAX_FACETS
+                               and options.facets % 4 == 0):
+        raise ValueError(f"facets must be 0 (exact surfaces) or a multiple of 4 from "
+                         f"{MIN_FACETS} to {MAX_FACETS} segments around, got {options.facets}")
     if options.families is not None:
         known = family_names()
         unknown = [f for f in options.families if f not in known]
@@ -76,7 +83,8 @@ def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,
     """Scene ``index`` of the set made with ``seed``: its record and its (V, S, S) uint8 views."""
     scene = sample_scene(seed, index, options)
     views = render_views(scene, n_views=n_views, size=size, jitter=options.jitter,
-                         supersample=options.supersample, object_texture=options.object_texture)
+                         supersample=options.supersample, object_texture=options.object_texture,
+                         facets=options.facets)
     valid = valid_sequences(scene.dims)
     sid = scene_id(index)
     record = Record(id=sid, views=[f"{sid}/v{k:02d}.png" for k in range(n_views)],

@@ -203,6 +203,47 @@ class Frustum(Primitive):
         return best, n
 
 
+def faceted(prim: Primitive, k: int) -> Primitive:
+    """The convex polytope a mesh renderer would draw for a curved primitive: an ellipsoid as a
+    latitude-longitude mesh of k segments around and k // 2 from pole to pole, a frustum as k
+    segments around (its rims k-gons); boxes and prisms are returned as they are.
+
+    The mesh's vertices lie on the exact surface (as an exporter puts them), so the polytope is
+    the hull of those vertices, inside the primitive and short of it by at most 1 - cos(pi / k)
+    of a radius between vertices; its faces are flat, so it is flat-shaded. The segments start
+    at the surface's extreme point along the frame's x axis, so with k a multiple of 4 an
+    object placed per §2 (primitives upright or lying along y, yaw 0) keeps its w, l and h.
+    """
+    if k < 3:
+        raise ValueError(f"a mesh needs at least 3 segments around, got {k}")
+    if isinstance(prim, Ellipsoid):
+        u = prim.radii * prim.rot[0]  # the extreme point along x, in the unit sphere's frame
+        a = np.linspace(0, 2 * np.pi, k, endpoint=False) + np.arctan2(u[1], u[0])
+        circle = np.stack([np.cos(a), np.sin(a)], axis=1)  # (k, 2)
+        el = np.linspace(-np.pi / 2, np.pi / 2, k // 2 + 1)[1:-1]
+        rings = [np.c_[np.cos(e) * circle, np.full(k, np.sin(e))] for e in el]
+        unit = np.concatenate(rings + [[[0, 0, 1.0], [0, 0, -1.0]]])
+        return hull_polytope((unit * prim.radii) @ prim.rot.T + prim.c)
+    if isinstance(prim, Frustum):
+        x = prim.rot[0] if np.hypot(*prim.rot[0, :2]) > 1e-6 else prim.rot[2]  # x, else z
+        a = np.linspace(0, 2 * np.pi, k, endpoint=False) + np.arctan2(x[1], x[0])
+        circle = np.stack([np.cos(a), np.sin(a)], axis=1)
+        ends = ((prim.r0, -prim.hz), (prim.r1, prim.hz))
+        rims = [np.c_[r * circle, np.full(k, z)] for r, z in ends if r > 0]
+        apex = [[[0, 0, z]] for r, z in ends if r <= 0]
+        return hull_polytope(np.concatenate(rims + apex) @ prim.rot.T + prim.c)
+    return prim
+
+
+def hull_polytope(verts: np.ndarray) -> Polytope:
+    """The convex hull of (M, 3) points as a Polytope (Qhull, via scipy): one half-space per
+    distinct facet plane (coplanar triangles merged), the points on the hull as its corners."""
+    from scipy.spatial import ConvexHull
+    hull = ConvexHull(verts)
+    planes = np.unique(np.round(hull.equations, 9), axis=0)  # n . x + c <= 0 inside, |n| = 1
+    return Polytope(planes[:, :3], -planes[:, 3], verts[hull.vertices])
+
+
 def convex_hull(pts: np.ndarray) -> np.ndarray:
     """Counter-clockwise convex hull vertices of (N, 2) points (Qhull, via scipy)."""
     from scipy.spatial import ConvexHull

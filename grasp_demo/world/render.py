@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Camera, ring
-from .geometry import Primitive, yaw_matrix
+from .geometry import Primitive, faceted, yaw_matrix
 from .scene import Appearance, Scene
 from .shapes import build_object
 
@@ -38,14 +38,18 @@ def object_extents(prims: list[Primitive]) -> tuple[float, float]:
     return float(-pts[:, 1].min()), float(pts[:, 1].max())
 
 
-def layout(scene: Scene) -> Layout:
+def layout(scene: Scene, facets: int = 0) -> Layout:
+    """The scene's geometry in the world frame; ``facets`` = k draws its curved primitives as
+    meshes of k segments (``geometry.faceted``) while the table edge and the wall stay where
+    the exact object puts them (e and g are the scene's)."""
     obj = build_object(scene.shape, scene.params)
-    rot = yaw_matrix(scene.yaw_deg)
-    prims = [p.moved(rot, np.zeros(3)) for p in obj.primitives]
+    rot, zero = yaw_matrix(scene.yaw_deg), np.zeros(3)
+    prims = [p.moved(rot, zero) for p in obj.primitives]
     r_front, r_back = object_extents(prims)
     y_edge = -(r_front + scene.e)
-    t = scene.appearance.table_thickness
     y_wall = None if scene.g is None else r_back + scene.g
+    if facets:  # meshed in the object's own frame, where its w, l and h are measured
+        prims = [faceted(p, facets).moved(rot, zero) for p in obj.primitives]
     return Layout(prims, y_edge, y_wall, scene.appearance.table_thickness)
 
 
@@ -242,7 +246,7 @@ def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
 
 def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool = False,
                  cameras: list[Camera] | None = None, supersample: int = 1,
-                 object_texture: bool = False) -> np.ndarray:
+                 object_texture: bool = False, facets: int = 0) -> np.ndarray:
     """Render the scene's V views as 8-bit grayscale, shape (V, S, S).
 
     Jitter, noise and texture are drawn from ``scene.seed``, so the output is deterministic.
@@ -250,7 +254,9 @@ def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool =
     was trained on (both off by default, both within §3): ``supersample`` = k casts k x k rays a
     pixel and averages them (antialiased edges, as most rasterisers and path tracers give; the
     cameras and their jitter are the same, blur and noise are applied after), and
-    ``object_texture`` lays the scene's faint texture on the object as well.
+    ``object_texture`` lays the scene's faint texture on the object as well; ``facets`` = k
+    draws the curved surfaces as flat-shaded meshes of k segments around, as a mesh renderer
+    with a coarse tessellation would (0: exact surfaces; the scene and its label are the same).
     """
     if size < 1:
         raise ValueError(f"size must be positive, got {size}")
@@ -260,7 +266,9 @@ def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool =
     rng = np.random.default_rng([scene.seed, 2])
     if cameras is None:
         cameras = ring(n_views, size * supersample, rng if jitter else None)
-    lay = layout(scene)
+    if facets and facets < 3:
+        raise ValueError(f"facets must be 0 (exact surfaces) or at least 3, got {facets}")
+    lay = layout(scene, facets)
     app = scene.appearance
     img = np.stack([shade(cam, lay, app, object_texture) for cam in cameras])
     if supersample > 1:

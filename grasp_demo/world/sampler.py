@@ -26,7 +26,7 @@ class SamplerOptions:
     they lie within ``near_band`` (relative) of a threshold that decides their label
     (``labeler.near_boundary``; a training-set option: 0 leaves the sampler as it always was);
     near_strategies: the canonical strategies the near redraw applies to (None: all; a scene of
-    another strategy is accepted as drawn); supersample, object_texture: renderer variants
+    another strategy is accepted as drawn); supersample, object_texture, facets: renderer variants
     (``render.render_views``) that leave the scenes as they are and change only their views;
     hard_appearance: every scene's appearance moved to the hardest corner of §3's bounds
     (``hardest_appearance``), its geometry and every random draw left as they were;
@@ -43,6 +43,7 @@ class SamplerOptions:
     near_strategies: tuple[str, ...] | None = None
     supersample: int = 1
     object_texture: bool = False
+    facets: int = 0
     hard_appearance: bool = False
     hard_share: float = 0.0
 
