@@ -215,7 +215,7 @@ def test_faceted_primitives_are_meshes_on_the_exact_surface():
 def test_facets_flat_shade_the_object_and_leave_the_rest():
     """A faceted render draws a sphere with a few flat facets (few distinct gray levels where
     the exact one has a smooth gradient), changes nothing far from the object, and keeps the
-    scene: the table edge stays where the exact object puts it."""
+    scene: the table edge and the wall lie at the gaps e and g from the mesh."""
     params = FAMILIES["sphere"].params(0.16, 0.16, 0.16, None)
     scene = Scene("sphere", params, 0.16, 0.16, 0.16, 0.0, 0.1, None, 1, PLAIN)
     top_down = [look_at_camera(0.0, 128, elevation_deg=89.0, radius=0.6)]
@@ -225,7 +225,15 @@ def test_facets_flat_shade_the_object_and_leave_the_rest():
     assert on_object.sum() > 200
     assert len(np.unique(exact[on_object])) > 3 * len(np.unique(mesh[on_object]))
     assert np.array_equal(exact[:, :8], mesh[:, :8]) and np.array_equal(exact[:, -8:], mesh[:, -8:])
-    assert layout(scene, facets=8).y_edge == layout(scene).y_edge
+    assert layout(scene, facets=8).y_edge == pytest.approx(layout(scene).y_edge, abs=1e-4)
+    # A cylinder turned so that a facet, not a vertex, faces the table edge:
+    params = FAMILIES["cylinder"].params(0.1, 0.1, 0.05, np.random.default_rng(0))
+    turned = Scene("cylinder", params, 0.1, 0.1, 0.05, 20.0, 0.1, 0.05, 1, PLAIN)
+    lay = layout(turned, facets=8)
+    pts = np.concatenate([p.points() for p in lay.object_prims])
+    assert pts[:, 1].min() - lay.y_edge == pytest.approx(turned.e)  # the gaps from the mesh
+    assert lay.y_wall - pts[:, 1].max() == pytest.approx(turned.g)
+    assert lay.y_edge != pytest.approx(layout(turned).y_edge, abs=1e-4)
     assert np.array_equal(render_views(scene, cameras=top_down, facets=0), exact[None])
     with pytest.raises(ValueError, match="facets"):
         render_views(scene, cameras=top_down, facets=2)

@@ -40,16 +40,15 @@ def object_extents(prims: list[Primitive]) -> tuple[float, float]:
 
 def layout(scene: Scene, facets: int = 0) -> Layout:
     """The scene's geometry in the world frame; ``facets`` = k draws its curved primitives as
-    meshes of k segments (``geometry.faceted``) while the table edge and the wall stay where
-    the exact object puts them (e and g are the scene's)."""
+    meshes of k segments (``geometry.faceted``), made in the object's own frame, where its w,
+    l and h are measured; the table edge and the wall are placed at the gaps e and g from the
+    object drawn, mesh or not."""
     obj = build_object(scene.shape, scene.params)
     rot, zero = yaw_matrix(scene.yaw_deg), np.zeros(3)
-    prims = [p.moved(rot, zero) for p in obj.primitives]
+    prims = [(faceted(p, facets) if facets else p).moved(rot, zero) for p in obj.primitives]
     r_front, r_back = object_extents(prims)
     y_edge = -(r_front + scene.e)
     y_wall = None if scene.g is None else r_back + scene.g
-    if facets:  # meshed in the object's own frame, where its w, l and h are measured
-        prims = [faceted(p, facets).moved(rot, zero) for p in obj.primitives]
     return Layout(prims, y_edge, y_wall, scene.appearance.table_thickness)
 
 
