@@ -43,13 +43,14 @@ def _int_in(lo: int, hi: int | None = None) -> Callable[[str], int]:
 
 
 def _facets(text: str) -> int:
-    """An argparse type for --facets: 0, or a segment count in the generator's range."""
+    """An argparse type for --facets: 0, or a segment count the generator accepts."""
     from .data import generate as gen
 
     value = _int_in(0)(text)
-    if value and not (gen.MIN_FACETS <= value <= gen.MAX_FACETS and value % 4 == 0):
-        raise argparse.ArgumentTypeError(f"must be 0 or a multiple of 4 from {gen.MIN_FACETS} "
-                                         f"to {gen.MAX_FACETS}, got {value}")
+    try:
+        gen.check_facets(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
     return value
 
 

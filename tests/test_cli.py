@@ -87,8 +87,10 @@ def test_renderer_variants_change_the_views_and_nothing_else(tmp_path: Path) -> 
     (["--seed", "-3"], "argument --seed: must be at least 0"),
     (["--workers", "0"], "argument --workers: must be from 1"),
     (["--supersample", "5"], "argument --supersample: must be from 1 to 4, got 5"),
-    (["--facets", "4"], "argument --facets: must be 0 or a multiple of 4 from 8 to 64, got 4"),
-    (["--facets", "10"], "argument --facets: must be 0 or a multiple of 4 from 8 to 64, got 10"),
+    (["--facets", "4"], "argument --facets: facets must be 0 (exact surfaces) or a multiple of 4 "
+                        "from 8 to 64 segments around, got 4"),
+    (["--facets", "10"], "argument --facets: facets must be 0 (exact surfaces) or a multiple of "
+                         "4 from 8 to 64 segments around, got 10"),
     (["--families", "box,teapot"], "unknown family teapot; choose from: "),
     (["--families", " , "], "no family given; choose from: "),
 ])

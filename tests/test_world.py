@@ -174,8 +174,8 @@ def test_object_texture_changes_only_the_object():
 def test_faceted_primitives_are_meshes_on_the_exact_surface():
     """``faceted`` turns an ellipsoid into a k x k/2 latitude-longitude mesh and a frustum into
     k segments around, vertices on the exact surface; the polytope lies inside the primitive,
-    so a ray that meets the mesh meets the surface no later, and no more than the mesh's
-    sagitta away. Boxes stay as they are."""
+    so a ray that meets the mesh meets the surface no later, at a point between the mesh's
+    least radius and the surface. Boxes stay as they are."""
     from grasp_demo.world.geometry import Ellipsoid, Frustum, Polytope, faceted, yaw_matrix
     rot, c = yaw_matrix(30.0), np.array([0.02, -0.01, 0.03])
     ell = Ellipsoid(c, rot, np.array([0.10, 0.05, 0.03]))
@@ -235,7 +235,7 @@ def test_facets_flat_shade_the_object_and_leave_the_rest():
     assert lay.y_wall - pts[:, 1].max() == pytest.approx(turned.g)
     assert lay.y_edge != pytest.approx(layout(turned).y_edge, abs=1e-4)
     assert np.array_equal(render_views(scene, cameras=top_down, facets=0), exact[None])
-    with pytest.raises(ValueError, match="facets"):
+    with pytest.raises(ValueError, match="at least 3 segments around, got 2"):
         render_views(scene, cameras=top_down, facets=2)
 
 

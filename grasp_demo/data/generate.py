@@ -65,10 +65,7 @@ def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptio
     options.check()
     if not 1 <= options.supersample <= 4:
         raise ValueError(f"supersample must be from 1 to 4 rays a side, got {options.supersample}")
-    if options.facets and not (MIN_FACETS <= options.facets <= MAX_FACETS
-                               and options.facets % 4 == 0):
-        raise ValueError(f"facets must be 0 (exact surfaces) or a multiple of 4 from "
-                         f"{MIN_FACETS} to {MAX_FACETS} segments around, got {options.facets}")
+    check_facets(options.facets)
     if options.families is not None:
         known = family_names()
         unknown = [f for f in options.families if f not in known]
@@ -76,6 +73,14 @@ def check_args(n: int, seed: int, n_views: int, size: int, options: SamplerOptio
             raise ValueError(f"unknown shape famil{'y' if len(unknown) == 1 else 'ies'} "
                              f"{', '.join(unknown) or '(none given)'}; choose from: "
                              f"{', '.join(known)}")
+
+
+def check_facets(k: int) -> None:
+    """Raise ValueError unless k is 0 or a multiple of 4 from MIN_FACETS to MAX_FACETS (the one
+    place the rule lives; ``generate --facets`` parses with it)."""
+    if k and not (MIN_FACETS <= k <= MAX_FACETS and k % 4 == 0):
+        raise ValueError(f"facets must be 0 (exact surfaces) or a multiple of 4 from "
+                         f"{MIN_FACETS} to {MAX_FACETS} segments around, got {k}")
 
 
 def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,

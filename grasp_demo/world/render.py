@@ -265,8 +265,6 @@ def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool =
     rng = np.random.default_rng([scene.seed, 2])
     if cameras is None:
         cameras = ring(n_views, size * supersample, rng if jitter else None)
-    if facets and facets < 3:
-        raise ValueError(f"facets must be 0 (exact surfaces) or at least 3, got {facets}")
     lay = layout(scene, facets)
     app = scene.appearance
     img = np.stack([shade(cam, lay, app, object_texture) for cam in cameras])
