@@ -236,6 +236,8 @@ def augment_config(args: argparse.Namespace) -> AugmentConfig:
                 cfg[key] = kind(value)
         except ValueError:
             raise TrainError(f"--aug {item!r}: {key} takes a {kind.__name__}") from None
+        if key == "max_views" and cfg[key] < 1:
+            raise TrainError(f"--aug {item!r}: max_views must be at least 1")
         hi = 1 if key == "p_all_views" else 10
         if kind is float and not 0 <= cfg[key] <= hi:
             raise TrainError(f"--aug {item!r}: {key} must be between 0 and {hi}")

@@ -38,6 +38,21 @@ def test_view_subsets_only_keep_real_views():
         assert bool(mask[rows, kept].all())
 
 
+def test_view_subsets_max_views_caps_the_random_subsets_not_the_whole_scenes():
+    mask = torch.ones(400, 6, dtype=torch.bool)
+    g = torch.Generator().manual_seed(0)
+    _, capped = view_subsets(mask, AugmentConfig(p_all_views=0.2, max_views=3), g)
+    n = capped.sum(1)
+    assert set(n.tolist()) == {1, 2, 3, 6}  # 1..3 at random, or all six
+    assert 0.1 < float((n == 6).float().mean()) < 0.3
+    _, full = view_subsets(mask, AugmentConfig(p_all_views=0.0), torch.Generator().manual_seed(0))
+    assert set(full.sum(1).tolist()) == {1, 2, 3, 4, 5, 6}
+    # the default draws as before the cap existed: any count up to the scene's views
+    a = view_subsets(mask, AugmentConfig(), torch.Generator().manual_seed(1))
+    b = view_subsets(mask, AugmentConfig(max_views=6), torch.Generator().manual_seed(1))
+    assert all(bool(torch.equal(x, y)) for x, y in zip(a, b))
+
+
 def test_hflip_mirrors_whole_views_and_nothing_else():
     views, mask = _views()
     x = views[mask]

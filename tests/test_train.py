@@ -112,7 +112,8 @@ def test_aug_key_value_sets_the_augmentation():
     assert (cfg.blur, cfg.noise, cfg.scale, cfg.shuffle_views) == (0.0, 0.01, 0.02, False)
     assert cfg.gamma == 0.35  # the rest keep their defaults
     for bad, words in (("blurr=0", "KEY=VALUE"), ("blur", "KEY=VALUE"), ("noise=x", "float"),
-                       ("p_all_views=2", "between 0 and 1"), ("shuffle_views=maybe", "bool")):
+                       ("p_all_views=2", "between 0 and 1"), ("shuffle_views=maybe", "bool"),
+                       ("max_views=0", "at least 1"), ("max_views=2.5", "int")):
         with pytest.raises(TrainError, match=words):
             augment_config(parse("--aug", bad))
 

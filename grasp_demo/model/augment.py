@@ -26,7 +26,8 @@ class AugmentConfig:
     shift: float = 0.03          # translate by up to this fraction of the size
     scale: float = 0.06          # zoom by U(1 - s, 1 + s) (0.02 tried: docs/model.md)
     hflip: float = 0.0           # mirror a view left-right with this probability (see geometric)
-    p_all_views: float = 0.5     # else keep a random number 1..V of views
+    p_all_views: float = 0.5     # else keep a random number 1..min(V, max_views) of views
+    max_views: int = 12          # the most views a random subset keeps (12: any number)
     shuffle_views: bool = True
 
     def to_dict(self) -> dict:
@@ -190,7 +191,8 @@ def view_subsets(mask: torch.Tensor, cfg: AugmentConfig, g: torch.Generator
     keys = keys.float().masked_fill(~mask, float("inf"))  # real views first, in random order
     order = keys.argsort(dim=1)
     n_real = mask.sum(dim=1)
-    keep = torch.ceil(torch.rand(B, generator=g) * n_real).long().clamp(min=1)
+    upto = n_real.clamp(max=cfg.max_views)
+    keep = torch.ceil(torch.rand(B, generator=g) * upto).long().clamp(min=1)
     keep = torch.where(torch.rand(B, generator=g) < cfg.p_all_views, n_real, keep)
     new_mask = torch.arange(V).unsqueeze(0) < keep.unsqueeze(1)
     return order, new_mask
