@@ -126,9 +126,16 @@ def test_builder_takes_input_channels_and_strides():
     for name in ("compact", "deep", "fine"):
         assert build_backbone(name)(torch.rand(1, 3, 128, 128)).shape == (1, 256, 8, 8)
     for name, widths in (("deep", [32, 64, 64, 128, 128, 256, 256]),
-                         ("fine", [32, 32, 64, 64, 128, 128, 256, 256])):
+                         ("fine", [32, 32, 64, 64, 128, 128, 256, 256]),
+                         ("compact_w75", [24, 48, 96, 96, 192]),
+                         ("compact_w50", [16, 32, 64, 64, 128])):
         convs = [m for m in build_backbone(name).modules() if isinstance(m, torch.nn.Conv2d)]
         assert [c.out_channels for c in convs] == widths
+    # the narrower compacts keep its map sizes and strides, with fewer channels
+    assert build_backbone("compact_w50")(torch.rand(1, 3, 128, 128)).shape == (1, 128, 8, 8)
+    net = tiny_net(backbone="compact_w50", fovea=16, context_size=16)
+    views, mask = torch.rand(2, 3, 1, 32, 32), torch.ones(2, 3, dtype=torch.bool)
+    assert net.encode(views, mask).shape == (2, net.config.embed_dim)
 
 
 def test_fovea_stream_reads_the_centre_at_full_resolution():
