@@ -219,6 +219,11 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
         raise TrainError(str(exc)) from None
 
 
+# Bounds of the --aug values that are not ranges in [0, 10]: a probability, and a view count
+# (1 to §3's 12 views, `data.generate.MAX_VIEWS`, not imported here to keep this import light).
+AUG_BOUNDS = {"p_all_views": (0, 1), "max_views": (1, 12)}
+
+
 def augment_config(args: argparse.Namespace) -> AugmentConfig:
     """``--aug-scale`` and every ``--aug KEY=VALUE`` applied to the default ranges."""
     cfg = AugmentConfig(scale=args.aug_scale).to_dict()
@@ -236,11 +241,9 @@ def augment_config(args: argparse.Namespace) -> AugmentConfig:
                 cfg[key] = kind(value)
         except ValueError:
             raise TrainError(f"--aug {item!r}: {key} takes a {kind.__name__}") from None
-        if key == "max_views" and cfg[key] < 1:
-            raise TrainError(f"--aug {item!r}: max_views must be at least 1")
-        hi = 1 if key == "p_all_views" else 10
-        if kind is float and not 0 <= cfg[key] <= hi:
-            raise TrainError(f"--aug {item!r}: {key} must be between 0 and {hi}")
+        lo, hi = AUG_BOUNDS.get(key, (0, 10))
+        if kind in (int, float) and not lo <= cfg[key] <= hi:
+            raise TrainError(f"--aug {item!r}: {key} must be between {lo} and {hi}")
     return AugmentConfig(**cfg)
 
 

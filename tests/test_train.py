@@ -113,7 +113,7 @@ def test_aug_key_value_sets_the_augmentation():
     assert cfg.gamma == 0.35  # the rest keep their defaults
     for bad, words in (("blurr=0", "KEY=VALUE"), ("blur", "KEY=VALUE"), ("noise=x", "float"),
                        ("p_all_views=2", "between 0 and 1"), ("shuffle_views=maybe", "bool"),
-                       ("max_views=0", "at least 1"), ("max_views=2.5", "int")):
+                       ("max_views=0", "between 1 and 12"), ("max_views=2.5", "int")):
         with pytest.raises(TrainError, match=words):
             augment_config(parse("--aug", bad))
 

@@ -7,8 +7,7 @@ from dataclasses import asdict, dataclass, field, fields
 from .backbone import CFGS
 from .vocab import DEFAULT_VOCAB
 
-BACKBONES = ("compact", "compact_w75", "compact_w50", "deep", "fine", "tiny", "vgg11_bn",
-             "vgg16_bn")
+BACKBONES = (*CFGS, "vgg11_bn", "vgg16_bn")  # the compact cfgs, then torchvision's
 COLOR_MODES = ("learned", "replicate", "gray1")
 POOL_MODES = ("max", "mean")
 SEED_MODES = ("input", "state")
