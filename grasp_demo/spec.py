@@ -7,6 +7,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+MIN_VIEWS, MAX_VIEWS = 1, 12  # §3: every component accepts 1..12 views of a scene
+
 # §1 Vocabulary. Order matters: ids are positions in this tuple.
 PAD, BOS, EOS = "<pad>", "<bos>", "<eos>"
 SPECIAL_TOKENS: tuple[str, ...] = (PAD, BOS, EOS)

@@ -21,7 +21,7 @@ import torch.distributed as dist
 from .model import AugmentConfig, GraspNet, GraspNetConfig
 from .model.batch import SceneSet
 from .model.config import BACKBONES, CONTEXT_STEMS
-from .spec import STRATEGY_ORDER
+from .spec import MAX_VIEWS, MIN_VIEWS, STRATEGY_ORDER
 from .trainer import (PRECISIONS, Dist, FitOptions, TrainError, TrainState, fit,  # noqa: F401
                       fit_markov, init_distributed, train_one_epoch)
 from .world.sampler import parse_strategies
@@ -219,9 +219,8 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
         raise TrainError(str(exc)) from None
 
 
-# Bounds of the --aug values that are not ranges in [0, 10]: a probability, and a view count
-# (1 to §3's 12 views, `data.generate.MAX_VIEWS`, not imported here to keep this import light).
-AUG_BOUNDS = {"p_all_views": (0, 1), "max_views": (1, 12)}
+# Bounds of the --aug values that are not ranges in [0, 10]: a probability, and a view count.
+AUG_BOUNDS = {"p_all_views": (0, 1), "max_views": (MIN_VIEWS, MAX_VIEWS)}
 
 
 def augment_config(args: argparse.Namespace) -> AugmentConfig:

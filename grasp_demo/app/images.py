@@ -18,9 +18,9 @@ import numpy as np
 from PIL import Image
 
 from ..data.dataset_io import to_gray
+from ..spec import MAX_VIEWS, MIN_VIEWS
 
 FORMATS = {"PNG": ".png", "JPEG": ".jpg", "WEBP": ".webp", "BMP": ".bmp", "TIFF": ".tif"}
-MIN_VIEWS, MAX_VIEWS = 1, 12
 MAX_FILE_BYTES = 20 * 1024 * 1024   # per file
 MAX_PIXELS = 40_000_000             # per image (width x height): decompression bombs stop here
 MIN_SIDE = 8

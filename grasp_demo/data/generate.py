@@ -19,6 +19,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import __version__
+from ..spec import MAX_VIEWS
 from ..world.camera import nominal_azimuths
 from ..world.labeler import valid_sequences
 from ..world.render import render_views
@@ -26,7 +27,6 @@ from ..world.sampler import SamplerOptions, family_names, sample_scene
 from .dataset_io import Record, write_dataset
 
 # What the generator accepts (the CLI checks the same bounds).
-MAX_VIEWS = 12          # §3: every component accepts 1..12 views
 MIN_SIZE = 1            # §3: any S is accepted (a tiny view shows next to nothing)
 MAX_SIZE = 2048         # a guard against typos (6 views at 2048 px are 25 MB a scene)
 MAX_WORKERS = 64
