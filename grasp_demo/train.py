@@ -169,6 +169,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--predicate-weight", type=float, default=0.0,
       help="weight of the auxiliary loss on the comparisons of the spec's rules (h >= H, "
            "w > A, ...) on every scene; 0 switches it off (default 0)")
+    a("--view-aux-weight", type=float, default=0.0,
+      help="also train the auxiliary heads on every view read alone, as a 1-view scene, with "
+           "this weight (a dense signal to every view's features, not only to the views that "
+           "win the view pool's max; default 0: off)")
     a("--epochs", type=int, default=30, help="passes over the training set (default 30)")
     a("--batch-size", type=int, default=32, help="scenes per step and process (default 32)")
     a("--lr", type=float, default=2e-3, help="peak learning rate, AdamW (default 2e-3)")
@@ -214,6 +218,7 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               middle=args.middle, context_stem=args.context_stem,
                               freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, predicate_weight=args.predicate_weight,
+                              view_aux_weight=args.view_aux_weight,
                               merge=not args.no_merge)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None

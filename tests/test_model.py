@@ -93,6 +93,30 @@ def test_predicate_loss_is_part_of_the_loss_and_trains_its_head():
     assert net.predicates.weight.grad.abs().sum() > 0
 
 
+def test_view_aux_loss_is_the_aux_loss_of_every_view_read_alone():
+    torch.manual_seed(1)
+    views = torch.rand(2, 3, 1, 32, 32)
+    mask = torch.tensor([[1, 0, 1], [1, 1, 1]], dtype=torch.bool)
+    tokens, index, weights = pack_targets(TARGETS)
+    dims, known = torch.randn(2, 6) * 0.5, torch.ones(2, 6, dtype=torch.bool)
+    known[0, 5] = False  # scene 0 has no wall distance
+    net = tiny_net(predicate_weight=1.0, view_aux_weight=0.5).eval()
+    _, loss = net(views, mask, tokens, index, weights, dims, known)
+    net.config.view_aux_weight = 0.0
+    _, pooled_only = net(views, mask, tokens, index, weights, dims, known)
+    one = torch.ones(1, 1, dtype=torch.bool)
+    real = mask.nonzero().tolist()  # (scene, view) of the 5 real views
+    single = torch.cat([net.encode(views[b:b + 1, v:v + 1], one) for b, v in real])
+    of = [b for b, _ in real]
+    expected = net.add_aux_losses(torch.zeros(()), single, dims[of], known[of], 0.5)
+    assert expected.item() > 0
+    assert (loss - pooled_only).item() == pytest.approx(expected.item(), rel=1e-4, abs=1e-6)
+    with pytest.raises(ConfigError, match="view_aux_weight"):
+        tiny_config(aux_weight=0.0, predicate_weight=0.0, view_aux_weight=0.5)
+    with pytest.raises(ConfigError, match="view_aux_weight"):
+        tiny_config(view_aux_weight=-1.0)
+
+
 def test_pseudocolor_starts_close_to_copying_gray():
     mean, std = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
     stage = PseudoColor(mean, std)

@@ -51,6 +51,8 @@ class GraspNetConfig:
     max_views: int = 12
     aux_weight: float = 0.5          # weight of the auxiliary geometry loss (0: no geometry head)
     predicate_weight: float = 0.0    # weight of the auxiliary loss on §4's comparisons (0: none)
+    view_aux_weight: float = 0.0     # the two auxiliary losses also on every view read alone
+                                     # (as a 1-view scene), times this weight (0: pooled only)
     vocab: tuple[str, ...] = field(default_factory=lambda: DEFAULT_VOCAB)
 
     def __post_init__(self) -> None:
@@ -87,6 +89,11 @@ class GraspNetConfig:
         if self.resize_first and self.coords:
             raise ConfigError("resize_first and coords cannot be combined: the coordinate "
                               "planes are laid over the full-resolution view")
+        if self.view_aux_weight < 0 or (self.view_aux_weight > 0 and self.aux_weight <= 0
+                                        and self.predicate_weight <= 0):
+            raise ConfigError(f"view_aux_weight={self.view_aux_weight}: it weighs the auxiliary "
+                              f"losses on single views, so it needs aux_weight or "
+                              f"predicate_weight above 0, and must not be negative")
         if self.vocab[:3] != DEFAULT_VOCAB[:3]:
             raise ConfigError(f"the vocabulary must start with {DEFAULT_VOCAB[:3]}")
 

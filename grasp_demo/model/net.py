@@ -273,23 +273,38 @@ class GraspNet(nn.Module):
             logits (R, T-1, V) predicting tokens[:, 1:]; loss = sum over rows of weight x sequence
             NLL (nats, padding ignored), divided by B: the expected NLL per scene; plus
             aux_weight x the geometry loss and predicate_weight x the predicate loss when
-            targets are given.
+            targets are given, and with ``view_aux_weight`` those of every view read alone.
         """
         B = mask.shape[0]
-        img = self.encode(views, mask, streams=streams)  # (B, E)
+        maps = self.view_features(views, mask, streams)
+        img = self.embed_maps(maps, mask)  # (B, E)
         feat = img[scene_index] if scene_index is not None else img  # (R, E)
         logits = self.decoder(feat, tokens[:, :-1])  # (R, T-1, V)
         nll = sequence_nll(logits, tokens[:, 1:])  # (R,)
         if weights is not None:
             nll = nll * weights
         loss = nll.sum() / B
-        if self.geometry is not None and dims is not None:
-            loss = loss + self.config.aux_weight * geometry_loss(self.geometry(img), dims,
-                                                                 dims_known)
-        if self.predicates is not None and dims is not None:
-            loss = loss + self.config.predicate_weight * predicate_loss(self.predicates(img), dims,
-                                                                        dims_known)
+        if dims is not None:
+            loss = self.add_aux_losses(loss, img, dims, dims_known)
+            if self.config.view_aux_weight > 0:
+                # every real view alone, as a 1-view scene: the pool of one view is its map
+                single = self.head(tuple(m[mask] for m in maps))  # (N, E)
+                of = mask.nonzero()[:, 0]  # the scene of each real view
+                loss = self.add_aux_losses(loss, single, dims[of], dims_known[of],
+                                           self.config.view_aux_weight)
         return logits, loss
+
+    def add_aux_losses(self, loss: torch.Tensor, feat: torch.Tensor, dims: torch.Tensor,
+                       dims_known: torch.Tensor, scale: float = 1.0) -> torch.Tensor:
+        """``loss`` plus the auxiliary heads' losses on features (N, E) against geometry targets
+        (N, 6) and which are known, each at its weight times ``scale``."""
+        if self.geometry is not None:
+            loss = loss + (scale * self.config.aux_weight) * geometry_loss(
+                self.geometry(feat), dims, dims_known)
+        if self.predicates is not None:
+            loss = loss + (scale * self.config.predicate_weight) * predicate_loss(
+                self.predicates(feat), dims, dims_known)
+        return loss
 
 
 def with_mirror(views: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
