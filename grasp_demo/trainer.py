@@ -70,6 +70,7 @@ class TrainState:
 
     epoch: int = 0
     step: int = 0
+    epoch_step: int = 0            # batches of the current epoch already trained on
     total_steps: int = 1
     started: float = field(default_factory=time.time)
     elapsed_before: float = 0.0    # seconds trained before a resume
@@ -141,7 +142,10 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
     by_stream = by_stream and augment is not None and streams_supported(
         augment, net.config.resize_first, net.config.patch)
     total, steps, seen, stopped = 0.0, 0, 0, False
-    for idx in epoch_order(len(scenes), state.epoch, seed, d, batch_size):
+    for i, idx in enumerate(epoch_order(len(scenes), state.epoch, seed, d, batch_size)):
+        replay = i < state.epoch_step  # resumed mid-epoch: trained on before the interruption
+        if replay and augment is None:
+            continue
         b = scenes.batch(idx)
         views, mask, streams = b.views, b.mask, None
         if by_stream:  # the same augmentation, on what the streams read (a tenth of the pixels)
@@ -149,6 +153,8 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
             views, streams = None, tuple(t.to(d.device) for t in streams)
         elif augment is not None:
             views, mask = augment_batch(views, mask, augment, g)
+        if replay:  # its augmentation was drawn again only to bring ``g`` to where it was
+            continue
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.progress, lr)
         with autocast(d.device, precision):
@@ -161,6 +167,7 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
         optimizer.step()
         state.step += 1
+        state.epoch_step += 1
         state.scenes_seen += len(idx) * d.world
         value = float(loss.detach())
         total, steps, seen = total + value, steps + 1, seen + len(idx)
@@ -317,13 +324,16 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
         save_checkpoint(resume_path, net, extra={
             "optimizer": optimizer.state_dict(), "best_model": loop.best_state,
             "ema": loop.ema.state_dict() if loop.ema is not None else None,
-            "resume": {"epoch": state.epoch, "step": state.step, "elapsed": state.elapsed,
+            "rng": _rng_state(d),
+            "resume": {"epoch": state.epoch, "step": state.step, "epoch_step": state.epoch_step,
+                       "elapsed": state.elapsed,
                        "scenes_seen": state.scenes_seen, "bad": loop.bad,
+                       "last_loss": loop.last_loss,
                        "best": loop.best, "history": loop.history}})
 
     loop = _Loop(net, val, opts, d, resume_path, state.total_steps, save_resume)
     if resume_path is not None and resume_path.is_file():
-        _restore(resume_path, net, optimizer, state, loop)
+        _restore(resume_path, net, optimizer, state, loop, d, steps_per_epoch)
     stopped = False
     while state.epoch < opts.epochs and not stopped:
         r = train_one_epoch(model, optimizer, train, state, batch_size=opts.batch_size,
@@ -331,7 +341,7 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
                             on_step=loop.on_step, precision=opts.precision)
         stopped = r["stopped"]
         if not stopped:
-            state.epoch += 1
+            state.epoch, state.epoch_step = state.epoch + 1, 0
             if not loop.history or loop.history[-1]["step"] != state.step:
                 stopped = loop.validate(state)
     loop.bar.close()
@@ -342,9 +352,25 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
             "scenes_per_s": round(state.scenes_seen / max(1e-9, state.elapsed), 2)}
 
 
+def _rng_state(d: Dist) -> dict:
+    """The global random streams (dropout draws from them) of this process, for a resume file."""
+    rng = {"cpu": torch.get_rng_state()}
+    if d.device.type == "cuda":
+        rng["cuda"] = torch.cuda.get_rng_state(d.device)
+    return rng
+
+
 def _restore(path: Path, net: GraspNet, optimizer: torch.optim.Optimizer, state: TrainState,
-             loop: _Loop) -> None:
-    """Continue where a resume file left off (weights, optimizer, counters, best so far)."""
+             loop: _Loop, d: Dist, steps_per_epoch: int) -> None:
+    """Continue where a resume file left off (weights, optimizer, counters, best so far).
+
+    The run goes on exactly as if it had not been interrupted: the interrupted epoch's batches
+    already trained on are skipped (``train_one_epoch`` draws their augmentation again, which
+    brings its generator to where it was), and the global random streams are restored (on one
+    process; under torchrun rank 0's file holds rank 0's, so the other ranks' dropout draws
+    differ from an uninterrupted run's). Files written before ``epoch_step`` was kept are read as
+    having trained every epoch whole before ``epoch``.
+    """
     from .checkpoint import read_checkpoint
     ckpt = read_checkpoint(path)
     if ckpt["config"] != net.config.to_dict():
@@ -353,8 +379,18 @@ def _restore(path: Path, net: GraspNet, optimizer: torch.optim.Optimizer, state:
     optimizer.load_state_dict(ckpt["optimizer"])
     r = ckpt["resume"]
     state.epoch, state.step, state.scenes_seen = r["epoch"], r["step"], r["scenes_seen"]
+    state.epoch_step = r.get("epoch_step", state.step - state.epoch * steps_per_epoch)
+    if state.epoch_step == steps_per_epoch:  # saved at the epoch's last step
+        state.epoch, state.epoch_step = state.epoch + 1, 0
+    elif not 0 <= state.epoch_step < steps_per_epoch:
+        state.epoch_step = 0
+    if d.world == 1 and ckpt.get("rng"):
+        torch.set_rng_state(ckpt["rng"]["cpu"])
+        if d.device.type == "cuda" and "cuda" in ckpt["rng"]:
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"], d.device)
     state.elapsed_before = r["elapsed"]
     loop.best, loop.bad, loop.history = r["best"], r["bad"], r["history"]
+    loop.last_loss = r.get("last_loss", float("nan"))  # the logged running mean of the loss
     loop.best_state = ckpt["best_model"]
     if loop.ema is not None:
         if not ckpt.get("ema"):

@@ -46,3 +46,51 @@ def test_fit_in_bf16_with_a_weight_average_learns_and_keeps_the_average():
     from grasp_demo.evaluate import evaluate
     again = evaluate(net, val)  # fit left the best weight average in the net
     assert again["valid_rate"] == result["best"]["valid_rate"]
+
+
+class _Interrupt(Exception):
+    pass
+
+
+@pytest.mark.parametrize("legacy", [False, True])
+def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy):
+    """Interrupted mid-epoch, right after a validation, then resumed: the same weights, average
+    and history as a run that went through, the interrupted epoch's trained batches skipped and
+    the augmentation and dropout streams where they were. ``legacy``: a resume file written
+    before the epoch's position and the random streams were kept (dropout off: its draws from
+    the global stream are what such a file cannot restore)."""
+    from grasp_demo.model.augment import AugmentConfig
+    from grasp_demo.checkpoint import read_checkpoint, save_checkpoint
+    train, val = synthetic_scenes(48), synthetic_scenes(8, seed=1)
+    dropout = 0.0 if legacy else 0.3
+
+    def run(resume=None, stop_at=None):
+        net = tiny_net(dropout=dropout)
+
+        def callback(info):
+            if info["step"] == stop_at:
+                raise _Interrupt
+        opts = FitOptions(epochs=3, batch_size=8, eval_every=4, patience=100, ema=0.9,
+                          augment=AugmentConfig(), progress_bar=False, callback=callback)
+        return net, fit(net, train, val, opts, resume_path=resume)
+
+    net_a, whole = run(tmp_path / "whole.pt")  # 6 steps an epoch, validated at 4, 6, 8, 12, ...
+    resume = tmp_path / "cut.pt"
+    with pytest.raises(_Interrupt):
+        run(resume, stop_at=9)  # the resume file is that of step 8, two batches into epoch 2
+    r = read_checkpoint(resume)
+    assert (r["resume"]["step"], r["resume"]["epoch"], r["resume"]["epoch_step"]) == (8, 1, 2)
+    if legacy:
+        del r["resume"]["epoch_step"], r["rng"]
+        extra = {k: v for k, v in r.items() if k not in ("model", "config", "vocab")}
+        net = tiny_net(dropout=dropout)
+        net.load_state_dict(r["model"])
+        save_checkpoint(resume, net, extra=extra)
+    net_b, resumed = run(resume)
+    assert resumed["steps"] == whole["steps"] == 18
+    strip = lambda h: [{k: v for k, v in m.items() if k != "elapsed_s"} for m in h]  # noqa: E731
+    assert strip(resumed["history"]) == strip(whole["history"])
+    a, b = net_a.state_dict(), net_b.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    last_a, last_b = read_checkpoint(tmp_path / "whole.pt"), read_checkpoint(resume)
+    assert all(torch.equal(last_a["model"][k], last_b["model"][k]) for k in last_a["model"])
