@@ -76,11 +76,31 @@ def _metrics(valids: list[dict | None], preds: list[list[str]], nlls: list[float
 
 
 def evaluate(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1, batch_size: int = 64,
-             device: str | torch.device = "cpu", mirror: bool = False) -> dict:
-    """§5 metrics of a GraspNet on a scene set: {"n", "valid_rate", ..., "nll", ...}."""
-    preds, nlls, _ = predict_scenes(model, scenes, beam=beam, batch_size=batch_size,
-                                    device=device, mirror=mirror)
-    return _metrics(scenes.valids, preds, nlls)
+             device: str | torch.device = "cpu", mirror: bool = False, rank: int = 0,
+             world: int = 1) -> dict:
+    """§5 metrics of a GraspNet on a scene set: {"n", "valid_rate", ..., "nll", ...}.
+
+    With ``world`` > 1 (the processes of a ``torchrun``, every one calling this) each rank
+    decodes every ``world``-th scene from ``rank`` on, the ranks' answers are gathered
+    (``torch.distributed``), and every rank returns the metrics of the whole set.
+    """
+    if world == 1:
+        preds, nlls, _ = predict_scenes(model, scenes, beam=beam, batch_size=batch_size,
+                                        device=device, mirror=mirror)
+        return _metrics(scenes.valids, preds, nlls)
+    import torch.distributed as dist
+    mine = list(range(rank, len(scenes), world))
+    p = predict_scenes(model, scenes.subset(mine), beam=beam, batch_size=batch_size,
+                       device=device, mirror=mirror)
+    parts: list = [None] * world
+    dist.all_gather_object(parts, (mine, p.preds, p.nlls))
+    preds: list = [None] * len(scenes)
+    nll_of: dict[int, float] = {}
+    for index, their_preds, their_nlls in parts:
+        for i, pred in zip(index, their_preds):
+            preds[i] = pred
+        nll_of.update(zip([i for i in index if scenes.labels[i] is not None], their_nlls))
+    return _metrics(scenes.valids, preds, [nll_of[i] for i in sorted(nll_of)])
 
 
 def evaluate_markov(markov, labels: list[list[str] | None], valids: list[dict | None], *,

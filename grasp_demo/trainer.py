@@ -260,13 +260,18 @@ class _Loop:
         """What is validated and kept: the weight average when there is one, else the weights."""
         return self.ema.module if self.ema is not None else self.net
 
+    def _evaluate(self, model: torch.nn.Module) -> dict:
+        """The validation metrics; under torchrun each rank decodes its share of the scenes."""
+        return evaluate(model, self.val, beam=self.opts.beam, device=self.d.device,
+                        rank=self.d.rank, world=self.d.world)
+
     def validate(self, state: TrainState) -> bool:
         """Score the model; returns True when early stopping says stop."""
         _sync_buffers(self.scored, self.d)
-        m = evaluate(self.scored, self.val, beam=self.opts.beam, device=self.d.device)
+        m = self._evaluate(self.scored)
         if self.ema is not None and self.opts.log_raw:  # the raw weights too, for comparison
             _sync_buffers(self.net, self.d)
-            raw = evaluate(self.net, self.val, beam=self.opts.beam, device=self.d.device)
+            raw = self._evaluate(self.net)
             m["raw"] = {k: raw[k] for k in ("valid_rate", "canonical_rate", "nll")}
         m.update(step=state.step, epoch=state.epoch, elapsed_s=round(state.elapsed, 1),
                  train_loss=self.last_loss)

@@ -170,13 +170,24 @@ def test_evaluate_json_keys(trained, tiny_dataset):
 
 
 def test_torchrun_two_processes(tiny_dataset, tmp_path):
+    """Each rank validates every second scene; the metrics are those of the whole set."""
+    from grasp_demo.evaluate import evaluate
+    from grasp_demo.train import load_scene_set
     out = tmp_path / "ddp" / "grasp_net.pt"
-    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--epochs", "2", "--out", str(out),
-             "--run-dir", str(tmp_path / "ddp" / "run"), torchrun=2)
+    flags = [a for a in TINY if a not in ("--val-fraction", "0.25")]
+    r = _cli("train", "--data", str(tiny_dataset), *flags, "--val-data", str(tiny_dataset),
+             "--epochs", "2", "--out", str(out), "--run-dir", str(tmp_path / "ddp" / "run"),
+             torchrun=2)
     assert r.returncode == 0, r.stderr[-3000:]
     ckpt = load_checkpoint(out)
     assert ckpt.metrics["world_size"] == 2
-    assert ckpt.metrics["steps"] == 2  # 6 training scenes, 3 per rank, batches of 4: 1 a epoch
+    assert ckpt.metrics["steps"] == 2  # 8 training scenes, 4 per rank, batches of 4: 1 a epoch
+    val = ckpt.metrics["val"]  # the best validation, whose weights were saved
+    again = evaluate(ckpt.model, load_scene_set(tiny_dataset, 32))  # one process, all 8 scenes
+    assert val["n"] == again["n"] == 8
+    for key in ("valid_rate", "canonical_rate", "edit_distance", "final_accuracy"):
+        assert val[key] == again[key], key
+    assert val["nll"] == pytest.approx(again["nll"], rel=1e-4)
 
 
 def test_lr_schedule_and_time_progress():
