@@ -190,6 +190,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--ema", type=float, default=0.0, metavar="DECAY",
       help="validate and keep an exponential moving average of the weights, e.g. 0.998 (default off)")
     a("--ema-log-raw", action="store_true", help="with --ema, also validate the raw weights")
+    a("--local-sgd", type=int, default=0, metavar="K",
+      help="under torchrun: each process takes K optimizer steps on its own gradients between "
+           "averages of the parameters (local SGD; default 0: DistributedDataParallel's gradient "
+           "all-reduce at every step)")
     a("--time-budget-min", type=float, default=None, help="stop after this many minutes in all")
     a("--out", default="weights/grasp_net.pt", help="final checkpoint (default weights/grasp_net.pt)")
     a("--markov-out", default=None, help="Markov baseline JSON (default: markov.json beside --out)")
@@ -263,6 +267,8 @@ def _check(args: argparse.Namespace) -> None:
     if bad:
         raise TrainError(", ".join(f"{f} must be at least 1 (2 for --generate), got {v}"
                                    for f, v in bad))
+    if args.local_sgd < 0:
+        raise TrainError(f"--local-sgd must be 0 (off) or a number of steps, got {args.local_sgd}")
     if not 0 < args.val_fraction < 1:
         raise TrainError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
     from .world.sampler import SamplerOptions
@@ -331,7 +337,8 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
                       weight_decay=args.weight_decay, seed=args.seed, eval_every=args.eval_every,
                       patience=args.patience, budget_s=budget, progress_bar=not args.quiet,
                       augment=None if args.no_augment else augment_config(args),
-                      precision=args.precision, ema=args.ema, log_raw=args.ema_log_raw)
+                      precision=args.precision, ema=args.ema, log_raw=args.ema_log_raw,
+                      local_sgd=args.local_sgd)
     train_args = {k: v for k, v in vars(args).items() if k not in ("func", "parser")}
     if d.main:
         _write_json(run_dir / "config.json", {

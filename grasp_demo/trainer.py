@@ -126,15 +126,18 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
                     state: TrainState, *, batch_size: int, lr: float, seed: int = 0,
                     augment: AugmentConfig | None = None, d: Dist = Dist(),
                     on_step: Callable[[TrainState, float], bool] | None = None,
-                    clip: float = 5.0, precision: str = "fp32", by_stream: bool = True
-                    ) -> dict:
+                    clip: float = 5.0, precision: str = "fp32", by_stream: bool = True,
+                    average_every: int = 0) -> dict:
     """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
 
     ``on_step(state, loss)`` runs after every step (progress, evaluation, checkpoints, time
     budget); returning True ends the epoch early. ``precision`` "bf16" runs the forward pass
     under bf16 autocast. The augmentation is made on what the model's streams read where it
     can be (``augment.streams_supported``); ``by_stream=False`` makes it on the whole views
-    always (the benchmark compares the two). Returns {"loss", "steps", "scenes", "stopped"}.
+    always (the benchmark compares the two). ``average_every`` K > 0 (local SGD, under torchrun
+    with ``model`` not wrapped in DistributedDataParallel): every process steps on its own
+    gradients, and the parameters are averaged over the processes after every K-th step.
+    Returns {"loss", "steps", "scenes", "stopped"}.
     """
     model.train()
     g = torch.Generator().manual_seed(seed * 7919 + state.epoch * 31 + d.rank)
@@ -168,6 +171,8 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         optimizer.step()
         state.step += 1
         state.epoch_step += 1
+        if average_every and state.step % average_every == 0:
+            average_across_ranks(net, d)
         state.scenes_seen += len(idx) * d.world
         value = float(loss.detach())
         total, steps, seen = total + value, steps + 1, seen + len(idx)
@@ -204,6 +209,7 @@ class FitOptions:
     log_raw: bool = False          # with ema, also validate the raw weights (logged as "raw")
     progress_bar: bool = True
     callback: Callable[[dict], None] | None = None  # gets {"step", "total", "loss", ...}
+    local_sgd: int = 0             # under torchrun: steps between parameter averages (0: DDP)
 
 
 def make_ema(net: torch.nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel:
@@ -230,6 +236,25 @@ def _better(a: dict, b: dict | None) -> bool:
         return True
     key = lambda m: (m["valid_rate"], m["canonical_rate"], -m["nll"])  # noqa: E731
     return key(a) > key(b)
+
+
+def average_across_ranks(net: torch.nn.Module, d: Dist) -> None:
+    """Replace ``net``'s parameters and float buffers by their mean over the ranks, in place.
+
+    One all-reduce of them flattened (as ``torch.distributed.algorithms.model_averaging`` does);
+    written back with ``copy_`` so that channels-last weights keep their layout (that library
+    rebinds ``p.data`` to contiguous views of its buffer).
+    """
+    if d.world == 1:
+        return
+    ts = [t.detach() for t in (*net.parameters(), *net.buffers()) if t.is_floating_point()]
+    flat = torch.cat([t.reshape(-1) for t in ts])
+    dist.all_reduce(flat)
+    flat /= d.world
+    offset = 0
+    for t in ts:
+        t.copy_(flat[offset:offset + t.numel()].view(t.shape))
+        offset += t.numel()
 
 
 def _sync_buffers(net: torch.nn.Module, d: Dist) -> None:
@@ -267,6 +292,10 @@ class _Loop:
 
     def validate(self, state: TrainState) -> bool:
         """Score the model; returns True when early stopping says stop."""
+        if self.opts.local_sgd and self.d.world > 1:  # the ranks' models agree from here on
+            average_across_ranks(self.net, self.d)
+            if self.ema is not None:  # the mean of the averages is the average of the means
+                average_across_ranks(self.ema.module, self.d)
         _sync_buffers(self.scored, self.d)
         m = self._evaluate(self.scored)
         if self.ema is not None and self.opts.log_raw:  # the raw weights too, for comparison
@@ -299,7 +328,9 @@ class _Loop:
             self.opts.callback({"step": state.step, "total": state.total_steps,
                                 "progress": state.progress, "loss": self.last_loss,
                                 "val": self.best})
-        over = self.d.any(state.budget_s is not None and state.elapsed >= state.budget_s)
+        over = False  # under local SGD the ranks meet only at the averaging steps
+        if not self.opts.local_sgd or state.step % self.opts.local_sgd == 0:
+            over = self.d.any(state.budget_s is not None and state.elapsed >= state.budget_s)
         if over or (self.opts.eval_every and state.step % self.opts.eval_every == 0):
             return self.validate(state) or over
         return False
@@ -315,7 +346,8 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     from torch.nn.parallel import DistributedDataParallel as DDP
 
     net.to(d.device, memory_format=torch.channels_last)  # NHWC convs: faster on CPU and GPU
-    model = DDP(net) if d.world > 1 else net
+    local = opts.local_sgd if d.world > 1 else 0
+    model = DDP(net) if d.world > 1 and not local else net
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
     steps_per_epoch = len(epoch_order(len(train), 0, opts.seed, d, opts.batch_size))
@@ -343,7 +375,8 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     while state.epoch < opts.epochs and not stopped:
         r = train_one_epoch(model, optimizer, train, state, batch_size=opts.batch_size,
                             lr=opts.lr, seed=opts.seed, augment=opts.augment, d=d,
-                            on_step=loop.on_step, precision=opts.precision)
+                            on_step=loop.on_step, precision=opts.precision,
+                            average_every=local)
         stopped = r["stopped"]
         if not stopped:
             state.epoch, state.epoch_step = state.epoch + 1, 0

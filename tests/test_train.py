@@ -190,6 +190,30 @@ def test_torchrun_two_processes(tiny_dataset, tmp_path):
     assert val["nll"] == pytest.approx(again["nll"], rel=1e-4)
 
 
+def test_torchrun_local_sgd_averages_the_processes_models(tiny_dataset, tmp_path):
+    """Two processes stepping alone (--local-sgd 3: two steps in all, none of them an averaging
+    step) on their own halves of the scenes: averaged before each validation, so the validation
+    gathered from both halves is that of the one model saved."""
+    from grasp_demo.evaluate import evaluate
+    from grasp_demo.train import load_scene_set
+    out, run = tmp_path / "lsgd" / "grasp_net.pt", tmp_path / "lsgd" / "run"
+    flags = [a for a in TINY if a not in ("--val-fraction", "0.25")]
+    r = _cli("train", "--data", str(tiny_dataset), *flags, "--val-data", str(tiny_dataset),
+             "--epochs", "2", "--local-sgd", "3", "--ema", "0.5", "--out", str(out),
+             "--run-dir", str(run), torchrun=2)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads((run / "config.json").read_text())["train"]["local_sgd"] == 3
+    ckpt = load_checkpoint(out)
+    assert ckpt.metrics["world_size"] == 2 and ckpt.metrics["steps"] == 2
+    val = ckpt.metrics["val"]
+    again = evaluate(ckpt.model, load_scene_set(tiny_dataset, 32))
+    assert val["n"] == again["n"] == 8
+    assert val["nll"] == pytest.approx(again["nll"], rel=1e-4)
+    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--local-sgd", "-1",
+             "--out", str(tmp_path / "x.pt"))
+    assert r.returncode == 2 and "--local-sgd" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_lr_schedule_and_time_progress():
     from grasp_demo.trainer import TrainState, lr_at
     assert lr_at(0.0, 1.0) == pytest.approx(0.1)
