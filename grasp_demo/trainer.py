@@ -153,11 +153,13 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         views, mask, streams = b.views, b.mask, None
         if by_stream:  # the same augmentation, on what the streams read (a tenth of the pixels)
             streams, mask = augment_streams(views, mask, augment, g, net)
-            views, streams = None, tuple(t.to(d.device) for t in streams)
+            views = None
         elif augment is not None:
             views, mask = augment_batch(views, mask, augment, g)
         if replay:  # its augmentation was drawn again only to bring ``g`` to where it was
             continue
+        if streams is not None:
+            streams = tuple(t.to(d.device) for t in streams)
         for group in optimizer.param_groups:
             group["lr"] = lr_at(state.progress, lr)
         with autocast(d.device, precision):
