@@ -22,8 +22,8 @@ from .model import AugmentConfig, GraspNet, GraspNetConfig
 from .model.batch import SceneSet
 from .model.config import BACKBONES, CONTEXT_STEMS
 from .spec import MAX_VIEWS, MIN_VIEWS, STRATEGY_ORDER
-from .trainer import (PRECISIONS, Dist, FitOptions, TrainError, TrainState, fit,  # noqa: F401
-                      fit_markov, init_distributed, train_one_epoch)
+from .trainer import (LR_SCHEDULES, PRECISIONS, Dist, FitOptions, TrainError,  # noqa: F401
+                      TrainState, fit, fit_markov, init_distributed, train_one_epoch)
 from .world.sampler import parse_strategies
 
 
@@ -177,6 +177,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--batch-size", type=int, default=32, help="scenes per step and process (default 32)")
     a("--lr", type=float, default=2e-3, help="peak learning rate, AdamW (default 2e-3)")
     a("--weight-decay", type=float, default=1e-4, help="AdamW weight decay (default 1e-4)")
+    a("--lr-schedule", default="cosine", choices=LR_SCHEDULES,
+      help="decay of the learning rate after its warm-up over 3 %% of training (default cosine)")
+    a("--lr-floor", type=float, default=0.02, metavar="F",
+      help="the learning rate at the end of training, as a share of --lr (default 0.02)")
+    a("--dropout", type=float, default=0.1, metavar="P",
+      help="dropout after the image head's projection and before the decoder's output layer "
+           "(default 0.1)")
     a("--eval-every", type=int, default=300, help="steps between validations (default 300)")
     a("--patience", type=int, default=8, help="validations without gain before stopping")
     a("--no-augment", action="store_true", help="switch the data augmentation off")
@@ -223,7 +230,7 @@ def model_config(args: argparse.Namespace) -> GraspNetConfig:
                               freeze_backbone=args.freeze_backbone,
                               aux_weight=args.aux_weight, predicate_weight=args.predicate_weight,
                               view_aux_weight=args.view_aux_weight,
-                              merge=not args.no_merge)
+                              merge=not args.no_merge, dropout=args.dropout)
     except ConfigError as exc:
         raise TrainError(str(exc)) from None
 
@@ -269,6 +276,8 @@ def _check(args: argparse.Namespace) -> None:
                                    for f, v in bad))
     if args.local_sgd < 0:
         raise TrainError(f"--local-sgd must be 0 (off) or a number of steps, got {args.local_sgd}")
+    if not 0 <= args.lr_floor <= 1:
+        raise TrainError(f"--lr-floor is a share of --lr, from 0 to 1; got {args.lr_floor}")
     if not 0 < args.val_fraction < 1:
         raise TrainError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
     from .world.sampler import SamplerOptions
@@ -334,7 +343,8 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     if args.time_budget_min is not None:  # the budget covers data preparation and the final save
         budget = max(1.0, args.time_budget_min * 60 - (time.time() - t0) - 15)
     opts = FitOptions(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-                      weight_decay=args.weight_decay, seed=args.seed, eval_every=args.eval_every,
+                      weight_decay=args.weight_decay, lr_schedule=args.lr_schedule,
+                      lr_floor=args.lr_floor, seed=args.seed, eval_every=args.eval_every,
                       patience=args.patience, budget_s=budget, progress_bar=not args.quiet,
                       augment=None if args.no_augment else augment_config(args),
                       precision=args.precision, ema=args.ema, log_raw=args.ema_log_raw,

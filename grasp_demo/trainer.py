@@ -90,12 +90,17 @@ class TrainState:
         return min(1.0, p)
 
 
-def lr_at(progress: float, base: float, warmup: float = 0.03, floor: float = 0.02) -> float:
-    """Linear warm-up, then cosine decay to ``floor * base``."""
+LR_SCHEDULES = ("cosine", "linear")
+
+
+def lr_at(progress: float, base: float, warmup: float = 0.03, floor: float = 0.02,
+          schedule: str = "cosine") -> float:
+    """Linear warm-up, then cosine (or linear) decay to ``floor * base``."""
     if progress < warmup:
         return base * (0.1 + 0.9 * progress / warmup)
     q = (progress - warmup) / (1 - warmup)
-    return base * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * q)))
+    fall = 1 - q if schedule == "linear" else 0.5 * (1 + math.cos(math.pi * q))
+    return base * (floor + (1 - floor) * fall)
 
 
 def epoch_order(n: int, epoch: int, seed: int, d: Dist, batch_size: int) -> list[torch.Tensor]:
@@ -127,7 +132,8 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
                     augment: AugmentConfig | None = None, d: Dist = Dist(),
                     on_step: Callable[[TrainState, float], bool] | None = None,
                     clip: float = 5.0, precision: str = "fp32", by_stream: bool = True,
-                    average_every: int = 0) -> dict:
+                    average_every: int = 0, schedule: str = "cosine",
+                    lr_floor: float = 0.02) -> dict:
     """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
 
     ``on_step(state, loss)`` runs after every step (progress, evaluation, checkpoints, time
@@ -161,7 +167,7 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         if streams is not None:
             streams = tuple(t.to(d.device) for t in streams)
         for group in optimizer.param_groups:
-            group["lr"] = lr_at(state.progress, lr)
+            group["lr"] = lr_at(state.progress, lr, floor=lr_floor, schedule=schedule)
         with autocast(d.device, precision):
             _, loss = model(None if views is None else views.to(d.device), mask.to(d.device),
                             b.tokens.to(d.device), b.scene_index.to(d.device),
@@ -200,6 +206,8 @@ class FitOptions:
     batch_size: int = 32
     lr: float = 2e-3
     weight_decay: float = 1e-4
+    lr_schedule: str = "cosine"    # decay after the warm-up: "cosine" or "linear"
+    lr_floor: float = 0.02         # the learning rate at the end, as a share of ``lr``
     seed: int = 0
     eval_every: int = 300          # steps between validations (and at each epoch's end)
     patience: int = 8              # validations without improvement before stopping
@@ -378,7 +386,8 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
         r = train_one_epoch(model, optimizer, train, state, batch_size=opts.batch_size,
                             lr=opts.lr, seed=opts.seed, augment=opts.augment, d=d,
                             on_step=loop.on_step, precision=opts.precision,
-                            average_every=local)
+                            average_every=local, schedule=opts.lr_schedule,
+                            lr_floor=opts.lr_floor)
         stopped = r["stopped"]
         if not stopped:
             state.epoch, state.epoch_step = state.epoch + 1, 0

@@ -102,6 +102,10 @@ def test_model_flags_set_the_config():
     assert model_config(parse("--fovea", "24")).context_stem == "resize"
     with pytest.raises(TrainError, match="context_stem"):
         model_config(parse("--context-stem", "patch"))  # no --context-size to reach
+    assert model_config(parse()).dropout == 0.1
+    assert model_config(parse("--dropout", "0")).dropout == 0.0
+    with pytest.raises(TrainError, match="dropout"):
+        model_config(parse("--dropout", "1"))
 
 
 def test_aug_key_value_sets_the_augmentation():
@@ -219,6 +223,11 @@ def test_lr_schedule_and_time_progress():
     assert lr_at(0.0, 1.0) == pytest.approx(0.1)
     assert lr_at(0.03, 1.0) == pytest.approx(1.0)
     assert lr_at(1.0, 1.0) == pytest.approx(0.02)
+    # linear decay: halfway through the decay, halfway between the peak and the floor
+    assert lr_at(0.515, 1.0, floor=0.0, schedule="linear") == pytest.approx(0.5)
+    assert lr_at(1.0, 1.0, floor=0.0, schedule="linear") == 0.0
+    assert lr_at(0.515, 1.0) == pytest.approx(0.51)  # cosine: the same point at the middle
+    assert lr_at(0.3, 1.0) > lr_at(0.3, 1.0, schedule="linear")  # and above linear before it
     s = TrainState(step=1, total_steps=100, budget_s=10.0, elapsed_before=5.0)
     assert s.progress >= 0.5
 

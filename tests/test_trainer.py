@@ -94,3 +94,28 @@ def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy):
     assert all(torch.equal(a[k], b[k]) for k in a)
     last_a, last_b = read_checkpoint(tmp_path / "whole.pt"), read_checkpoint(resume)
     assert all(torch.equal(last_a["model"][k], last_b["model"][k]) for k in last_a["model"])
+
+
+def test_fit_follows_the_chosen_schedule_down_to_its_floor(monkeypatch):
+    """``lr_schedule="linear", lr_floor=0``: the learning rate falls along a straight line to
+    zero at the last step (the optimizer's own value, step by step), not along the cosine."""
+    seen = []
+    real_step = torch.optim.AdamW.step
+
+    def step(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return real_step(self, *a, **k)
+    monkeypatch.setattr(torch.optim.AdamW, "step", step)
+    train, val = synthetic_scenes(40), synthetic_scenes(4, seed=1)
+    for schedule in ("linear", "cosine"):
+        seen.clear()
+        fit(tiny_net(), train, val, FitOptions(epochs=2, batch_size=4, lr=1e-3, eval_every=0,
+                                              augment=None, progress_bar=False,
+                                              lr_schedule=schedule, lr_floor=0.0))
+        assert len(seen) == 20 and seen[0] == pytest.approx(1e-4)  # warm-up from a tenth
+        falls = [a - b for a, b in zip(seen[2:], seen[3:])]
+        if schedule == "linear":  # equal steps down, the last one at 1/19 of the way from zero
+            assert falls == pytest.approx([falls[0]] * len(falls))
+            assert seen[-1] == pytest.approx(1e-3 * (1 - (19 / 20 - 0.03) / 0.97))
+        else:  # the cosine falls slowly, then fast, then slowly
+            assert falls[0] < falls[8] > falls[-1]

@@ -62,6 +62,8 @@ class GraspNetConfig:
                               ("context_stem", CONTEXT_STEMS)):
             if getattr(self, name) not in choices:
                 raise ConfigError(f"{name}={getattr(self, name)!r}; choose one of {choices}")
+        if not 0 <= self.dropout < 1:
+            raise ConfigError(f"dropout={self.dropout}: choose a probability in [0, 1)")
         if self.fovea:
             if self.backbone not in CFGS:
                 raise ConfigError(f"fovea needs a compact backbone, one of {tuple(CFGS)}; "
