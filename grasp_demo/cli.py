@@ -1,9 +1,10 @@
-"""``python -m grasp_demo``: generate datasets, and train, evaluate and predict with a model.
+"""``python -m grasp_demo``: generate datasets; train, evaluate, predict with and compare models.
 
-``generate`` lives here. ``train``, ``evaluate`` and ``predict`` live in ``grasp_demo.train``,
-``grasp_demo.evaluate`` and ``grasp_demo.predict``, each exposing ``add_arguments(parser)`` and
-``main(args) -> int``; a module is imported only when its command runs (or its ``--help`` is asked
-for), so a missing or slow one never gets in the way of the others.
+``generate`` lives here. ``train``, ``evaluate``, ``predict`` and ``compare`` live in
+``grasp_demo.train``, ``grasp_demo.evaluate``, ``grasp_demo.predict`` and ``grasp_demo.compare``,
+each exposing ``add_arguments(parser)`` and ``main(args) -> int``; a module is imported only when
+its command runs (or its ``--help`` is asked for), so a missing or slow one never gets in the way
+of the others.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("grasp_demo.train", "train a grasp-strategy model on a dataset"),
     "evaluate": ("grasp_demo.evaluate", "score a trained model on a labelled dataset (§5 metrics)"),
     "predict": ("grasp_demo.predict", "predict the grasp strategy for a scene's views"),
+    "compare": ("grasp_demo.compare", "compare two models scene by scene (paired sign test)"),
 }
 
 

@@ -33,6 +33,20 @@ def answered_right(preds: Sequence[Sequence[str]], valids: Sequence[dict[str, fl
     return [" ".join(p) in v for p, v in zip(preds, valids)]
 
 
+def paired_counts(right_a: Sequence[bool], right_b: Sequence[bool]) -> dict:
+    """Two models' answers on the same scenes: how many only A got right, how many only B, and
+    the exact two-sided sign test's p of that split (McNemar's exact test: the scenes both got
+    right, or both wrong, say nothing about which model is better)."""
+    if len(right_a) != len(right_b):
+        raise ValueError(f"{len(right_a)} answers against {len(right_b)}: not the same scenes")
+    only_a = sum(bool(a) and not b for a, b in zip(right_a, right_b))
+    only_b = sum(bool(b) and not a for a, b in zip(right_a, right_b))
+    n = only_a + only_b
+    tail = sum(math.comb(n, k) for k in range(min(only_a, only_b) + 1))
+    return {"only_a": only_a, "only_b": only_b,
+            "sign_p": min(1.0, 2 * tail / 2 ** n) if n else 1.0}
+
+
 def canonical_key(valid: dict[str, float]) -> str:
     """The canonical sequence: greatest p; ties go to the first listed (the manifest keeps §1 order)."""
     return max(valid, key=lambda k: (valid[k], -list(valid).index(k)))

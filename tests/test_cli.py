@@ -28,7 +28,7 @@ def _tree_bytes(root: Path) -> dict[str, bytes]:
 def test_help_lists_the_commands() -> None:
     result = _run("--help")
     assert result.returncode == 0, result.stderr
-    for command in ("generate", "train", "evaluate", "predict"):
+    for command in ("generate", "train", "evaluate", "predict", "compare"):
         assert command in result.stdout
 
 

@@ -58,6 +58,23 @@ def test_metrics_on_known_predictions():
     assert normalised_edit(["reach:top"], valid[0]) == 0.5
 
 
+def test_paired_counts_split_the_disagreements_and_test_them_exactly():
+    from grasp_demo.metrics import paired_counts
+    both, neither = [True] * 5, [False] * 7  # agreements say nothing about which is better
+    a = [True] * 41 + [False] * 15 + both + neither
+    b = [False] * 41 + [True] * 15 + both + neither
+    r = paired_counts(a, b)
+    assert (r["only_a"], r["only_b"]) == (41, 15)
+    assert r["sign_p"] == pytest.approx(0.000686, abs=1e-6)  # 2 P(X <= 15), X ~ Bin(56, 1/2)
+    assert paired_counts([True] * 3 + [False], [False] * 4) == {"only_a": 3, "only_b": 0,
+                                                                 "sign_p": 0.25}
+    assert paired_counts(b, a)["sign_p"] == r["sign_p"]  # two-sided
+    assert paired_counts([True, False, True], [True, True, False])["sign_p"] == 1.0
+    assert paired_counts(both, both) == {"only_a": 0, "only_b": 0, "sign_p": 1.0}
+    with pytest.raises(ValueError, match="not the same scenes"):
+        paired_counts(a, b[:-1])
+
+
 def test_strategy_breakdown_counts_by_canonical_strategy_and_names_the_wrong_answers():
     from grasp_demo.metrics import strategy_breakdown
     top, pinch = " ".join(STRATEGIES["TOP"]), " ".join(STRATEGIES["PINCH"])

@@ -218,6 +218,41 @@ def test_torchrun_local_sgd_averages_the_processes_models(tiny_dataset, tmp_path
     assert r.returncode == 2 and "--local-sgd" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_compare_splits_two_models_answers_scene_by_scene(trained, tiny_dataset, tmp_path):
+    from grasp_demo.data.generate import generate_dataset
+    from grasp_demo.world.sampler import SamplerOptions
+    more = tmp_path / "more"
+    generate_dataset(more, 5, seed=11, n_views=6, size=32, options=SamplerOptions(), workers=1,
+                     progress=False)
+    shipped = str(ROOT / "weights" / "grasp_net.pt")
+    r = _cli("compare", str(trained), shipped, "--data", str(tiny_dataset), "--data", str(more),
+             "--beam", "1", "--json")
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    rows = [out["sets"][str(d)] for d in (tiny_dataset, more)]
+    for d, row in zip((tiny_dataset, more), rows):
+        for w, side in ((trained, "a"), (shipped, "b")):  # the rates are evaluate's
+            ev = json.loads(_cli("evaluate", "--data", str(d), "--weights", str(w), "--beam", "1",
+                                 "--json").stdout)
+            assert (row[f"valid_{side}"], row[f"canonical_{side}"]) == (ev["valid_rate"],
+                                                                         ev["canonical_rate"])
+        assert row["valid_a"] - row["valid_b"] == pytest.approx(
+            (row["only_a"] - row["only_b"]) / row["n"])
+    pooled = out["pooled"]
+    assert pooled["n"] == 13 and pooled["only_a"] == sum(r["only_a"] for r in rows)
+    assert pooled["only_b"] == sum(r["only_b"] for r in rows)
+    same = json.loads(_cli("compare", str(trained), str(trained), "--data", str(more),
+                           "--json").stdout)
+    assert "pooled" not in same and same["sets"][str(more)]["only_a"] == 0
+    assert same["sets"][str(more)]["only_b"] == 0 and same["sets"][str(more)]["sign_p"] == 1.0
+    text = _cli("compare", str(trained), shipped, "--data", str(more), "--beam", "1")
+    assert text.returncode == 0 and "right only by A" in text.stdout
+    bad = _cli("compare", str(trained), shipped, "--data", str(tmp_path / "none"))
+    assert bad.returncode == 2 and "none" in bad.stderr and "Traceback" not in bad.stderr
+    bad = _cli("compare", str(trained), str(tmp_path / "x.pt"), "--data", str(more))
+    assert bad.returncode == 2 and "x.pt" in bad.stderr and "Traceback" not in bad.stderr
+
+
 def test_lr_schedule_and_time_progress():
     from grasp_demo.trainer import TrainState, lr_at
     assert lr_at(0.0, 1.0) == pytest.approx(0.1)

@@ -1,0 +1,103 @@
+"""``python -m grasp_demo compare``: two models on the same scenes, scene by scene.
+
+The valid rates of two checkpoints differ by a few scenes in a thousand, which is within what a
+second training seed moves; what tells them apart is the scenes only one of them gets right
+(``metrics.paired_counts``, the exact sign test on that split). This is how candidates for the
+shipped weights are chosen (docs/model.md, "The shipped weights").
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from .metrics import answered_right, canonical_key, paired_counts
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("a", metavar="A.pt", help="first checkpoint (e.g. the shipped weights)")
+    parser.add_argument("b", metavar="B.pt", help="second checkpoint (e.g. a candidate)")
+    parser.add_argument("--data", required=True, action="append", metavar="DIR",
+                        help="labelled dataset folder (§6); repeat it for several sets, which "
+                             "are then also pooled")
+    parser.add_argument("--beam", type=int, default=3, metavar="K",
+                        help="beam width; 1 = greedy (default 3)")
+    parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
+                        help="average the image feature with the mirrored views' (default on)")
+    parser.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+
+def _answers(ckpt, data: str, beam: int, mirror: bool) -> tuple[list[bool], list[bool]]:
+    """Each scene's answer: valid, and canonical."""
+    from .evaluate import EvaluationError, predict_scenes
+    from .train import load_scene_set
+
+    scenes = load_scene_set(data, ckpt.config.image_size)
+    if any(v is None for v in scenes.valids):
+        raise EvaluationError(f"{data}: comparing needs each scene's valid set; some lack it")
+    preds = predict_scenes(ckpt.model, scenes, beam=beam, mirror=mirror).preds
+    canon = [" ".join(p) == canonical_key(v) for p, v in zip(preds, scenes.valids)]
+    return answered_right(preds, scenes.valids), canon
+
+
+def _row(right_a: list[bool], right_b: list[bool], canon_a: list[bool],
+         canon_b: list[bool]) -> dict:
+    n = len(right_a)
+    return {"n": n, "valid_a": sum(right_a) / n, "valid_b": sum(right_b) / n,
+            "canonical_a": sum(canon_a) / n, "canonical_b": sum(canon_b) / n,
+            **paired_counts(right_a, right_b)}
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Compare as the CLI does; returns the JSON object: {"a", "b", "sets": {DIR: row}, and
+    "pooled": row when there are several sets}; a row holds n, both valid and canonical rates,
+    only_a, only_b and sign_p."""
+    from .checkpoint import load_checkpoint
+    from .evaluate import EvaluationError
+
+    if args.beam < 1:
+        raise EvaluationError(f"--beam must be at least 1, got {args.beam}")
+    models = [load_checkpoint(Path(w)) for w in (args.a, args.b)]
+    sets, pooled = {}, [[], [], [], []]
+    for data in args.data:
+        (ra, ca), (rb, cb) = (_answers(m, data, args.beam, args.mirror) for m in models)
+        sets[data] = _row(ra, rb, ca, cb)
+        for acc, part in zip(pooled, (ra, rb, ca, cb)):
+            acc += part
+    out = {"a": args.a, "b": args.b, "beam": args.beam, "mirror": args.mirror, "sets": sets}
+    if len(sets) > 1:
+        out["pooled"] = _row(*pooled)
+    return out
+
+
+def _line(name: str, r: dict) -> str:
+    return (f"{name}: n {r['n']}  valid {r['valid_a']:.4f} / {r['valid_b']:.4f}  canonical "
+            f"{r['canonical_a']:.4f} / {r['canonical_b']:.4f}  right only by A {r['only_a']}, "
+            f"only by B {r['only_b']} (sign test p = {r['sign_p']:.4f})")
+
+
+def main(args: argparse.Namespace) -> int:
+    from .checkpoint import CheckpointError
+    from .data.dataset_io import DatasetError
+    from .evaluate import EvaluationError
+
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        out = run(args)
+    except (EvaluationError, CheckpointError, DatasetError) as exc:
+        print(f"python -m grasp_demo compare: error: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"A = {out['a']}\nB = {out['b']}")
+        for data, r in out["sets"].items():
+            print(_line(data, r))
+        if "pooled" in out:
+            print(_line("pooled", out["pooled"]))
+    return 0
