@@ -9,11 +9,7 @@ shipped weights are chosen (docs/model.md, "The shipped weights").
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
-
-import torch
 
 from .metrics import answered_right, canonical_key, paired_counts
 
@@ -81,23 +77,15 @@ def _line(name: str, r: dict) -> str:
             f"only by B {r['only_b']} (sign test p = {r['sign_p']:.4f})")
 
 
-def main(args: argparse.Namespace) -> int:
-    from .checkpoint import CheckpointError
-    from .data.dataset_io import DatasetError
-    from .evaluate import EvaluationError
+def _print_text(out: dict) -> None:
+    print(f"A = {out['a']}\nB = {out['b']}")
+    for data, r in out["sets"].items():
+        print(_line(data, r))
+    if "pooled" in out:
+        print(_line("pooled", out["pooled"]))
 
-    torch.set_num_threads(max(1, args.threads))
-    try:
-        out = run(args)
-    except (EvaluationError, CheckpointError, DatasetError) as exc:
-        print(f"python -m grasp_demo compare: error: {exc}", file=sys.stderr)
-        return 2
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(f"A = {out['a']}\nB = {out['b']}")
-        for data, r in out["sets"].items():
-            print(_line(data, r))
-        if "pooled" in out:
-            print(_line("pooled", out["pooled"]))
-    return 0
+
+def main(args: argparse.Namespace) -> int:
+    from .evaluate import scoring_main
+
+    return scoring_main("compare", run, _print_text, args)

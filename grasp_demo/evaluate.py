@@ -195,33 +195,44 @@ def run(args: argparse.Namespace) -> dict:
     return out
 
 
-def main(args: argparse.Namespace) -> int:
+def scoring_main(command: str, run_fn, print_text, args: argparse.Namespace) -> int:
+    """A scoring command (``evaluate``, ``compare``): ``run_fn(args)`` with ``--threads`` set,
+    its JSON object printed with ``--json``, else ``print_text(out)``. Exit status 2, with a
+    one-line message on stderr, when the model, the data or an option is bad."""
     from .checkpoint import CheckpointError
     from .data.dataset_io import DatasetError
 
     torch.set_num_threads(max(1, args.threads))
     try:
-        out = run(args)
+        out = run_fn(args)
     except (EvaluationError, CheckpointError, DatasetError) as exc:
-        print(f"python -m grasp_demo evaluate: error: {exc}", file=sys.stderr)
+        print(f"python -m grasp_demo {command}: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(out))
     else:
-        for k in JSON_KEYS:
-            v = out[k]
-            print(f"{k:>15}: {v:.4f}" if isinstance(v, float) else f"{k:>15}: {v}")
-        for name, r in out.get("by_strategy", {}).items():
-            print(f"{name:>15}: valid {r['valid_rate']:.3f} of {r['n']}")
-        for c, q, k in out.get("confusions", []):
-            print(f"{c + ' as ' + q:>15}: {k}")
-        if "calibration" in out:
-            cal = out["calibration"]
-            for lo, hi, n, mean_p, rate in cal["bins"]:
-                print(f"{f'p {lo:.1f}-{hi:.1f}':>15}: {n} answers, mean p {mean_p:.3f}, "
-                      f"valid {rate:.3f}")
-            print(f"{'ece':>15}: {cal['ece']:.4f}")
-            for t, share, rate in cal["coverage"]:
-                got = "-" if rate is None else f"{rate:.3f}"
-                print(f"{f'p >= {t}':>15}: {share:.1%} of the answers, valid {got}")
+        print_text(out)
     return 0
+
+
+def _print_text(out: dict) -> None:
+    for k in JSON_KEYS:
+        v = out[k]
+        print(f"{k:>15}: {v:.4f}" if isinstance(v, float) else f"{k:>15}: {v}")
+    for name, r in out.get("by_strategy", {}).items():
+        print(f"{name:>15}: valid {r['valid_rate']:.3f} of {r['n']}")
+    for c, q, k in out.get("confusions", []):
+        print(f"{c + ' as ' + q:>15}: {k}")
+    if "calibration" in out:
+        cal = out["calibration"]
+        for lo, hi, n, mean_p, rate in cal["bins"]:
+            print(f"{f'p {lo:.1f}-{hi:.1f}':>15}: {n} answers, mean p {mean_p:.3f}, "
+                  f"valid {rate:.3f}")
+        print(f"{'ece':>15}: {cal['ece']:.4f}")
+        for t, share, rate in cal["coverage"]:
+            got = "-" if rate is None else f"{rate:.3f}"
+            print(f"{f'p >= {t}':>15}: {share:.1%} of the answers, valid {got}")
+
+
+def main(args: argparse.Namespace) -> int:
+    return scoring_main("evaluate", run, _print_text, args)
