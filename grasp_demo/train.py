@@ -22,7 +22,7 @@ from .model import AugmentConfig, GraspNet, GraspNetConfig
 from .model.batch import SceneSet
 from .model.config import BACKBONES, CONTEXT_STEMS
 from .spec import MAX_VIEWS, MIN_VIEWS, STRATEGY_ORDER
-from .trainer import (LR_SCHEDULES, PRECISIONS, Dist, FitOptions, TrainError,  # noqa: F401
+from .trainer import (KEEPS, LR_SCHEDULES, PRECISIONS, Dist, FitOptions, TrainError,  # noqa: F401
                       TrainState, fit, fit_markov, init_distributed, train_one_epoch)
 from .world.sampler import parse_strategies
 
@@ -186,6 +186,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "(default 0.1)")
     a("--eval-every", type=int, default=300, help="steps between validations (default 300)")
     a("--patience", type=int, default=8, help="validations without gain before stopping")
+    a("--keep", default="best", choices=KEEPS,
+      help="the weights written: the best validated (default) or the last, at the end of the "
+           "schedule (the weight average's with --ema)")
     a("--no-augment", action="store_true", help="switch the data augmentation off")
     a("--aug-scale", type=float, default=AugmentConfig.scale,
       help=f"zoom augmentation, U(1-s, 1+s) (default {AugmentConfig.scale})")
@@ -345,7 +348,7 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     opts = FitOptions(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       weight_decay=args.weight_decay, lr_schedule=args.lr_schedule,
                       lr_floor=args.lr_floor, seed=args.seed, eval_every=args.eval_every,
-                      patience=args.patience, budget_s=budget, progress_bar=not args.quiet,
+                      patience=args.patience, keep=args.keep, budget_s=budget, progress_bar=not args.quiet,
                       augment=None if args.no_augment else augment_config(args),
                       precision=args.precision, ema=args.ema, log_raw=args.ema_log_raw,
                       local_sgd=args.local_sgd)
@@ -358,7 +361,7 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     if not d.main:
         return result
     markov = fit_markov(train)
-    metrics = {"val": result["best"], "val_markov": evaluate_markov(markov, val.labels, val.valids),
+    metrics = {"val": result["kept"], "val_best": result["best"], "val_markov": evaluate_markov(markov, val.labels, val.valids),
                **{k: result[k] for k in ("steps", "epochs", "elapsed_s", "scenes_seen",
                                          "scenes_per_s")}, "world_size": d.world}
     out = save_checkpoint(args.out, net, metrics=metrics, data_recipe=recipe,

@@ -91,6 +91,7 @@ class TrainState:
 
 
 LR_SCHEDULES = ("cosine", "linear")
+KEEPS = ("best", "last")  # which weights a fit ends with
 
 
 def lr_at(progress: float, base: float, warmup: float = 0.03, floor: float = 0.02,
@@ -211,6 +212,7 @@ class FitOptions:
     seed: int = 0
     eval_every: int = 300          # steps between validations (and at each epoch's end)
     patience: int = 8              # validations without improvement before stopping
+    keep: str = "best"             # weights the fit ends with: "best" validated, or "last"
     beam: int = 1                  # decoding used for validation
     budget_s: float | None = None  # wall-clock budget of the loop
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
@@ -348,13 +350,16 @@ class _Loop:
 
 def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: Dist = Dist(),
         resume_path: str | os.PathLike | None = None) -> dict:
-    """Train ``net`` in place, keep the best validated weights; returns the history and best.
+    """Train ``net`` in place and end with the best validated weights (``opts.keep="best"``) or
+    the last ones; returns the history, the best validation and the kept weights' ("kept").
 
     ``resume_path`` (a resume file written by an earlier fit, ``last.pt``) is read when it exists
     and rewritten after every validation.
     """
     from torch.nn.parallel import DistributedDataParallel as DDP
 
+    if opts.keep not in KEEPS:
+        raise TrainError(f"keep must be one of {', '.join(KEEPS)}, not {opts.keep!r}")
     net.to(d.device, memory_format=torch.channels_last)  # NHWC convs: faster on CPU and GPU
     local = opts.local_sgd if d.world > 1 else 0
     model = DDP(net) if d.world > 1 and not local else net
@@ -393,9 +398,15 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
             state.epoch, state.epoch_step = state.epoch + 1, 0
             if not loop.history or loop.history[-1]["step"] != state.step:
                 stopped = loop.validate(state)
+    if opts.keep == "last" and (not loop.history or loop.history[-1]["step"] != state.step):
+        loop.validate(state)  # the kept weights' own figures (a resumed, finished fit)
     loop.bar.close()
-    net.load_state_dict(loop.best_state)
-    return {"best": loop.best, "history": loop.history, "steps": state.step,
+    if opts.keep == "best":
+        net.load_state_dict(loop.best_state)
+    else:  # the weights (or their average) at the end of the schedule
+        net.load_state_dict(loop.scored.state_dict())
+    kept = loop.best if opts.keep == "best" else loop.history[-1]
+    return {"best": loop.best, "kept": kept, "history": loop.history, "steps": state.step,
             "epochs": state.epoch, "elapsed_s": round(state.elapsed, 1),
             "scenes_seen": state.scenes_seen,
             "scenes_per_s": round(state.scenes_seen / max(1e-9, state.elapsed), 2)}

@@ -119,3 +119,26 @@ def test_fit_follows_the_chosen_schedule_down_to_its_floor(monkeypatch):
             assert seen[-1] == pytest.approx(1e-3 * (1 - (19 / 20 - 0.03) / 0.97))
         else:  # the cosine falls slowly, then fast, then slowly
             assert falls[0] < falls[8] > falls[-1]
+
+
+def test_keep_last_ends_with_the_final_average_not_the_best_validated(monkeypatch):
+    """``keep="last"`` writes the weight average at the end of the schedule, with its own
+    validation as "kept"; ``keep="best"`` the best validated one; any other value is refused."""
+    import grasp_demo.trainer as trainer
+    from grasp_demo.evaluate import evaluate
+    monkeypatch.setattr(trainer, "_better", lambda m, best: best is None)  # the first is best
+    train, val = synthetic_scenes(32), synthetic_scenes(8, seed=1)
+    nll = {}
+    for keep in ("best", "last"):
+        net = tiny_net()
+        opts = FitOptions(epochs=6, batch_size=8, lr=3e-3, eval_every=0, patience=100,
+                          augment=None, progress_bar=False, ema=0.5, keep=keep)
+        result = fit(net, train, val, opts)
+        hist = result["history"]
+        assert len(hist) == 6 and result["best"] is hist[0]
+        assert result["kept"] is (hist[0] if keep == "best" else hist[-1])
+        nll[keep] = evaluate(net, val)["nll"]
+        assert nll[keep] == pytest.approx(result["kept"]["nll"], abs=1e-5)
+    assert nll["last"] < nll["best"] - 0.5  # six epochs apart: the two are different weights
+    with pytest.raises(TrainError, match="keep must be one of best, last"):
+        fit(tiny_net(), train, val, FitOptions(epochs=1, keep="final", progress_bar=False))
