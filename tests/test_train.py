@@ -65,7 +65,7 @@ def test_resume_continues_and_refuses_to_clobber(trained, tiny_dataset):
 def test_bf16_weight_average_and_new_model_options_train_and_resume(tiny_dataset, tmp_path):
     out, run = tmp_path / "w" / "grasp_net.pt", tmp_path / "w" / "run"
     flags = [*TINY, "--precision", "bf16", "--ema", "0.9", "--ema-log-raw", "--coords",
-             "--head-max", "--out", str(out), "--run-dir", str(run)]
+             "--head-max", "--keep", "last", "--out", str(out), "--run-dir", str(run)]
     r = _cli("train", "--data", str(tiny_dataset), *flags, "--epochs", "2")
     assert r.returncode == 0, r.stderr
     cfg = json.loads((run / "config.json").read_text())
@@ -80,6 +80,7 @@ def test_bf16_weight_average_and_new_model_options_train_and_resume(tiny_dataset
     assert read_checkpoint(run / "last.pt")["ema"]["n_averaged"] == 6  # the average went on
     ckpt = load_checkpoint(out)
     assert ckpt.config.coords and ckpt.metrics["steps"] == 6
+    assert ckpt.metrics["val"]["step"] == 6 and "step" in ckpt.metrics["val_best"]  # --keep last
     r = _cli("train", "--data", str(tiny_dataset), *TINY, "--precision", "fp8",
              "--out", str(tmp_path / "x.pt"))
     assert r.returncode == 2 and "bf16" in r.stderr and "Traceback" not in r.stderr
