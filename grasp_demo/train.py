@@ -348,7 +348,8 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     opts = FitOptions(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                       weight_decay=args.weight_decay, lr_schedule=args.lr_schedule,
                       lr_floor=args.lr_floor, seed=args.seed, eval_every=args.eval_every,
-                      patience=args.patience, keep=args.keep, budget_s=budget, progress_bar=not args.quiet,
+                      patience=args.patience, keep=args.keep, budget_s=budget,
+                      progress_bar=not args.quiet,
                       augment=None if args.no_augment else augment_config(args),
                       precision=args.precision, ema=args.ema, log_raw=args.ema_log_raw,
                       local_sgd=args.local_sgd)
@@ -361,7 +362,8 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     if not d.main:
         return result
     markov = fit_markov(train)
-    metrics = {"val": result["kept"], "val_best": result["best"], "val_markov": evaluate_markov(markov, val.labels, val.valids),
+    metrics = {"val": result["kept"], "val_best": result["best"],
+               "val_markov": evaluate_markov(markov, val.labels, val.valids),
                **{k: result[k] for k in ("steps", "epochs", "elapsed_s", "scenes_seen",
                                          "scenes_per_s")}, "world_size": d.world}
     out = save_checkpoint(args.out, net, metrics=metrics, data_recipe=recipe,

@@ -398,14 +398,13 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
             state.epoch, state.epoch_step = state.epoch + 1, 0
             if not loop.history or loop.history[-1]["step"] != state.step:
                 stopped = loop.validate(state)
-    if opts.keep == "last" and (not loop.history or loop.history[-1]["step"] != state.step):
-        loop.validate(state)  # the kept weights' own figures (a resumed, finished fit)
-    loop.bar.close()
+    loop.bar.close()  # every way out of the loop above has just validated the last step
     if opts.keep == "best":
         net.load_state_dict(loop.best_state)
+        kept = loop.best
     else:  # the weights (or their average) at the end of the schedule
         net.load_state_dict(loop.scored.state_dict())
-    kept = loop.best if opts.keep == "best" else loop.history[-1]
+        kept = loop.history[-1] if loop.history else None
     return {"best": loop.best, "kept": kept, "history": loop.history, "steps": state.step,
             "epochs": state.epoch, "elapsed_s": round(state.elapsed, 1),
             "scenes_seen": state.scenes_seen,
