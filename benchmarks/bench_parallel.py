@@ -4,7 +4,7 @@ or step alone and average their parameters every K steps (``--local-sgd K``), si
 
     python benchmarks/bench_parallel.py [--steps 40] [--repeats 2] [--local-sgd 8 32]
 
-Each mode times the project's one optimizer-step path (``trainer.train_one_epoch``) of the shipped
+Each mode times the project's one optimizer-step path (``training.loop.train_one_epoch``) of the shipped
 model (``--fovea 24 --context-size 32 --resize-first``) with the shipped command's augmentation
 (its random view counts make the processes' steps uneven, as in training) on random 6-view scenes
 at 128 px, a batch of 32 a process, after a warm-up; a process's figure is the scenes all processes
@@ -32,7 +32,7 @@ def worker(steps: int, repeats: int, local_sgd: int, threads: int) -> None:
 
     from bench_train import SHIPPED_AUG, random_scenes
     from grasp_demo.model import GraspNet, GraspNetConfig
-    from grasp_demo.trainer import TrainState, init_distributed, train_one_epoch
+    from grasp_demo.training.loop import TrainState, init_distributed, train_one_epoch
 
     d = init_distributed("cpu")
     torch.set_num_threads(threads)

@@ -4,7 +4,7 @@
                                      [--fovea 24 --context-size 32 [--middle 64] [--patch]
                                       [--fovea-only]]
 
-Times the project's one optimizer-step path (``trainer.train_one_epoch``: augmentation, forward,
+Times the project's one optimizer-step path (``training.loop.train_one_epoch``: augmentation, forward,
 backward, AdamW) on random 6-view scenes at 128 px, the default GraspNet, after a warm-up, for
 each precision, with the weights in channels-last layout as ``fit`` keeps them (and, for the
 ratio, fp32 in the default layout). Prints scenes/s and the speed-up over plain fp32. bf16 is fast
@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from grasp_demo.model import AugmentConfig, GraspNet, GraspNetConfig  # noqa: E402
 from grasp_demo.model.batch import SceneSet  # noqa: E402
-from grasp_demo.trainer import TrainState, train_one_epoch  # noqa: E402
+from grasp_demo.training.loop import TrainState, train_one_epoch  # noqa: E402
 
 
 # The shipped command's --aug flags (README): no blur, so the augmentation can be made by stream.

@@ -1,7 +1,7 @@
 """``python -m grasp_demo``: generate datasets; train, evaluate, predict with and compare models.
 
 ``generate`` lives here. ``train``, ``evaluate``, ``predict`` and ``compare`` live in
-``grasp_demo.train``, ``grasp_demo.evaluate``, ``grasp_demo.predict`` and ``grasp_demo.compare``,
+``grasp_demo.commands.train``, ``.evaluate``, ``.predict`` and ``.compare``,
 each exposing ``add_arguments(parser)`` and ``main(args) -> int``; a module is imported only when
 its command runs (or its ``--help`` is asked for), so a missing or slow one never gets in the way
 of the others.
@@ -19,10 +19,10 @@ PROG = "python -m grasp_demo"
 
 # Commands implemented in other modules: name -> (module, one-line help).
 LAZY_COMMANDS: dict[str, tuple[str, str]] = {
-    "train": ("grasp_demo.train", "train a grasp-strategy model on a dataset"),
-    "evaluate": ("grasp_demo.evaluate", "score a trained model on a labelled dataset (§5 metrics)"),
-    "predict": ("grasp_demo.predict", "predict the grasp strategy for a scene's views"),
-    "compare": ("grasp_demo.compare", "compare two models scene by scene (paired sign test)"),
+    "train": ("grasp_demo.commands.train", "train a grasp-strategy model on a dataset"),
+    "evaluate": ("grasp_demo.commands.evaluate", "score a trained model on a labelled dataset (§5 metrics)"),
+    "predict": ("grasp_demo.commands.predict", "predict the grasp strategy for a scene's views"),
+    "compare": ("grasp_demo.commands.compare", "compare two models scene by scene (paired sign test)"),
 }
 
 

@@ -1,6 +1,6 @@
 """The experiments report: mean ± std over seeds, every table and plot (from a results dict)."""
 
-from grasp_demo.experiments import METRICS, VARIANTS, ExperimentConfig, report, summarise
+from grasp_demo.commands.experiments import METRICS, VARIANTS, ExperimentConfig, report, summarise
 
 
 def _scores(valid: float) -> dict:
@@ -26,7 +26,7 @@ def test_summaries_and_report(tmp_path):
     res = _results()
     first = next(iter(VARIANTS))
     assert summarise(res, "greedy", first)["valid_rate"] == [0.5, 0.7]
-    text = report(res, tmp_path, "python -m grasp_demo.experiments")
+    text = report(res, tmp_path, "python -m grasp_demo.commands.experiments")
     # mean 0.6, sample std of (0.5, 0.7) = 0.141
     assert "| pseudo-colour (learned 1x1 net), max pool | 0.600 ± 0.141 |" in text
     assert "| Markov baseline, greedy | 0.250 ± 0.000 |" in text

@@ -15,7 +15,7 @@ SEED = 424242  # a seed no shipped training recipe uses (training: 0, validation
 @pytest.fixture(scope="module")
 def fresh_scenes():
     from grasp_demo.checkpoint import load_checkpoint
-    from grasp_demo.train import generated_scene_set
+    from grasp_demo.data.scenes import generated_scene_set
     ckpt = load_checkpoint(DEFAULT_WEIGHTS)
     assert SEED not in (ckpt.data_recipe.get("seed"), ckpt.data_recipe.get("val", {}).get("seed"))
     return ckpt, generated_scene_set(60, SEED, size=ckpt.config.image_size, margins=True,
@@ -23,14 +23,14 @@ def fresh_scenes():
 
 
 def test_shipped_weights_reach_valid_rate_090(fresh_scenes):
-    from grasp_demo.evaluate import evaluate
+    from grasp_demo.training.evaluate import evaluate
     ckpt, scenes = fresh_scenes
     m = evaluate(ckpt.model, scenes, beam=3)
     assert m["valid_rate"] >= 0.9, m
 
 
 def test_shipped_markov_baseline_loads_and_is_blind(fresh_scenes):
-    from grasp_demo.evaluate import evaluate_markov, load_markov
+    from grasp_demo.training.evaluate import evaluate_markov, load_markov
     from grasp_demo.model.markov import total_mass
     _, scenes = fresh_scenes
     markov = load_markov(DEFAULT_MARKOV)

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from grasp_demo.checkpoint import load_checkpoint, read_checkpoint
-from grasp_demo.evaluate import JSON_KEYS
-from grasp_demo.trainer import TrainError
+from grasp_demo.training.evaluate import JSON_KEYS
+from grasp_demo.training.loop import TrainError
 
 ROOT = Path(__file__).resolve().parent.parent
 TINY = ["--backbone", "tiny", "--image-size", "32", "--embed-dim", "16", "--hidden-dim", "32",
@@ -87,7 +87,7 @@ def test_bf16_weight_average_and_new_model_options_train_and_resume(tiny_dataset
 
 
 def test_model_flags_set_the_config():
-    from grasp_demo.train import TrainError, get_args_parser, model_config
+    from grasp_demo.commands.train import TrainError, get_args_parser, model_config
     parse = lambda *a: get_args_parser().parse_args(["--generate", "10", *a])  # noqa: E731
     cfg = model_config(parse("--fovea", "24", "--context-size", "32", "--resize-first"))
     assert (cfg.fovea, cfg.context_size, cfg.resize_first) == (24, 32, True)
@@ -110,7 +110,7 @@ def test_model_flags_set_the_config():
 
 
 def test_aug_key_value_sets_the_augmentation():
-    from grasp_demo.train import augment_config, get_args_parser
+    from grasp_demo.commands.train import augment_config, get_args_parser
     parse = lambda *a: get_args_parser().parse_args(["--generate", "10", *a])  # noqa: E731
     cfg = augment_config(parse("--aug", "blur=0", "--aug", "noise=0.01", "--aug-scale", "0.02",
                                "--aug", "shuffle_views=false"))
@@ -176,8 +176,8 @@ def test_evaluate_json_keys(trained, tiny_dataset):
 
 def test_torchrun_two_processes(tiny_dataset, tmp_path):
     """Each rank validates every second scene; the metrics are those of the whole set."""
-    from grasp_demo.evaluate import evaluate
-    from grasp_demo.train import load_scene_set
+    from grasp_demo.training.evaluate import evaluate
+    from grasp_demo.data.scenes import load_scene_set
     out = tmp_path / "ddp" / "grasp_net.pt"
     flags = [a for a in TINY if a not in ("--val-fraction", "0.25")]
     r = _cli("train", "--data", str(tiny_dataset), *flags, "--val-data", str(tiny_dataset),
@@ -199,8 +199,8 @@ def test_torchrun_local_sgd_averages_the_processes_models(tiny_dataset, tmp_path
     """Two processes stepping alone (--local-sgd 3: two steps in all, none of them an averaging
     step) on their own halves of the scenes: averaged before each validation, so the validation
     gathered from both halves is that of the one model saved."""
-    from grasp_demo.evaluate import evaluate
-    from grasp_demo.train import load_scene_set
+    from grasp_demo.training.evaluate import evaluate
+    from grasp_demo.data.scenes import load_scene_set
     out, run = tmp_path / "lsgd" / "grasp_net.pt", tmp_path / "lsgd" / "run"
     flags = [a for a in TINY if a not in ("--val-fraction", "0.25")]
     r = _cli("train", "--data", str(tiny_dataset), *flags, "--val-data", str(tiny_dataset),
@@ -255,7 +255,7 @@ def test_compare_splits_two_models_answers_scene_by_scene(trained, tiny_dataset,
 
 
 def test_lr_schedule_and_time_progress():
-    from grasp_demo.trainer import TrainState, lr_at
+    from grasp_demo.training.loop import TrainState, lr_at
     assert lr_at(0.0, 1.0) == pytest.approx(0.1)
     assert lr_at(0.03, 1.0) == pytest.approx(1.0)
     assert lr_at(1.0, 1.0) == pytest.approx(0.02)
@@ -269,7 +269,7 @@ def test_lr_schedule_and_time_progress():
 
 
 def test_fine_tune_on_corrections(trained, tmp_path):
-    from grasp_demo.trainer import fine_tune
+    from grasp_demo.training.fine_tune import fine_tune
     from model_support import synthetic_scenes
     scenes = synthetic_scenes(4)
     examples = [(scenes.views[i].numpy(), scenes.labels[i]) for i in range(4)]
@@ -285,7 +285,7 @@ def test_fine_tune_on_corrections(trained, tmp_path):
 def test_margins_flag_leaves_in_margin_scenes_out_of_generated_training_data():
     import torch
 
-    from grasp_demo.train import generated_scene_set, get_args_parser, load_data
+    from grasp_demo.commands.train import generated_scene_set, get_args_parser, load_data
     args = get_args_parser().parse_args(["--generate", "6", "--margins", "--val-n", "2",
                                          "--workers", "1", "--seed", "3"])
     train, _, recipe = load_data(args, 32, progress=False)
@@ -299,7 +299,7 @@ def test_margins_flag_leaves_in_margin_scenes_out_of_generated_training_data():
 def test_near_flag_shapes_the_training_scenes_and_not_the_validation_set():
     import torch
 
-    from grasp_demo.train import TrainError, _check, generated_scene_set, get_args_parser, load_data
+    from grasp_demo.commands.train import TrainError, _check, generated_scene_set, get_args_parser, load_data
     from grasp_demo.world.labeler import near_boundary
     from grasp_demo.world.sampler import SamplerOptions, sample_scene
     parse = get_args_parser().parse_args
@@ -333,7 +333,7 @@ def test_train_step_augments_by_stream_where_the_model_reads_gray_windows(monkey
     (augment_streams), unless by_stream=False; both train (finite loss, weights move)."""
     import torch
 
-    from grasp_demo import trainer
+    from grasp_demo.training import loop as trainer
     from grasp_demo.model import AugmentConfig, GraspNet, GraspNetConfig
     from grasp_demo.model.batch import SceneSet
     calls = {"streams": 0, "batch": 0}

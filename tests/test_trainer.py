@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from grasp_demo.trainer import FitOptions, TrainError, autocast, fit, make_ema
+from grasp_demo.training.loop import FitOptions, TrainError, autocast, fit, make_ema
 from model_support import synthetic_scenes, tiny_net
 
 
@@ -43,7 +43,7 @@ def test_fit_in_bf16_with_a_weight_average_learns_and_keeps_the_average():
     assert hist[-1]["nll"] < hist[0]["nll"]
     conv = next(m for m in net.modules() if isinstance(m, torch.nn.Conv2d))
     assert conv.weight.is_contiguous(memory_format=torch.channels_last)
-    from grasp_demo.evaluate import evaluate
+    from grasp_demo.training.evaluate import evaluate
     again = evaluate(net, val)  # fit left the best weight average in the net
     assert again["valid_rate"] == result["best"]["valid_rate"]
 
@@ -124,8 +124,8 @@ def test_fit_follows_the_chosen_schedule_down_to_its_floor(monkeypatch):
 def test_keep_last_ends_with_the_final_average_not_the_best_validated(monkeypatch):
     """``keep="last"`` writes the weight average at the end of the schedule, with its own
     validation as "kept"; ``keep="best"`` the best validated one; any other value is refused."""
-    import grasp_demo.trainer as trainer
-    from grasp_demo.evaluate import evaluate
+    import grasp_demo.training.loop as trainer
+    from grasp_demo.training.evaluate import evaluate
     monkeypatch.setattr(trainer, "_better", lambda m, best: best is None)  # the first is best
     train, val = synthetic_scenes(32), synthetic_scenes(8, seed=1)
     nll = {}

@@ -56,7 +56,7 @@ def markov_for(ckpt: Checkpoint) -> MarkovModel | None:
         return m
     beside = Path(ckpt.path or ".").with_name("markov.json")
     if beside.is_file():
-        from ..evaluate import load_markov
+        from ..training.evaluate import load_markov
         return load_markov(beside)
     return None
 

@@ -20,10 +20,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from ..checkpoint import load_checkpoint
-from ..evaluate import evaluate
+from ..training.evaluate import evaluate
 from ..model.batch import SceneSet
 from ..spec import seq_key
-from ..trainer import fine_tune
+from ..training.fine_tune import fine_tune
 from . import corrections as C
 from .images import common_size
 from .store import Store, StoreError

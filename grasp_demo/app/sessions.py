@@ -13,7 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..data.dataset_io import DatasetError, load_views, read_manifest
+from ..data.dataset_io import DatasetError, read_manifest
 from ..spec import seq_key
 from .engine import Engine
 from .images import read_view

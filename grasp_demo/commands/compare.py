@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .metrics import answered_right, canonical_key, paired_counts
+from ..metrics import answered_right, canonical_key, paired_counts
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -30,8 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _answers(ckpt, data: str, beam: int, mirror: bool) -> tuple[list[bool], list[bool]]:
     """Each scene's answer: valid, and canonical."""
-    from .evaluate import EvaluationError, predict_scenes
-    from .train import load_scene_set
+    from ..training.evaluate import EvaluationError, predict_scenes
+    from ..data.scenes import load_scene_set
 
     scenes = load_scene_set(data, ckpt.config.image_size)
     if any(v is None for v in scenes.valids):
@@ -53,8 +53,8 @@ def run(args: argparse.Namespace) -> dict:
     """Compare as the CLI does; returns the JSON object: {"a", "b", "sets": {DIR: row}, and
     "pooled": row when there are several sets}; a row holds n, both valid and canonical rates,
     only_a, only_b and sign_p."""
-    from .checkpoint import load_checkpoint
-    from .evaluate import EvaluationError
+    from ..checkpoint import load_checkpoint
+    from ..training.evaluate import EvaluationError
 
     if args.beam < 1:
         raise EvaluationError(f"--beam must be at least 1, got {args.beam}")

@@ -28,8 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from PIL import UnidentifiedImageError
 
-    from .checkpoint import DEFAULT_WEIGHTS, CheckpointError
-    from .inference import InputError, Predictor
+    from ..checkpoint import DEFAULT_WEIGHTS, CheckpointError
+    from ..inference import InputError, Predictor
 
     torch.set_num_threads(max(1, args.threads))
     if args.beam < 1 or args.n_best < 1:

@@ -1,4 +1,4 @@
-"""``python -m grasp_demo.experiments``: the thesis's three results, reproduced at a reduced budget.
+"""``python -m grasp_demo.commands.experiments``: the thesis's three results, reproduced at a reduced budget.
 
 1. pseudo-colouring vs channel replication vs a 1-channel first conv;
 2. 1, 2, 3, 6 views, and max vs mean view pooling;
@@ -52,7 +52,7 @@ class ExperimentConfig:
 
 
 def _sets(cfg: ExperimentConfig, size: int):
-    from .train import generated_scene_set
+    from ..data.scenes import generated_scene_set
     common = dict(size=size, n_views=6, jitter=True, workers=2, progress=False)
     train = generated_scene_set(cfg.n_train, cfg.train_seed, balanced=True, **common)
     val = generated_scene_set(cfg.n_val, cfg.val_seed, balanced=True, margins=True, **common)
@@ -61,8 +61,8 @@ def _sets(cfg: ExperimentConfig, size: int):
 
 
 def _train_one(cfg: ExperimentConfig, variant: str, seed: int, train, val) -> tuple:
-    from .model import GraspNet, GraspNetConfig
-    from .trainer import FitOptions, fit
+    from ..model import GraspNet, GraspNetConfig
+    from ..training.loop import FitOptions, fit
     color, pool = VARIANTS[variant]
     torch.manual_seed(seed)
     net = GraspNet(GraspNetConfig(color=color, pool=pool))
@@ -73,7 +73,7 @@ def _train_one(cfg: ExperimentConfig, variant: str, seed: int, train, val) -> tu
 
 
 def _score(net, test, cfg: ExperimentConfig, variant: str) -> dict:
-    from .evaluate import evaluate
+    from ..training.evaluate import evaluate
     out = {"greedy": evaluate(net, test, beam=1), "beam": evaluate(net, test, beam=cfg.beam)}
     if VARIANTS[variant][0] == "learned":  # the views study, for both poolings
         for k in cfg.views:
@@ -83,9 +83,9 @@ def _score(net, test, cfg: ExperimentConfig, variant: str) -> dict:
 
 def run(cfg: ExperimentConfig, log=print) -> dict:
     """Train and score every (variant, seed); returns everything results.md is made from."""
-    from .evaluate import evaluate_markov
-    from .model import GraspNetConfig
-    from .trainer import fit_markov
+    from ..training.evaluate import evaluate_markov
+    from ..model import GraspNetConfig
+    from ..training.loop import fit_markov
     torch.set_num_threads(cfg.threads)
     t0 = time.time()
     train, val, test = _sets(cfg, GraspNetConfig().image_size)
@@ -243,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     args = get_args_parser().parse_args(argv)
     out_dir = Path(args.out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    command = "python -m grasp_demo.experiments " + " ".join(argv if argv is not None
+    command = "python -m grasp_demo.commands.experiments " + " ".join(argv if argv is not None
                                                              else sys.argv[1:])
     if args.from_json:
         res = json.loads(Path(args.from_json).read_text())

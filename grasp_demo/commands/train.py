@@ -1,8 +1,8 @@
 """``python -m grasp_demo train``: train GraspNet (and fit the Markov baseline) on CPU or GPU.
 
 One function per phase, as in torchvision's reference scripts: ``train_one_epoch``, ``evaluate``
-(in ``grasp_demo.evaluate``), ``main`` and ``get_args_parser``; the loop itself is in
-``grasp_demo.trainer``. Runs unchanged under ``torchrun --nproc_per_node=N``
+(in ``grasp_demo.training.evaluate``), ``main`` and ``get_args_parser``; the loop itself is in
+``grasp_demo.training.loop``. Runs unchanged under ``torchrun --nproc_per_node=N``
 (DistributedDataParallel; gloo on CPU, NCCL on GPU).
 """
 
@@ -18,44 +18,17 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from .model import AugmentConfig, GraspNet, GraspNetConfig
-from .model.batch import SceneSet
-from .model.config import BACKBONES, CONTEXT_STEMS
-from .spec import MAX_VIEWS, MIN_VIEWS, STRATEGY_ORDER
-from .trainer import (KEEPS, LR_SCHEDULES, PRECISIONS, Dist, FitOptions, TrainError,  # noqa: F401
+from ..model import AugmentConfig, GraspNet, GraspNetConfig
+from ..model.batch import SceneSet
+from ..model.config import BACKBONES, CONTEXT_STEMS
+from ..spec import MAX_VIEWS, MIN_VIEWS, STRATEGY_ORDER
+from ..data.scenes import generated_scene_set, load_scene_set  # noqa: F401
+from ..training.loop import (KEEPS, LR_SCHEDULES, PRECISIONS, Dist, FitOptions, TrainError,  # noqa: F401
                       TrainState, fit, fit_markov, init_distributed, train_one_epoch)
-from .world.sampler import parse_strategies
+from ..world.sampler import parse_strategies
 
 
 # --------------------------------------------------------------------------- data
-
-
-def load_scene_set(data_dir: str | os.PathLike, size: int) -> SceneSet:
-    """A spec-format dataset folder as an in-memory SceneSet (views resized to ``size``)."""
-    from .data.dataset_io import load_dataset
-
-    records, views = load_dataset(data_dir)
-    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in zip(records, views)),
-                               size)
-
-
-def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, families=None,
-                        jitter: bool = False, margins: bool = False, balanced: bool = False,
-                        near: float = 0.0, near_band: float = 0.3,
-                        near_strategies: tuple[str, ...] | None = None,
-                        hard_share: float = 0.0, workers: int = 2,
-                        progress: bool = True) -> SceneSet:
-    """``n`` freshly generated scenes (deterministic in the arguments) as a SceneSet."""
-    from .data.generate import generate
-    from .world.sampler import SamplerOptions
-
-    options = SamplerOptions(balanced=balanced, margins=margins,
-                             families=tuple(families) if families else None, jitter=jitter,
-                             near=near, near_band=near_band, near_strategies=near_strategies,
-                             hard_share=hard_share)
-    items = generate(n, seed, n_views=n_views, size=size, options=options, workers=workers,
-                     progress=progress)
-    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in items), size)
 
 
 def load_data(args: argparse.Namespace, size: int, progress: bool
@@ -221,7 +194,7 @@ def get_args_parser(add_help: bool = True) -> argparse.ArgumentParser:
 
 
 def model_config(args: argparse.Namespace) -> GraspNetConfig:
-    from .model.config import ConfigError
+    from ..model.config import ConfigError
     try:
         return GraspNetConfig(backbone=args.backbone, color=args.color, pool=args.pool,
                               seed_mode=args.seed_mode, image_size=args.image_size,
@@ -283,7 +256,7 @@ def _check(args: argparse.Namespace) -> None:
         raise TrainError(f"--lr-floor is a share of --lr, from 0 to 1; got {args.lr_floor}")
     if not 0 < args.val_fraction < 1:
         raise TrainError(f"--val-fraction must be in (0, 1), got {args.val_fraction}")
-    from .world.sampler import SamplerOptions
+    from ..world.sampler import SamplerOptions
     try:
         SamplerOptions(near=args.near, near_band=args.near_band,
                        near_strategies=args.near_strategies).check()
@@ -303,7 +276,7 @@ def _check(args: argparse.Namespace) -> None:
 
 def build_model(args: argparse.Namespace) -> GraspNet:
     """A fresh GraspNet for the flags; ``--backbone-weights`` loads a local VGG state dict."""
-    from .model.backbone import load_backbone_weights
+    from ..model.backbone import load_backbone_weights
     torch.manual_seed(args.seed)
     net = GraspNet(model_config(args))
     if args.backbone_weights:
@@ -334,8 +307,8 @@ def _prepare_run(args: argparse.Namespace, d: Dist) -> Path:
 
 def run(args: argparse.Namespace, d: Dist) -> dict:
     """The train command without its error handling; returns the final metrics."""
-    from .checkpoint import save_checkpoint
-    from .evaluate import evaluate_markov
+    from ..checkpoint import save_checkpoint
+    from ..training.evaluate import evaluate_markov
 
     t0 = time.time()
     _check(args)
@@ -377,8 +350,8 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .checkpoint import CheckpointError
-    from .data.dataset_io import DatasetError
+    from ..checkpoint import CheckpointError
+    from ..data.dataset_io import DatasetError
 
     d = init_distributed(args.device)
     local = int(os.environ.get("LOCAL_WORLD_SIZE", str(d.world)))

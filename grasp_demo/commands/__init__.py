@@ -1,0 +1,1 @@
+"""The command-line commands of ``python -m grasp_demo``; the library never imports them."""
