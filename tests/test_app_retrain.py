@@ -1,4 +1,5 @@
-"""In-app retraining: a tiny real job, a failing job, a job orphaned by a dead server."""
+"""In-app retraining: a tiny real job in its subprocess, failing and cancelled jobs, a job
+orphaned by a dead server, the identical-job warning and the promote decision."""
 
 from __future__ import annotations
 
@@ -18,14 +19,25 @@ from grasp_demo.app.context import AppContext
 TINY = dict(epochs=1, n_generated=6, lr=1e-3)
 
 
-@pytest.fixture()
-def ctx(tmp_path) -> AppContext:
+def _context(tmp_path, isolate: bool) -> AppContext:
     weights = make_checkpoint(tmp_path / "w" / "grasp_net.pt")
-    c = AppContext.create(tmp_path / "data", weights)
+    c = AppContext.create(tmp_path / "data", weights, isolate_jobs=isolate)
     for k, seq in enumerate(["reach:top close:power", "reach:side close:power",
                              "reach:top close:pinch"]):
         H.save_correction(c, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
     return c
+
+
+@pytest.fixture()
+def ctx(tmp_path) -> AppContext:
+    """Jobs run in the job's thread, so that tests can reach inside them."""
+    return _context(tmp_path, isolate=False)
+
+
+@pytest.fixture()
+def isolated(tmp_path) -> AppContext:
+    """Jobs run as the app runs them: in a one-thread subprocess."""
+    return _context(tmp_path, isolate=True)
 
 
 def _wait(ctx, timeout=90.0) -> dict:
@@ -38,30 +50,62 @@ def _wait(ctx, timeout=90.0) -> dict:
     raise AssertionError(f"job still running: {A.retrain_status(ctx)['line']}")
 
 
-def test_tiny_retrain_registers_a_version_without_changing_the_active_one(ctx) -> None:
+def test_tiny_retrain_registers_a_version_without_changing_the_active_one(isolated) -> None:
+    ctx = isolated
     shipped = ctx.registry.shipped.read_bytes()
     out = A.retrain(ctx, None, "admin", **TINY)
     with pytest.raises(gr.Error, match="still running"):  # one job at a time
         A.retrain(ctx, None, "admin", **TINY)
-    s = _wait(ctx)
+    s = _wait(ctx, timeout=180)
     assert s["state"] == "succeeded", s["line"]
     job = s["job"]
     assert job["id"] == out["job"] and job["progress"]["step"] >= 1
     assert job["progress"]["loss"] is not None and job["progress"]["epoch"] == 1
     res = job["result"]
     assert res["version"] == 2 and res["parent"] == 1
-    for where in ("generated", "corrections"):
-        assert set(res["metrics"][where]) == {"old", "new"}
-        assert 0 <= res["metrics"][where]["new"]["valid_rate"] <= 1
-    assert {r[0] for r in s["comparison"]} == {"generated", "corrections"}
+    reg, cor = res["comparison"]["regression"], res["comparison"]["corrections"]
+    assert reg["n"] == 1000 and cor["n"] == 1  # the fixed set, and the 1 of 3 held out
+    for pair in (reg, cor):
+        assert 0 <= pair["only_old"] + pair["only_new"] <= pair["n"] and 0 < pair["p"] <= 1
+    assert res["decision"]["reason"] and isinstance(res["decision"]["promote"], bool)
+    assert [r[0] for r in s["comparison"]] == ["regression", "corrections"]
+    assert s["comparison"][0][1] == 1000
     assert ctx.registry.active_id() == 1 and ctx.registry.engine.version == 1
     v2 = ctx.registry.get(2)
-    assert v2.parent == 1 and v2.data["corrections_heldout"] and v2.metrics == res["metrics"]
+    assert v2.parent == 1 and v2.data["corrections_heldout"] and v2.metrics["decision"]
     assert ctx.registry.shipped.read_bytes() == shipped  # version 1 never overwritten
-    A.promote(ctx, None, "admin", 2)
+    scores = sorted(p.name for p in (ctx.store.data_dir / "scores").glob("*.json"))
+    assert len(scores) == 2 and scores[0].startswith("v1_") and scores[1].startswith("v2_")
+    A.promote(ctx, None, "admin", 2, confirm=True)
     assert H.predict(ctx, EXAMPLE_VIEWS[:2])["result"]["model_version"] == 2
     rows = A.versions_table(ctx)
     assert [r[0] for r in rows] == [1, 2] and rows[1][1] == "yes"
+
+
+def test_an_identical_job_warns_first_and_runs_when_asked_again(ctx) -> None:
+    A.retrain(ctx, None, "admin", **TINY)
+    assert _wait(ctx)["state"] == "succeeded"
+    with pytest.raises(gr.Error, match="already trained version 2"):
+        A.retrain(ctx, None, "admin", **TINY)
+    A.retrain(ctx, None, "admin", **{**TINY, "lr": 2e-3})  # other settings: no warning
+    assert _wait(ctx)["state"] == "succeeded"
+    A.retrain(ctx, None, "admin", **TINY, again=True)
+    assert _wait(ctx)["state"] == "succeeded"
+    assert [v.id for v in ctx.registry.all()] == [1, 2, 3, 4]
+
+
+def test_promoting_a_significantly_worse_version_needs_a_confirmation(ctx) -> None:
+    A.retrain(ctx, None, "admin", **TINY)
+    assert _wait(ctx)["state"] == "succeeded"
+    with ctx.store.transaction() as con:  # as a job records a version that forgot
+        con.execute("UPDATE versions SET metrics = ? WHERE id = 2", (json.dumps({
+            "decision": {"promote": False, "needs_confirm": True,
+                         "reason": "regression set: 0.970 -> 0.900"}}),))
+    with pytest.raises(gr.Error, match="significantly worse .*promote anyway"):
+        A.promote(ctx, None, "admin", 2)
+    assert ctx.registry.active_id() == 1
+    assert "now answering" in A.promote(ctx, None, "admin", 2, confirm=True)
+    assert ctx.registry.active_id() == 2
 
 
 def test_failed_job_says_why_and_leaves_the_model(ctx, monkeypatch) -> None:

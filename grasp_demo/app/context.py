@@ -75,11 +75,13 @@ class AppContext:
     def create(cls, data_dir: str | os.PathLike = "data",
                weights: str | os.PathLike = DEFAULT_WEIGHTS,
                users: dict[str, User] | None = None,
-               examples_dir: str | os.PathLike = EXAMPLES_DIR) -> "AppContext":
+               examples_dir: str | os.PathLike = EXAMPLES_DIR,
+               isolate_jobs: bool = True) -> "AppContext":
         store = Store(data_dir)
         registry = Registry(store, weights)
-        return cls(store=store, registry=registry, retrainer=Retrainer(store, registry),
-                   users=users, examples_dir=Path(examples_dir))
+        return cls(store=store, registry=registry,
+                   retrainer=Retrainer(store, registry, isolate_jobs), users=users,
+                   examples_dir=Path(examples_dir))
 
     @property
     def auth_on(self) -> bool:

@@ -1,31 +1,33 @@
 """Retraining from the app: one background job at a time, its state kept in SQLite.
 
-The job fine-tunes a copy of the active model on the saved corrections mixed with freshly generated
-scenes (so it does not forget) with the training code's own entry point, ``trainer.fine_tune``
-(``fit`` -> ``train_one_epoch``, the project's one optimizer-step path). It then scores the old and the new model on held-out
-generated scenes and held-out corrections and registers the new weights as a version. It never
-touches the active model: only a promotion does. A job whose server died is marked failed when the
-next server starts, so a page reload always shows the truth.
+The job fine-tunes a copy of the active model on the saved corrections and pairs old and new
+answers scene by scene on a fixed regression set and on the held-out corrections, through the
+training package's one entry point, ``training.retrain.run``. That runs in a subprocess with one
+thread (``isolate``), so predictions keep the other core and a cancelled job is terminated. The
+job registers the new weights as a version with its evidence and a recommendation; only a
+promotion changes the active model. A job whose server died is marked failed when the next server
+starts, so a page reload always shows the truth.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+import multiprocessing
 import os
 import socket
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from ..checkpoint import load_checkpoint
-from ..training.evaluate import evaluate
-from ..model.batch import SceneSet
-from ..spec import seq_key
-from ..training.fine_tune import fine_tune
+from ..training.fine_tune import FineTuneOptions
+from ..training.regression import REGRESSION_N, Paired, cached_right
+from ..training.retrain import RetrainSpec, child_main, run
 from . import corrections as C
 from .images import common_size
+from .promotion import decide
 from .store import Store, StoreError
 from .versions import Registry
 
@@ -40,24 +42,35 @@ class Cancelled(Exception):
 
 @dataclass
 class RetrainParams:
-    """What a retraining job does; small defaults fit a laptop CPU in about a minute."""
+    """What a retraining job does: the fine-tune recipe (its defaults are the recipe's) and how
+    the corrections are split and judged."""
 
-    epochs: int = 2
-    batch_size: int = 16
-    lr: float = 3e-4
-    n_generated: int = 96          # generated scenes mixed in so the model does not forget
-    n_eval: int = 48               # held-out generated scenes for the before/after comparison
+    tune: FineTuneOptions = field(default_factory=FineTuneOptions)
     holdout_every: int = 5         # every k-th correction is held out for evaluation
     accepted_only: bool = False    # train only on corrections a reviewer accepted
-    budget_s: float | None = 600.0
-    seed: int = 0
+    regression_n: int = REGRESSION_N
+
+    @classmethod
+    def of_form(cls, epochs=None, n_generated=None, lr=None, accepted_only=False,
+                **tune) -> "RetrainParams":
+        """The admin form's fields; a blank field keeps the recipe's default."""
+        given = {"epochs": epochs, "n_replay": n_generated, "lr": lr, **tune}
+        opts = replace(FineTuneOptions(), **{k: v for k, v in given.items()
+                                             if v not in (None, "")})
+        return cls(tune=opts, accepted_only=bool(accepted_only))
 
     def check(self) -> "RetrainParams":
-        if not 1 <= self.epochs <= 100 or self.batch_size < 1 or not 0 < self.lr < 1:
-            raise ValueError("retraining needs 1..100 epochs, batch size >= 1 and 0 < lr < 1")
-        if self.n_generated < 0 or self.n_eval < 1 or self.holdout_every < 2:
-            raise ValueError("n_generated >= 0, n_eval >= 1 and holdout_every >= 2 are required")
+        self.tune.check()
+        if self.holdout_every < 2 or self.regression_n < 1:
+            raise ValueError("holdout_every >= 2 and regression_n >= 1 are required")
         return self
+
+
+def fingerprint(parent: int, params: RetrainParams, items) -> str:
+    """What makes two jobs the same: parent, settings and the corrections with their labels."""
+    body = json.dumps([parent, asdict(params), [(i, " ".join(t)) for _, t, i in items]],
+                      sort_keys=True, default=str)
+    return hashlib.sha256(body.encode()).hexdigest()
 
 
 def _clean(obj):
@@ -115,31 +128,49 @@ def _discard(path: Path | None) -> None:
 
 
 class Retrainer:
-    """Starts, runs and cancels retraining jobs for one app."""
+    """Starts, runs and cancels retraining jobs for one app.
 
-    def __init__(self, store: Store, registry: Registry) -> None:
-        self.store, self.registry = store, registry
+    ``isolate``: run the work in a subprocess of one thread (the app's default); False runs it
+    in the job's thread, which tests use to reach inside it.
+    """
+
+    def __init__(self, store: Store, registry: Registry, isolate: bool = True) -> None:
+        self.store, self.registry, self.isolate = store, registry, isolate
         self._thread: threading.Thread | None = None
         recover(store)
 
-    def start(self, user: str, params: RetrainParams) -> int:
-        """Queue a job and start its thread; refuses while another job is live."""
+    def start(self, user: str, params: RetrainParams, again: bool = False) -> int:
+        """Queue a job and start its thread; refuses while another job is live, and (unless
+        ``again``) when a finished job already did exactly this."""
         params.check()
         items = C.training_items(self.store, params.accepted_only)
         if len(items) < 2:
             which = "accepted " if params.accepted_only else ""
             raise StoreError(f"retraining needs at least 2 {which}corrections; there are "
                              f"{len(items)}. Save (or accept) more corrections first")
+        parent = self.registry.active_id()
+        fp = fingerprint(parent, params, items)
         with self.store.transaction() as con:
             live = con.execute("SELECT id FROM jobs WHERE state IN (?, ?, ?)", LIVE).fetchone()
             if live is not None:
                 raise StoreError(f"retraining job {live['id']} is still running; wait for it to "
                                  "finish (or cancel it) before starting another")
+            if not again:
+                for r in con.execute("SELECT id, params, result FROM jobs WHERE state = "
+                                     "'succeeded' ORDER BY id DESC").fetchall():
+                    if json.loads(r["params"]).get("fingerprint") == fp:
+                        vid = json.loads(r["result"]).get("version")
+                        raise StoreError(
+                            f"job {r['id']} already trained version {vid} from the same model, "
+                            "settings and corrections; the same job would give the same model. "
+                            "Tick 'run again anyway' to start it all the same")
             cur = con.execute("INSERT INTO jobs (created, started_by, state, params, owner, "
                               "heartbeat) VALUES (?, ?, 'queued', ?, ?, ?)",
-                              (time.time(), user, json.dumps(asdict(params)), OWNER, time.time()))
+                              (time.time(), user,
+                               json.dumps({**asdict(params), "fingerprint": fp, "parent": parent},
+                                          default=str), OWNER, time.time()))
             job_id = int(cur.lastrowid)
-        self._thread = threading.Thread(target=self._run, args=(job_id, params, items),
+        self._thread = threading.Thread(target=self._run, args=(job_id, parent, params, items),
                                         name=f"retrain-{job_id}", daemon=True)
         self._thread.start()
         return job_id
@@ -155,16 +186,15 @@ class Retrainer:
 
     # ------------------------------------------------------------------ the job itself
 
-    def _run(self, job_id: int, params: RetrainParams, items) -> None:
+    def _run(self, job_id: int, parent: int, params: RetrainParams, items) -> None:
         out: Path | None = None
         try:
             _update(self.store, job_id, state="running", message="preparing data")
-            parent = self.registry.active_id()
             _, out = self.registry.new_path()  # removed below unless the job succeeds
             result = self._train(job_id, parent, params, items, out)
             _update(self.store, job_id, state="succeeded", finished=time.time(), result=result,
-                    message=f"new model registered as version {result['version']}; promote it "
-                            "to use it")
+                    message=f"new model registered as version {result['version']}: "
+                            f"{result['decision']['reason']}")
         except Cancelled:
             _discard(out)  # before the final state: whoever sees it finished sees it clean
             _update(self.store, job_id, state="cancelled", finished=time.time(),
@@ -174,51 +204,97 @@ class Retrainer:
             _update(self.store, job_id, state="failed", finished=time.time(),
                     message=f"{type(exc).__name__}: {exc}; the active model was not changed")
 
-    def _progress(self, job_id: int, steps_per_epoch: int, params: RetrainParams):
+    def _on_progress(self, job_id: int, params: RetrainParams):
+        """Progress from the work (steps, then the evaluation) into the job row; raises
+        Cancelled once an admin asked to stop."""
         last = [0.0]
 
         def callback(info: dict) -> None:
-            step = int(info["step"])
-            if time.time() - last[0] >= 0.5 or step == info["total"]:
+            if info.get("phase") == "evaluating":
+                state = _update(self.store, job_id, message="scoring old and new model")
+            elif time.time() - last[0] >= 0.5 or info["step"] == info["total"]:
                 last[0] = time.time()
-                state = _update(self.store, job_id, progress={
-                    "epoch": (step - 1) // max(1, steps_per_epoch) + 1, "epochs": params.epochs,
-                    "step": step, "total": info["total"], "loss": info["loss"]},
-                    message="training")
-                if state == "cancelling":
-                    raise Cancelled()
+                state = _update(self.store, job_id, message="training", progress={
+                    "step": int(info["step"]), "total": info["total"], "loss": info["loss"],
+                    "epochs": params.tune.epochs,
+                    "epoch": min(params.tune.epochs, int(info["progress"] * params.tune.epochs)
+                                 + 1)})
+            else:
+                return
+            if state == "cancelling":
+                raise Cancelled()
         return callback
 
+    def _work(self, job_id: int, spec: RetrainSpec, params: RetrainParams) -> dict:
+        """``training.retrain.run``, here or in a one-thread subprocess fed through a pipe."""
+        progress = self._on_progress(job_id, params)
+        if not self.isolate:
+            return run(spec, progress)
+        ctx = multiprocessing.get_context("spawn")  # no fork of a threaded server
+        here, there = ctx.Pipe(duplex=False)
+        proc = ctx.Process(target=child_main, args=(there, spec), daemon=True,
+                           name=f"retrain-{job_id}")
+        proc.start()
+        there.close()
+        try:
+            while True:
+                if not here.poll(0.5):
+                    if _update(self.store, job_id) == "cancelling":  # heartbeat
+                        raise Cancelled()
+                    if not proc.is_alive() and not here.poll(0):
+                        raise RuntimeError(f"the retraining process ended (exit code "
+                                           f"{proc.exitcode}) without a result")
+                    continue
+                try:
+                    kind, body = here.recv()
+                except EOFError:
+                    raise RuntimeError(f"the retraining process ended (exit code "
+                                       f"{proc.exitcode}) without a result") from None
+                if kind == "progress":
+                    progress(body)
+                elif kind == "done":
+                    return body
+                else:
+                    raise RuntimeError(body)
+        finally:
+            if proc.is_alive():
+                proc.terminate()
+            proc.join(10)
+            here.close()
+
     def _train(self, job_id: int, parent: int, params: RetrainParams, items, out: Path) -> dict:
-        """Fine-tune with the training code's own entry point, then compare on held-out sets."""
+        """Fine-tune and score, then register the new weights with their evidence."""
         held = [it for i, it in enumerate(items) if i % params.holdout_every == 1]
         train = [it for i, it in enumerate(items) if i % params.holdout_every != 1]
-        source = self.registry.get(parent).path
-        spe = math.ceil((len(train) + params.n_generated) / params.batch_size)
+        spec = RetrainSpec(source=str(self.registry.get(parent).path), parent=parent,
+                           shipped=str(self.registry.shipped), out=str(out),
+                           cache_dir=str(self.store.data_dir / "scores"),
+                           train=[(common_size(g), toks) for g, toks, _ in train],
+                           held=[(common_size(g), toks) for g, toks, _ in held],
+                           options=params.tune, regression_n=params.regression_n,
+                           threads=1 if self.isolate else max(1, torch_threads()))
         _update(self.store, job_id, message="training", progress={
-            "epoch": 1, "epochs": params.epochs, "step": 0, "total": params.epochs * spe,
-            "loss": None})
-        path, ft = fine_tune(source, [(common_size(g), toks) for g, toks, _ in train], out=out,
-                             n_generated=params.n_generated, n_val=params.n_eval,
-                             seed=params.seed + 7001, epochs=params.epochs, lr=params.lr,
-                             batch_size=params.batch_size, budget_s=params.budget_s,
-                             progress=self._progress(job_id, spe, params))
-        _update(self.store, job_id, message="evaluating old and new model")
-        metrics = {"generated": {"old": ft["before"], "new": ft["after"]}}
-        if held:
-            old, new = load_checkpoint(source), load_checkpoint(path)
-            held_set = SceneSet.from_items(
-                [(common_size(g), toks, {seq_key(toks): 1.0}) for g, toks, _ in held],
-                int(old.config.image_size))
-            # as the app answers them: with mirror averaging (Predictor's default)
-            metrics["corrections"] = {"old": evaluate(old.model, held_set, mirror=True),
-                                      "new": evaluate(new.model, held_set, mirror=True)}
-        metrics = _clean(metrics)
+            "epoch": 1, "epochs": params.tune.epochs, "step": 0, "total": None, "loss": None})
+        r = self._work(job_id, spec, params)
+        pairs = {k: Paired(**v) for k, v in r["pairs"].items()}
+        decision = decide(pairs["regression"], pairs.get("corrections"))
+        comparison = {k: asdict(v) for k, v in pairs.items()}
+        metrics = {k: {"old": {"valid_rate": v.old_valid}, "new": {"valid_rate": v.new_valid},
+                       "n": v.n} for k, v in pairs.items()}
         recipe = {"corrections_train": [i for *_, i in train],
-                  "corrections_heldout": [i for *_, i in held], "generated": params.n_generated,
-                  "eval": params.n_eval, "seed": params.seed + 7001,
-                  "accepted_only": params.accepted_only}
-        vid = self.registry.register(Path(path), parent=parent, data=recipe, metrics=metrics,
+                  "corrections_heldout": [i for *_, i in held], "regression": r["regression_key"],
+                  "tune": asdict(params.tune), "accepted_only": params.accepted_only}
+        vid = self.registry.register(Path(r["path"]), parent=parent, data=recipe,
+                                     metrics={**metrics, "comparison": comparison,
+                                              "decision": decision.to_dict()},
                                      note=f"retrained by job {job_id}")
-        return {"version": vid, "parent": parent, "metrics": metrics, "steps": ft.get("steps"),
-                "elapsed_s": ft.get("elapsed_s")}
+        cached_right(self.store.data_dir / "scores", vid, r["regression_key"],
+                     lambda: [bool(x) for x in r["new_regression_right"]])
+        return {"version": vid, "parent": parent, "metrics": metrics, "comparison": comparison,
+                "decision": decision.to_dict(), "steps": r.get("steps"),
+                "elapsed_s": r.get("elapsed_s")}
+
+
+def torch_threads() -> int:
+    import torch
+    return torch.get_num_threads()

@@ -1,0 +1,106 @@
+"""Scene-by-scene evidence for replacing a model by a retrained one.
+
+Two sets decide, both scored as the app answers (beam 3, mirror averaging):
+
+- the **regression set**: a fixed set of generated scenes drawn like the shipped weights' own
+  training recipe (its families, balanced, margins, jittered cameras), so forgetting shows. Each
+  version's answers on it are scored once and cached in ``<data dir>/scores/``;
+- the **held-out corrections**: the corrections the job did not train on, where the gain shows.
+
+For each set the old and new answers are paired scene by scene: the scenes right only by the old
+model, only by the new, and McNemar's exact sign test of that split (``metrics.paired_counts``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..checkpoint import read_checkpoint
+from ..metrics import answered_right, paired_counts
+from ..model.batch import SceneSet
+
+REGRESSION_N = 1000
+REGRESSION_SEED = 40_001   # no README test set, no benchmark uses it
+SIGNIFICANT_P = 0.05
+
+
+@dataclass(frozen=True)
+class RegressionRecipe:
+    """How the regression set is drawn; its ``key`` names the cached scores."""
+
+    families: tuple[str, ...] | None
+    n: int = REGRESSION_N
+    seed: int = REGRESSION_SEED
+    n_views: int = 6
+
+    @classmethod
+    def of_shipped(cls, shipped: str | os.PathLike) -> "RegressionRecipe":
+        """The shipped weights' training families (all families when it does not say)."""
+        recipe = read_checkpoint(shipped).get("data_recipe") or {}
+        fams = recipe.get("families")
+        return cls(families=tuple(fams) if fams else None, n_views=int(recipe.get("n_views", 6)))
+
+    @property
+    def key(self) -> str:
+        fam = "all" if not self.families else "-".join(self.families)
+        return f"regression_n{self.n}_s{self.seed}_v{self.n_views}_{fam}"
+
+    def scenes(self, size: int, workers: int = 1) -> SceneSet:
+        from ..data.scenes import generated_scene_set
+        return generated_scene_set(self.n, self.seed, size=size, n_views=self.n_views,
+                                   families=self.families, jitter=True, margins=True,
+                                   balanced=True, workers=workers, progress=False)
+
+
+def right_answers(model, scenes: SceneSet) -> list[bool]:
+    """Which scenes the model answers with a valid sequence, as the app answers (beam 3, mirror)."""
+    from ..training.evaluate import predict_scenes
+    preds = predict_scenes(model, scenes, beam=3, mirror=True).preds
+    return answered_right(preds, scenes.valids)
+
+
+def cached_right(cache_dir: Path, version: int, set_key: str, compute) -> list[bool]:
+    """A version's right/wrong vector on a fixed set, computed once (``compute()``) and cached."""
+    path = Path(cache_dir) / f"v{int(version)}_{set_key}.json"
+    if path.is_file():
+        try:
+            return [bool(x) for x in json.loads(path.read_text())["right"]]
+        except (OSError, ValueError, KeyError):
+            pass  # a damaged cache is recomputed
+    right = compute()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"version": int(version), "set": set_key,
+                               "right": [int(r) for r in right]}))
+    os.replace(tmp, path)
+    return right
+
+
+@dataclass(frozen=True)
+class Paired:
+    """Old against new on one set, scene by scene."""
+
+    n: int
+    old_valid: float
+    new_valid: float
+    only_old: int
+    only_new: int
+    p: float
+
+    @classmethod
+    def of(cls, old: list[bool], new: list[bool]) -> "Paired":
+        c = paired_counts(old, new)
+        n = len(old)
+        return cls(n=n, old_valid=sum(old) / max(1, n), new_valid=sum(new) / max(1, n),
+                   only_old=c["only_a"], only_new=c["only_b"], p=c["sign_p"])
+
+    @property
+    def significantly_worse(self) -> bool:
+        return self.only_old > self.only_new and self.p < SIGNIFICANT_P
+
+    @property
+    def significantly_better(self) -> bool:
+        return self.only_new > self.only_old and self.p < SIGNIFICANT_P

@@ -1,0 +1,67 @@
+"""The promote recommendation: scene-by-scene pairs, the sign test, and the cached scores."""
+
+from __future__ import annotations
+
+from grasp_demo.app.promotion import MAX_LOSS, decide
+from grasp_demo.training.regression import Paired, RegressionRecipe, cached_right
+
+
+def _pair(n: int, both: int, only_old: int, only_new: int) -> Paired:
+    old = [True] * both + [True] * only_old + [False] * only_new
+    new = [True] * both + [False] * only_old + [True] * only_new
+    pad = n - len(old)
+    return Paired.of(old + [False] * pad, new + [False] * pad)
+
+
+def test_pairs_count_the_scenes_right_by_one_model_only() -> None:
+    p = _pair(1000, 950, 3, 12)
+    assert (p.n, p.only_old, p.only_new) == (1000, 3, 12)
+    assert p.old_valid == 0.953 and p.new_valid == 0.962
+    assert 0.03 < p.p < 0.04  # exact two-sided sign test of 3 against 12
+    assert p.significantly_better and not p.significantly_worse
+
+
+def test_a_version_that_forgets_is_not_recommended_and_needs_a_confirmation() -> None:
+    d = decide(_pair(1000, 900, 40, 5), _pair(20, 5, 0, 10))
+    assert not d.promote and d.needs_confirm and "significantly worse" in d.reason
+    assert "40 only by the old" in d.reason and "1000 scenes" in d.reason
+
+
+def test_a_loss_above_the_bound_is_not_recommended_even_when_not_significant() -> None:
+    reg = _pair(1000, 900, 9, 2)  # 0.007 lost; 9 against 2 is p = 0.065
+    assert not reg.significantly_worse and reg.old_valid - reg.new_valid > MAX_LOSS
+    d = decide(reg, _pair(20, 5, 0, 10))
+    assert not d.promote and not d.needs_confirm and "loses 0.007" in d.reason
+
+
+def test_no_gain_on_the_held_out_corrections_is_not_recommended() -> None:
+    d = decide(_pair(1000, 950, 2, 2), _pair(20, 10, 2, 2))
+    assert not d.promote and not d.needs_confirm and "no gain" in d.reason
+    assert not decide(_pair(1000, 950, 2, 2), None).promote
+
+
+def test_a_gain_without_forgetting_is_recommended() -> None:
+    d = decide(_pair(1000, 950, 2, 3), _pair(20, 8, 0, 8))
+    assert d.promote and not d.needs_confirm and "significantly better" in d.reason
+
+
+def test_scores_are_computed_once_per_version_and_set(tmp_path) -> None:
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return [True, False, True]
+    assert cached_right(tmp_path, 3, "k", compute) == [True, False, True]
+    assert cached_right(tmp_path, 3, "k", compute) == [True, False, True]
+    assert len(calls) == 1
+    cached_right(tmp_path, 4, "k", compute)  # another version is scored anew
+    assert len(calls) == 2
+    (tmp_path / "v3_k.json").write_text("{not json")  # a damaged cache is recomputed
+    assert cached_right(tmp_path, 3, "k", compute) == [True, False, True] and len(calls) == 3
+
+
+def test_the_regression_set_follows_the_shipped_recipe() -> None:
+    from grasp_demo.checkpoint import DEFAULT_WEIGHTS
+    r = RegressionRecipe.of_shipped(DEFAULT_WEIGHTS)
+    assert r.n >= 1000 and "box" in r.families and "cup" not in r.families  # held-out family
+    assert r.key == RegressionRecipe.of_shipped(DEFAULT_WEIGHTS).key
