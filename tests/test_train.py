@@ -269,15 +269,17 @@ def test_lr_schedule_and_time_progress():
 
 
 def test_fine_tune_on_corrections(trained, tmp_path):
-    from grasp_demo.training.fine_tune import fine_tune
+    from grasp_demo.training.fine_tune import FineTuneOptions, fine_tune
     from model_support import synthetic_scenes
     scenes = synthetic_scenes(4)
     examples = [(scenes.views[i].numpy(), scenes.labels[i]) for i in range(4)]
     seen = []
-    path, metrics = fine_tune(trained, examples, out=tmp_path / "ft.pt", n_generated=8,
-                              n_val=4, epochs=1, batch_size=4, progress=seen.append)
+    options = FineTuneOptions(n_replay=8, n_val=4, epochs=1, batch_size=4)
+    path, metrics = fine_tune(trained, examples, out=tmp_path / "ft.pt", options=options,
+                              progress=seen.append)
     assert path.is_file() and seen and seen[-1]["step"] == seen[-1]["total"]
-    assert set(metrics) >= {"before", "after", "examples_exact"}
+    assert set(metrics) >= {"before", "after", "examples_exact", "steps", "elapsed_s"}
+    assert metrics["steps"] == 3  # (4 corrections + 8 replay scenes) / batch 4, one epoch
     assert load_checkpoint(path).data_recipe["source"] == "fine_tune"
     assert load_checkpoint(path).config == load_checkpoint(trained).config
 

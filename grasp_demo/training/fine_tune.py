@@ -1,59 +1,169 @@
-"""Fine-tuning a checkpoint on a few labelled scenes: what the app's retraining calls."""
+"""Fine-tuning a checkpoint on a few labelled scenes: what the app's retraining calls.
+
+The recipe (``FineTuneOptions``' defaults) and the experiments that chose it are in
+docs/fine_tuning.md.
+"""
 
 from __future__ import annotations
 
 import os
 from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import torch
 
+from ..model import AugmentConfig
 from ..model.batch import SceneSet
-from .evaluate import evaluate
-from .loop import FitOptions, fit, fit_markov
+from .evaluate import evaluate, predict_scenes
+from .loop import KEEPS, FitOptions, fit, fit_markov
+
+REPLAYS = ("parent", "plain")  # replay drawn like the parent's training data, or any family plain
+# The most a correction's views may be perturbed while its label stays exact (spec §3): noise of
+# sigma 0.03, blur of 1 px, and a zoom within what the camera distance jitter (R 0.60 +- 0.05)
+# gives. Mirroring is exact (a mirrored scene has the same w, l, h, e, g: ``augment.geometric``).
+SPEC_NOISE, SPEC_BLUR, SPEC_SCALE = 0.03, 1.0, 0.05 / 0.60
+
+
+def beyond_spec(augment: AugmentConfig | None) -> list[str]:
+    """The ranges of ``augment`` that could take a view outside spec §3's bounds (none: [])."""
+    if augment is None:
+        return []
+    limits = {"noise": SPEC_NOISE, "blur": SPEC_BLUR, "scale": SPEC_SCALE}
+    return [f"{k} {getattr(augment, k)} > {v:.3g}" for k, v in limits.items()
+            if getattr(augment, k) > v]
+
+
+def _augment() -> AugmentConfig:
+    """The corrections' and replay's augmentation: the shipped training's (mirror, faint noise,
+    a small zoom and shift, mild photometric changes), within ``SPEC_*``."""
+    return AugmentConfig(brightness=0.25, contrast=0.1, gamma=0.1, noise=0.01, blur=0.0,
+                         shift=0.03, scale=0.02, hflip=0.5)
+
+
+@dataclass
+class FineTuneOptions:
+    """Every knob of a fine-tune, its default the recipe docs/fine_tuning.md measured."""
+
+    epochs: int = 2                # passes over corrections x repeat + replay scenes
+    batch_size: int = 16
+    lr: float = 3e-4               # peak (after warm-up) of the cosine schedule
+    weight_decay: float = 0.0      # AdamW's decay towards zero (``pull`` is towards the parent)
+    repeat: int = 1                # copies of the corrections in each pass
+    n_replay: int = 96             # generated scenes mixed in, so the model keeps what it knew
+    replay: str = "parent"         # how they are drawn: REPLAYS
+    n_val: int = 48                # generated scenes (margins applied) scored before and after
+    freeze_bn: bool = False        # BatchNorm running statistics stay the parent's
+    pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
+    ema: float = 0.0               # decay of a moving average of the weights (0: off)
+    keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
+    augment: AugmentConfig | None = field(default_factory=_augment)
+    seed: int = 0
+    budget_s: float | None = 600.0  # wall-clock budget of the training loop
+    workers: int = 1               # processes generating the replay scenes
+
+    def check(self) -> "FineTuneOptions":
+        """Raise ValueError, with a message a user can act on, for a knob out of bounds."""
+        if not 1 <= self.epochs <= 100 or self.batch_size < 1 or not 0 < self.lr < 1:
+            raise ValueError("fine-tuning needs 1..100 epochs, batch size >= 1 and 0 < lr < 1")
+        if self.repeat < 1 or self.n_replay < 0 or self.n_val < 1 or self.workers < 1:
+            raise ValueError("fine-tuning needs repeat >= 1, n_replay >= 0, n_val >= 1 and "
+                             "workers >= 1")
+        if self.replay not in REPLAYS or self.keep not in KEEPS:
+            raise ValueError(f"replay must be one of {REPLAYS} and keep one of {KEEPS}")
+        if self.pull < 0 or self.weight_decay < 0 or not 0 <= self.ema < 1:
+            raise ValueError("pull and weight_decay must be >= 0, and ema from 0 to below 1")
+        return self
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["augment"] = self.augment.to_dict() if self.augment is not None else None
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FineTuneOptions":
+        """The options of ``to_dict`` (unknown keys refused, missing ones at their defaults)."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown fine-tuning option(s) {', '.join(sorted(unknown))}; "
+                             f"known: {', '.join(sorted(known))}")
+        d = dict(d)
+        if isinstance(d.get("augment"), dict):
+            d["augment"] = AugmentConfig(**d["augment"])
+        return cls(**d)
+
+
+# The recipe's keys that ``generated_scene_set`` draws with (a train command's data recipe).
+_DRAW_KEYS = ("families", "jitter", "balanced", "margins", "near", "near_band", "near_strategies")
+
+
+def replay_recipe(parent_recipe: dict, replay: str) -> dict:
+    """How the replay scenes are drawn: like the generated data the parent was trained on (a
+    fine-tuned parent passes on its own parent's), or any family with no balance ("plain", or a
+    parent trained on a dataset folder, whose recipe is unknown)."""
+    if replay == "parent":
+        source = parent_recipe.get("replay", parent_recipe)
+        if source.get("source") == "generate":
+            return {"source": "generate", **{k: source[k] for k in _DRAW_KEYS if k in source},
+                    "hard_share": source.get("hard_appearance_share",
+                                             source.get("hard_share", 0.0))}
+    return {"source": "generate"}
+
+
+def _draw(recipe: dict, n: int, seed: int, size: int, workers: int, **over) -> SceneSet:
+    from ..data.scenes import generated_scene_set
+    kw = {k: v for k, v in recipe.items() if k != "source"}
+    kw.update(over)
+    return generated_scene_set(n, seed, size=size, workers=workers, progress=False, **kw)
 
 
 def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[str]]], *,
-              out: str | os.PathLike, n_generated: int = 200, n_val: int = 100, seed: int = 0,
-              epochs: int = 3, lr: float = 3e-4, batch_size: int = 16, repeat: int = 1,
-              budget_s: float | None = None, progress: Callable[[dict], None] | None = None,
-              workers: int = 1) -> tuple[Path, dict]:
-    """Fine-tune a checkpoint on (views (V, H, W) uint8, label tokens) pairs plus generated scenes.
+              out: str | os.PathLike, options: FineTuneOptions = FineTuneOptions(),
+              progress: Callable[[dict], None] | None = None) -> tuple[Path, dict]:
+    """Fine-tune a checkpoint on (views (V, H, W) uint8, label tokens) pairs plus replay scenes.
 
-    What the app's retraining can call: the corrections are repeated ``repeat`` times and mixed
-    with ``n_generated`` fresh scenes (so the model keeps what it knew); ``n_val`` generated scenes
-    (margins applied) measure the model before and after. ``progress`` gets {"step", "total",
-    "progress", "loss", "val"} after every step. Returns the new checkpoint's path and
-    {"before", "after", "examples_exact", "steps", "elapsed_s"}.
+    The corrections (``options.repeat`` copies) are mixed with ``options.n_replay`` generated
+    scenes drawn as ``options.replay`` says, and trained on with ``fit`` (the project's one
+    optimizer-step path). ``options.n_val`` generated scenes (margins applied) score the model
+    before and after. ``progress`` gets {"step", "total", "progress", "loss", "val"} after every
+    step. Returns the new checkpoint's path and {"before", "after", "examples_exact", "steps",
+    "elapsed_s", "options"}.
     """
     from ..checkpoint import load_checkpoint, save_checkpoint
-    from ..data.scenes import generated_scene_set
 
+    o = options.check()
+    if not examples:
+        raise ValueError("fine-tuning needs at least one labelled example")
     base, new = load_checkpoint(checkpoint), load_checkpoint(checkpoint)
     size = base.config.image_size
-    own = SceneSet.from_items([(v, list(lab), None) for v, lab in examples] * max(1, repeat), size)
+    own = SceneSet.from_items([(v, list(lab), None) for v, lab in examples] * o.repeat, size)
+    recipe = replay_recipe(base.data_recipe, o.replay)
     parts = [own]
-    if n_generated > 0:
-        parts.append(generated_scene_set(n_generated, seed, size=size, workers=workers,
-                                         progress=False))
+    if o.n_replay > 0:
+        parts.append(_draw(recipe, o.n_replay, o.seed, size, o.workers))
     train = _concat(parts)
-    val = generated_scene_set(n_val, seed + 1, size=size, margins=True, workers=workers,
-                              progress=False)
-    opts = FitOptions(epochs=epochs, batch_size=batch_size, lr=lr, seed=seed, eval_every=0,
-                      patience=10_000, budget_s=budget_s, progress_bar=False, callback=progress)
-    result = fit(new.model, train, val, opts)
+    val = _draw(recipe, o.n_val, o.seed + 1, size, o.workers, margins=True, near=0.0)
+    fit_opts = FitOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr,
+                          weight_decay=o.weight_decay, seed=o.seed, eval_every=0,
+                          patience=10_000, keep=o.keep, budget_s=o.budget_s, augment=o.augment,
+                          ema=o.ema, freeze_bn=o.freeze_bn, pull=o.pull, progress_bar=False,
+                          callback=progress)
+    result = fit(new.model, train, val, fit_opts)
     new.model.eval()
     exact = SceneSet.from_items([(v, list(lab), None) for v, lab in examples], size)
-    from .evaluate import predict_scenes
     preds = predict_scenes(new.model, exact, mirror=True).preds  # as the app will answer them
-    metrics = {"before": evaluate(base.model, val), "after": result["best"],
+    metrics = {"before": evaluate(base.model, val), "after": result["kept"],
                "examples_exact": sum(p == lab for p, lab in zip(preds, exact.labels)) / len(preds),
-               "steps": result["steps"], "elapsed_s": result["elapsed_s"]}
-    recipe = {"source": "fine_tune", "parent": str(checkpoint), "examples": len(examples),
-              "repeat": repeat, "generated": n_generated, "seed": seed}
+               "steps": result["steps"], "elapsed_s": result["elapsed_s"],
+               "options": o.to_dict()}
+    data_recipe = {"source": "fine_tune", "parent": str(checkpoint), "examples": len(examples),
+                   "replay": recipe, "options": o.to_dict()}
     markov = base.raw.get("markov") or fit_markov(train).to_dict()
-    path = save_checkpoint(out, new.model, metrics=metrics, data_recipe=recipe,
-                           extra={"markov": markov, "parent": str(checkpoint)})
+    extra = {"markov": markov, "parent": str(checkpoint)}
+    if o.augment is not None:
+        extra["augment"] = o.augment.to_dict()
+    path = save_checkpoint(out, new.model, metrics=metrics, data_recipe=data_recipe, extra=extra)
     return path, metrics
 
 

@@ -134,7 +134,8 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
                     on_step: Callable[[TrainState, float], bool] | None = None,
                     clip: float = 5.0, precision: str = "fp32", by_stream: bool = True,
                     average_every: int = 0, schedule: str = "cosine",
-                    lr_floor: float = 0.02) -> dict:
+                    lr_floor: float = 0.02, freeze_bn: bool = False,
+                    anchor: list[torch.Tensor] | None = None, pull: float = 0.0) -> dict:
     """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
 
     ``on_step(state, loss)`` runs after every step (progress, evaluation, checkpoints, time
@@ -144,9 +145,18 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
     always (the benchmark compares the two). ``average_every`` K > 0 (local SGD, under torchrun
     with ``model`` not wrapped in DistributedDataParallel): every process steps on its own
     gradients, and the parameters are averaged over the processes after every K-th step.
+    ``freeze_bn`` keeps the BatchNorm layers in eval mode (their running statistics stay as
+    they were). ``anchor`` (one tensor per trainable parameter, in ``parameters()`` order) with
+    ``pull`` > 0 moves every parameter after each step towards its anchor by lr x ``pull`` of
+    the difference: L2-SP decoupled from the adaptive step, as AdamW decouples weight decay.
     Returns {"loss", "steps", "scenes", "stopped"}.
     """
     model.train()
+    if freeze_bn:
+        for m in model.modules():
+            if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+                m.eval()
+    trained = [p for p in model.parameters() if p.requires_grad] if anchor is not None else []
     g = torch.Generator().manual_seed(seed * 7919 + state.epoch * 31 + d.rank)
     net = getattr(model, "module", model)  # the GraspNet inside DistributedDataParallel
     by_stream = by_stream and augment is not None and streams_supported(
@@ -167,8 +177,9 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
             continue
         if streams is not None:
             streams = tuple(t.to(d.device) for t in streams)
+        step_lr = lr_at(state.progress, lr, floor=lr_floor, schedule=schedule)
         for group in optimizer.param_groups:
-            group["lr"] = lr_at(state.progress, lr, floor=lr_floor, schedule=schedule)
+            group["lr"] = step_lr
         with autocast(d.device, precision):
             _, loss = model(None if views is None else views.to(d.device), mask.to(d.device),
                             b.tokens.to(d.device), b.scene_index.to(d.device),
@@ -178,6 +189,10 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
         optimizer.step()
+        if pull > 0 and trained:
+            with torch.no_grad():
+                for p, p0 in zip(trained, anchor):
+                    p.add_(p0 - p, alpha=min(1.0, step_lr * pull))
         state.step += 1
         state.epoch_step += 1
         if average_every and state.step % average_every == 0:
@@ -222,6 +237,8 @@ class FitOptions:
     progress_bar: bool = True
     callback: Callable[[dict], None] | None = None  # gets {"step", "total", "loss", ...}
     local_sgd: int = 0             # under torchrun: steps between parameter averages (0: DDP)
+    freeze_bn: bool = False        # BatchNorm running statistics stay those the fit started with
+    pull: float = 0.0              # decoupled L2-SP towards the starting weights, per unit of lr
 
 
 def make_ema(net: torch.nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel:
@@ -368,6 +385,7 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     steps_per_epoch = len(epoch_order(len(train), 0, opts.seed, d, opts.batch_size))
     state = TrainState(total_steps=opts.epochs * steps_per_epoch, budget_s=opts.budget_s)
     resume_path = Path(resume_path) if resume_path else None
+    anchor = [p.detach().clone() for p in params] if opts.pull > 0 else None
 
     def save_resume() -> None:
         if resume_path is None:
@@ -392,7 +410,8 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
                             lr=opts.lr, seed=opts.seed, augment=opts.augment, d=d,
                             on_step=loop.on_step, precision=opts.precision,
                             average_every=local, schedule=opts.lr_schedule,
-                            lr_floor=opts.lr_floor)
+                            lr_floor=opts.lr_floor, freeze_bn=opts.freeze_bn, anchor=anchor,
+                            pull=opts.pull)
         stopped = r["stopped"]
         if not stopped:
             state.epoch, state.epoch_step = state.epoch + 1, 0
