@@ -20,9 +20,13 @@ PROG = "python -m grasp_demo"
 # Commands implemented in other modules: name -> (module, one-line help).
 LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("grasp_demo.commands.train", "train a grasp-strategy model on a dataset"),
-    "evaluate": ("grasp_demo.commands.evaluate", "score a trained model on a labelled dataset (§5 metrics)"),
+    "evaluate": ("grasp_demo.commands.evaluate",
+                 "score a trained model on a labelled dataset (§5 metrics)"),
     "predict": ("grasp_demo.commands.predict", "predict the grasp strategy for a scene's views"),
-    "compare": ("grasp_demo.commands.compare", "compare two models scene by scene (paired sign test)"),
+    "compare": ("grasp_demo.commands.compare",
+                "compare two models scene by scene (paired sign test)"),
+    "add-user": ("grasp_demo.commands.add_user",
+                 "add a user (hashed password) to the app's users file"),
 }
 
 

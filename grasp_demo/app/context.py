@@ -7,57 +7,20 @@ admin of their own machine.
 
 from __future__ import annotations
 
-import hmac
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..checkpoint import DEFAULT_WEIGHTS
+from .auth import (AuthFileError, LoginThrottle, LoginThrottled, User,  # noqa: F401
+                   login_client, read_auth_file, verify_password)
 from .jobs import Retrainer
 from .store import Store
 from .versions import Registry
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EXAMPLES_DIR = REPO_ROOT / "examples"
-ROLES = ("admin", "annotator")
 MAX_NAME = 64
-
-
-class AuthFileError(ValueError):
-    """An auth file that cannot be used; the message names the line."""
-
-
-@dataclass
-class User:
-    name: str
-    password: str
-    role: str = "annotator"
-
-    @property
-    def admin(self) -> bool:
-        return self.role == "admin"
-
-
-def read_auth_file(path: str | os.PathLike) -> dict[str, User]:
-    """``name:password[:role]`` per line (role admin or annotator; '#' starts a comment)."""
-    users: dict[str, User] = {}
-    text = Path(path).read_text(encoding="utf-8")
-    for n, line in enumerate(text.splitlines(), 1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        parts = line.split(":")
-        if len(parts) not in (2, 3) or not parts[0] or not parts[1]:
-            raise AuthFileError(f"{path}:{n}: expected name:password[:role]")
-        role = parts[2] if len(parts) == 3 else "annotator"
-        if role not in ROLES:
-            raise AuthFileError(f"{path}:{n}: role {role!r}; use one of {', '.join(ROLES)}")
-        users[parts[0]] = User(parts[0], parts[1], role)
-    if not users:
-        raise AuthFileError(f"{path}: no users")
-    if not any(u.admin for u in users.values()):
-        raise AuthFileError(f"{path}: no admin; mark at least one user with ':admin'")
-    return users
 
 
 @dataclass
@@ -70,6 +33,7 @@ class AppContext:
     users: dict[str, User] | None = None
     examples_dir: Path = EXAMPLES_DIR
     options: dict = field(default_factory=dict)
+    throttle: LoginThrottle = field(default_factory=LoginThrottle)
 
     @classmethod
     def create(cls, data_dir: str | os.PathLike = "data",
@@ -88,10 +52,21 @@ class AppContext:
         return self.users is not None
 
     def check_login(self, name: str, password: str) -> bool:
-        """Gradio's auth callback: constant-time password comparison."""
+        """Gradio's auth callback: refused while throttled (HTTP 429 with the reason), else a
+        constant-time check of the password (plain or scrypt-hashed)."""
+        client = login_client.get()
+        try:
+            self.throttle.check(name, client)
+        except LoginThrottled as exc:
+            from fastapi import HTTPException
+            raise HTTPException(status_code=429, detail=str(exc)) from None
         user = (self.users or {}).get(name)
-        return user is not None and hmac.compare_digest(user.password.encode(),
-                                                        str(password).encode())
+        ok = user is not None and verify_password(user.password, password)
+        if ok:
+            self.throttle.succeeded(name)
+        else:
+            self.throttle.failed(name, client)
+        return ok
 
     def identify(self, request, typed: str | None) -> tuple[str, bool]:
         """(name, is_admin) of the caller; raises ValueError saying what to do."""
