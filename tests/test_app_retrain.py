@@ -162,3 +162,15 @@ def test_cancelled_job_registers_nothing(ctx) -> None:
     s = _wait(ctx)
     assert s["state"] == "cancelled" and "not changed" in s["line"]
     assert [v.id for v in ctx.registry.all()] == [1] and ctx.registry.active_id() == 1
+
+
+def test_a_restart_removes_what_a_killed_job_left_and_keeps_registered_weights(ctx) -> None:
+    A.retrain(ctx, None, "admin", **TINY)
+    assert _wait(ctx)["state"] == "succeeded"
+    models = ctx.store.data_dir / "models"
+    kept = Path(ctx.registry.get(2).path)
+    (models / ".v003_1.pt.abcd.tmp").write_bytes(b"half a checkpoint")
+    (models / "v003_1.pt").write_bytes(kept.read_bytes())  # complete, never registered
+    fresh = AppContext.create(ctx.store.data_dir, ctx.registry.shipped)  # a restarted server
+    assert sorted(p.name for p in models.iterdir()) == [kept.name]
+    assert [v.id for v in fresh.registry.all()] == [1, 2]

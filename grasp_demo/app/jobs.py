@@ -137,7 +137,8 @@ class Retrainer:
     def __init__(self, store: Store, registry: Registry, isolate: bool = True) -> None:
         self.store, self.registry, self.isolate = store, registry, isolate
         self._thread: threading.Thread | None = None
-        recover(store)
+        recover(store)  # every job not of this server is dead now, so its files can go
+        registry.clean_leftovers()
 
     def start(self, user: str, params: RetrainParams, again: bool = False) -> int:
         """Queue a job and start its thread; refuses while another job is live, and (unless

@@ -94,6 +94,20 @@ class Registry:
 
     # ------------------------------------------------------------------ writing
 
+    def clean_leftovers(self) -> list[Path]:
+        """Remove what a killed job left in ``models/``: partial ``.tmp`` files and complete
+        weights no version points to. Call only when no job is live; returns what went."""
+        if not self.models_dir.is_dir():
+            return []
+        known = {Path(v.path).resolve() for v in self.all()}
+        gone = []
+        for f in self.models_dir.iterdir():
+            if f.is_file() and (f.suffix == ".tmp" or f.name.endswith(".pt.tmp") or
+                                (f.suffix == ".pt" and f.resolve() not in known)):
+                f.unlink(missing_ok=True)
+                gone.append(f)
+        return gone
+
     def new_path(self) -> tuple[int, Path]:
         """The id the next version will get and where its weights go (never the shipped file)."""
         rows = self.store.query("SELECT COALESCE(MAX(id), 0) + 1 AS n FROM versions")
