@@ -13,7 +13,7 @@ slower, which this benchmark shows too. With ``--fovea F --context-size C`` it a
 channels-last, that fovea model as trained by default (pseudo-colour the 128 px view, then resize
 it to C) against ``--resize-first`` (resize the gray view, then colour it), and ``--resize-first``
 with the augmentation made on what the streams read (``augment.augment_streams``, what training
-does since session 17) instead of on the whole views, all with the shipped command's augmentation
+does) instead of on the whole views, all with the shipped command's augmentation
 ranges, with the ratios; and with ``--middle M`` also ``--resize-first`` with a third stream on the
 centred M px crop, and with ``--patch`` the context stream's patchify stem (``--context-stem
 patch``) on the coloured view.

@@ -24,7 +24,7 @@ class AugmentConfig:
     noise: float = 0.04          # Gaussian noise with sigma ~ U(0, noise)
     blur: float = 1.3            # Gaussian blur with sigma ~ U(0, blur) px, half of the views
     shift: float = 0.03          # translate by up to this fraction of the size
-    scale: float = 0.06          # zoom by U(1 - s, 1 + s) (0.02 tried: docs/model.md)
+    scale: float = 0.06          # zoom by U(1 - s, 1 + s) (0.02 tried: docs/experiments.md)
     hflip: float = 0.0           # mirror a view left-right with this probability (see geometric)
     p_all_views: float = 0.5     # else keep a random number 1..min(V, max_views) of views
     max_views: int = 12          # the most views a random subset keeps (12: any number)

@@ -21,9 +21,9 @@ CFGS: dict[str, list[Union[str, int]]] = {
     "deep": ["S32", "M", 64, 64, "M", 128, 128, "M", 256, 256],
     "fine": ["S32", 32, "M", 64, 64, "M", 128, 128, "M", 256, 256],
     "tiny": ["S8", "M", 16, "M", 16],
-    # "compact" at three quarters and half of its widths (session 20), for trading width against
-    # steps: the fovea-and-context model trains x1.30 and x1.85 as fast on one thread (x1.54 for
-    # the half width on two; docs/model.md, "Recipe search of session 20")
+    # "compact" at three quarters and half of its widths, for trading width against steps: the
+    # fovea-and-context model trains x1.30 and x1.85 as fast on one thread (x1.54 for the half
+    # width on two; docs/experiments.md, "Backbone")
     "compact_w75": ["S24", "M", 48, "M", 96, 96, "M", 192],
     "compact_w50": ["S16", "M", 32, "M", 64, 64, "M", 128],
 }
