@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -110,3 +111,84 @@ def test_predict_command_json(weights, tmp_path):
     r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", str(tmp_path / "no.png"),
                         "--weights", str(weights)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no.png" in r.stderr and "Traceback" not in r.stderr
+
+
+# ---------------------------------------------------------------- golden answers on the examples
+# Answers of the Predictor on the example scenes, frozen into tests/golden/predict_examples.json
+# before the predictor was made faster: any speed-up must keep them (tokens exactly, probabilities
+# to 1e-5). GRASP_UPDATE_GOLDEN=1 rewrites the file (only on purpose: it is the reference).
+
+GOLDEN = Path(__file__).parent / "golden" / "predict_examples.json"
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+SETTINGS = [(3, 3, True), (1, 1, True), (3, 3, False), (5, 4, True), (8, 9, True)]
+
+
+def _example_sets() -> dict[str, list[str]]:
+    """Each example scene's views, plus one 12-view and one 1-view set made of them."""
+    sets = {d.parent.name: sorted(str(p) for p in d.glob("v*.png"))
+            for d in sorted(EXAMPLES.glob("*/s*")) if d.is_dir()}
+    names = sorted(sets)
+    sets["twelve"] = sets[names[0]] + sets[names[1]]
+    sets["one"] = sets[names[2]][:1]
+    return sets
+
+
+def _golden_predictors() -> dict[str, Predictor]:
+    """The shipped model (when trained) and a seeded tiny one (always)."""
+    import tempfile
+
+    from grasp_demo.checkpoint import DEFAULT_WEIGHTS
+    out = {}
+    if DEFAULT_WEIGHTS.exists():
+        out["shipped"] = Predictor(DEFAULT_WEIGHTS)
+    markov = MarkovModel().fit([[(s, 1.0)] for s in STRATEGIES.values()])
+    path = Path(tempfile.mkdtemp()) / "tiny.pt"
+    out["tiny"] = Predictor(save_checkpoint(path, tiny_net(3), extra={"markov": markov.to_dict()}))
+    return out
+
+
+def _golden_answers(p: Predictor, views: list[str]) -> dict:
+    out = {}
+    for beam, n_best, mirror in SETTINGS:
+        p.mirror = mirror
+        r = p.predict(views, beam=beam, n_best=n_best)
+        out[f"beam{beam}_n{n_best}_{'mirror' if mirror else 'one'}"] = r.to_dict()["sequences"] + [
+            r.markov.to_dict() if r.markov else None]
+    p.mirror = True
+    e = p.explain(views)
+    out["explain"] = {"tokens": e.tokens, "share": e.share}
+    return out
+
+
+def _compute_golden() -> dict:
+    sets = _example_sets()
+    return {name: {s: _golden_answers(p, views) for s, views in sets.items()}
+            for name, p in _golden_predictors().items()}
+
+
+def _assert_close(got, want, where: str) -> None:
+    if isinstance(want, dict):
+        assert set(got) == set(want), where
+        for k in want:
+            _assert_close(got[k], want[k], f"{where}.{k}")
+    elif isinstance(want, list):
+        assert len(got) == len(want), where
+        for i, (g, w) in enumerate(zip(got, want)):
+            _assert_close(g, w, f"{where}[{i}]")
+    elif isinstance(want, float):
+        assert got == pytest.approx(want, rel=1e-5, abs=1e-6), where
+    else:
+        assert got == want, where
+
+
+def test_predictions_on_the_examples_equal_the_frozen_reference():
+    import os
+    if os.environ.get("GRASP_UPDATE_GOLDEN") == "1":
+        GOLDEN.write_text(json.dumps(_compute_golden(), indent=1) + "\n")
+    want = json.loads(GOLDEN.read_text())
+    got = _compute_golden()
+    if "shipped" not in got:
+        want.pop("shipped", None)
+    elif "shipped" not in want:
+        pytest.fail("the golden file holds no answers of the shipped weights")
+    _assert_close(got, want, "golden")
