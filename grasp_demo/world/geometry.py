@@ -85,6 +85,13 @@ class Polytope(Primitive):
         n = self.normals @ rot.T
         return Polytope(n, self.offsets + n @ shift, self.verts @ rot.T + shift)
 
+    def scaled(self, s: np.ndarray) -> "Polytope":
+        """The polytope stretched by the factors ``s`` (3,) along the world axes (x' = s x): a
+        normal n turns into n / s, renormalised, with its offset divided by the same length."""
+        n = self.normals / s
+        k = np.linalg.norm(n, axis=1)
+        return Polytope(n / k[:, None], self.offsets / k, self.verts * s)
+
     def points(self) -> np.ndarray:
         return self.verts
 
@@ -187,9 +194,9 @@ class Frustum(Primitive):
             best = np.where(ok & (root < best), root, best)
         side = np.isfinite(best)
         for zc, rc in ((-self.hz, self.r0), (self.hz, self.r1)):
-            with np.errstate(divide="ignore", invalid="ignore"):
+            with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to a cap
                 tc = (zc - ol[:, 2]) / dl[:, 2]
-            px, py = ol[:, 0] + tc * dl[:, 0], ol[:, 1] + tc * dl[:, 1]
+                px, py = ol[:, 0] + tc * dl[:, 0], ol[:, 1] + tc * dl[:, 1]
             ok = (tc > EPS) & (px * px + py * py <= rc * rc) & (tc < best)
             best = np.where(ok, tc, best)
             side &= ~ok
@@ -266,3 +273,33 @@ def min_area_rect(pts: np.ndarray) -> tuple[float, float, float, np.ndarray]:
     if du[i] <= dv[i]:
         return float(du[i]), float(dv[i]), float(angles[i]), centre
     return float(dv[i]), float(du[i]), float(angles[i] + np.pi / 2), centre
+
+
+def union_area(polygons: list[np.ndarray], samples: int = 4096) -> float:
+    """Area of the union of convex polygons, each (P, 2) counter-clockwise (``convex_hull``).
+
+    Each polygon meets a vertical line in one interval; the union's cross-section at a line is
+    the merged length of those intervals, and the area its integral over x by the midpoint rule
+    on ``samples`` lines (the cross-section is piecewise linear in x: error ~1e-6 relative)."""
+    x_lo = min(float(p[:, 0].min()) for p in polygons)
+    x_hi = max(float(p[:, 0].max()) for p in polygons)
+    dx = (x_hi - x_lo) / samples
+    xs = x_lo + dx * (np.arange(samples) + 0.5)
+    lo = np.full((len(polygons), samples), np.inf)
+    hi = np.full((len(polygons), samples), -np.inf)
+    for i, poly in enumerate(polygons):
+        a, b = poly, np.roll(poly, -1, axis=0)
+        x0, x1 = np.minimum(a[:, 0], b[:, 0]), np.maximum(a[:, 0], b[:, 0])
+        ok = x1 - x0 > 1e-15                                   # vertical edges add nothing
+        a, b, x0, x1 = a[ok], b[ok], x0[ok], x1[ok]
+        u = (xs[None, :] - a[:, :1]) / (b[:, :1] - a[:, :1])   # (E, N) along each edge
+        y = a[:, 1:] + u * (b[:, 1:] - a[:, 1:])
+        inside = (xs[None, :] >= x0[:, None]) & (xs[None, :] <= x1[:, None])
+        lo[i] = np.where(inside, y, np.inf).min(axis=0)
+        hi[i] = np.where(inside, y, -np.inf).max(axis=0)
+    order = np.argsort(lo, axis=0)
+    lo, hi = np.take_along_axis(lo, order, 0), np.take_along_axis(hi, order, 0)
+    reach = np.maximum.accumulate(hi, axis=0)                 # the union's top so far
+    start = np.maximum(lo, np.vstack([np.full((1, samples), -np.inf), reach[:-1]]))
+    length = np.where(np.isfinite(lo), np.maximum(hi - start, 0.0), 0.0).sum(axis=0)
+    return float(length.sum() * dx)

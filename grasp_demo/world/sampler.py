@@ -13,7 +13,7 @@ import numpy as np
 from ..spec import RANGES, STRATEGY_ORDER, K
 from .labeler import Dims, canonical, in_margin, near_boundary, strategy_probs
 from .scene import Appearance, Scene
-from .shapes import FAMILIES, build_object
+from .shapes import FAMILIES, OPT_IN, build_object, family_of
 
 MAX_TRIES = 400
 
@@ -21,10 +21,11 @@ MAX_TRIES = 400
 @dataclass(frozen=True)
 class SamplerOptions:
     """balanced: cycle the canonical strategy through the seven (each 1/7 of a set);
-    margins: leave out scenes in the §4 margins; families: allowed shape families (None: all);
-    jitter: jitter the cameras when rendering (§3); near: the share of scenes drawn again until
-    they lie within ``near_band`` (relative) of a threshold that decides their label
-    (``labeler.near_boundary``; a training-set option: 0 leaves the sampler as it always was);
+    margins: leave out scenes in the §4 margins; families: allowed shape families (None: the
+    default ones, ``shapes.FAMILIES``; the opt-in ones only when named); jitter: jitter the
+    cameras when rendering (§3); near: the share of scenes drawn again until they lie within
+    ``near_band`` (relative) of a threshold that decides their label (``labeler.near_boundary``;
+    a training-set option: 0 leaves the sampler as it always was);
     near_strategies: the canonical strategies the near redraw applies to (None: all; a scene of
     another strategy is accepted as drawn); supersample, object_texture, facets: renderer variants
     (``render.render_views``) that leave the scenes as they are and change only their views;
@@ -73,11 +74,12 @@ class SamplerOptions:
 
     def family_list(self) -> tuple[str, ...]:
         if self.families is None:
-            return tuple(FAMILIES)
-        unknown = [f for f in self.families if f not in FAMILIES]
+            return tuple(FAMILIES)  # the default draw: the opt-in families only when named
+        known = family_names()
+        unknown = [f for f in self.families if f not in known]
         if unknown or not self.families:
             raise ValueError(f"unknown shape families {unknown or '(none given)'}; "
-                             f"choose from: {', '.join(FAMILIES)}")
+                             f"choose from: {', '.join(known)}")
         return tuple(self.families)
 
 
@@ -90,7 +92,8 @@ def parse_strategies(text: str | None) -> tuple[str, ...] | None:
 
 
 def family_names() -> list[str]:
-    return list(FAMILIES)
+    """Every family a set may name: the default ones, then the opt-in ones."""
+    return [*FAMILIES, *OPT_IN]
 
 
 def _logu(rng: np.random.Generator, lo: float, hi: float) -> float:
@@ -229,7 +232,7 @@ def sample_scene(seed: int, index: int, options: SamplerOptions = SamplerOptions
     for _ in range(MAX_TRIES):
         w, l, h, e, g = _target_dims(rng, target)
         name = families[int(rng.integers(len(families)))]
-        params = FAMILIES[name].params(float(w), float(l), float(h), rng)
+        params = family_of(name).params(float(w), float(l), float(h), rng)
         if params is None:
             continue
         obj = build_object(name, params)

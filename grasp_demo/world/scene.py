@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 
 from .labeler import Dims
+from .shapes import OPT_IN, footprint_fill
 
 
 @dataclass(frozen=True)
@@ -51,8 +52,13 @@ class Scene:
         return Dims(w=self.w, l=self.l, h=self.h, e=self.e, g=self.g)
 
     def to_manifest(self) -> dict:
-        """The manifest's ``scene`` object (§6): required keys first, then the free extras."""
-        return {"shape": self.shape, "w": round(self.w, 6), "l": round(self.l, 6),
-                "h": round(self.h, 6), "yaw_deg": round(self.yaw_deg, 4),
-                "e": round(self.e, 6), "g": None if self.g is None else round(self.g, 6),
-                "seed": self.seed, "params": self.params, "appearance": asdict(self.appearance)}
+        """The manifest's ``scene`` object (§6): required keys first, then the free extras. An
+        opt-in family's scene also holds its footprint ``fill`` (``shapes.footprint_fill``, which
+        gives it for any scene); the default families' manifests stay as they always were."""
+        out = {"shape": self.shape, "w": round(self.w, 6), "l": round(self.l, 6),
+               "h": round(self.h, 6), "yaw_deg": round(self.yaw_deg, 4),
+               "e": round(self.e, 6), "g": None if self.g is None else round(self.g, 6),
+               "seed": self.seed}
+        if self.shape in OPT_IN:
+            out["fill"] = round(footprint_fill(self.shape, self.params), 4)
+        return {**out, "params": self.params, "appearance": asdict(self.appearance)}

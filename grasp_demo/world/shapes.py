@@ -1,6 +1,10 @@
 """Shape families. Each is two small functions: parameters from target dimensions, and primitives
 from parameters. Adding a family means writing those two and decorating them with ``@family``.
 
+``FAMILIES`` are the families drawn when a set names none; ``OPT_IN`` are drawn only when named
+(``assemblies.py``: unions of parts, rings, trays, rods, polytopes, extrusions), so that sets made
+without ``families`` stay as they were.
+
 A family builds its object in any convenient frame; ``build_object`` then measures the footprint
 (least-area enclosing rectangle of the outline seen from above), turns the object so that the
 rectangle's short side ``w`` runs along x and its long side ``l`` along y, centres the rectangle at
@@ -15,7 +19,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from .geometry import Ellipsoid, Frustum, Polytope, Primitive, lying_matrix, min_area_rect, yaw_matrix
+from .geometry import (Ellipsoid, Frustum, Polytope, Primitive, convex_hull, lying_matrix,
+                       min_area_rect, union_area, yaw_matrix)
 
 EYE = np.eye(3)
 ParamsFn = Callable[[float, float, float, np.random.Generator], "dict | None"]
@@ -30,14 +35,24 @@ class Family:
     description: str
 
 
-FAMILIES: dict[str, Family] = {}
+FAMILIES: dict[str, Family] = {}  # drawn by default
+OPT_IN: dict[str, Family] = {}    # drawn only when a set names them
 
 
-def family(name: str, description: str, primitives: PrimsFn):
+def family(name: str, description: str, primitives: PrimsFn, opt_in: bool = False):
     def register(params: ParamsFn) -> ParamsFn:
-        FAMILIES[name] = Family(name, params, primitives, description)
+        (OPT_IN if opt_in else FAMILIES)[name] = Family(name, params, primitives, description)
         return params
     return register
+
+
+def family_of(name: str) -> Family:
+    """The family called ``name``, default or opt-in; ValueError listing them all otherwise."""
+    found = FAMILIES.get(name) or OPT_IN.get(name)
+    if found is None:
+        raise ValueError(f"unknown shape family {name!r}; choose from "
+                         f"{', '.join([*FAMILIES, *OPT_IN])}")
+    return found
 
 
 @dataclass(frozen=True)
@@ -66,9 +81,7 @@ def build_object(shape: str, params: dict) -> ObjectModel:
 @lru_cache(maxsize=32)
 def _build_object(shape: str, items: tuple) -> ObjectModel:
     params = dict(items)
-    if shape not in FAMILIES:
-        raise ValueError(f"unknown shape family {shape!r}; choose from {', '.join(FAMILIES)}")
-    prims = FAMILIES[shape].primitives(params)
+    prims = family_of(shape).primitives(params)
     pts = np.concatenate([p.points() for p in prims])
     w, l, angle, centre = min_area_rect(pts[:, :2])
     # Turn the short side's direction onto x, the centre onto the origin, the lowest point to z = 0.
@@ -77,6 +90,14 @@ def _build_object(shape: str, items: tuple) -> ObjectModel:
     placed = [p.moved(rot, shift) for p in prims]
     h = float(pts[:, 2].max() - pts[:, 2].min())
     return ObjectModel(placed, w, l, h)
+
+
+def footprint_fill(shape: str, params: dict) -> float:
+    """The footprint's fill: its area (the union of the parts' outlines seen from above) over the
+    area w * l of its least-area rectangle (§2); 1 for a box, pi / 4 for a standing cylinder."""
+    obj = build_object(shape, params)
+    outlines = [convex_hull(p.points()[:, :2]) for p in obj.primitives]
+    return min(1.0, union_area(outlines) / (obj.w * obj.l))
 
 
 # --- the families ----------------------------------------------------------------------------
@@ -213,3 +234,6 @@ def _prism(w, l, h, rng):
     if r > 0.2 or r < 0.004:
         return None
     return {"sides": sides, "r": _r(r), "length": _r(max(l, 2 * r))}
+
+
+from . import assemblies  # noqa: E402,F401  (registers the opt-in families; it imports this module)

@@ -1,0 +1,59 @@
+"""Contact sheet of the opt-in shape families: one row per family, six of its scenes (one view
+each, from the front-right), each titled with its canonical strategy and footprint fill.
+
+    python docs/make_families_sheet.py [--out docs/families.png] [--seed 20001] [--view 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from PIL import Image  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from grasp_demo.world.labeler import canonical  # noqa: E402
+from grasp_demo.world.render import render_views  # noqa: E402
+from grasp_demo.world.sampler import SamplerOptions, sample_scene  # noqa: E402
+from grasp_demo.world.shapes import OPT_IN, footprint_fill  # noqa: E402
+
+COLUMNS = 6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="docs/families.png")
+    ap.add_argument("--seed", type=int, default=20001)
+    ap.add_argument("--view", type=int, default=1, help="which of the 6 views to show (0..5)")
+    ap.add_argument("--size", type=int, default=160, help="view size in pixels")
+    args = ap.parse_args()
+    names = list(OPT_IN)
+    fig, axes = plt.subplots(len(names), COLUMNS, figsize=(1.5 * COLUMNS, 1.62 * len(names)))
+    for r, name in enumerate(names):
+        # balanced: the six scenes of a row run through six of the seven strategies
+        opts = SamplerOptions(balanced=True, margins=True, jitter=True, families=(name,))
+        for c, ax in enumerate(axes[r]):
+            s = sample_scene(args.seed, c, opts)
+            img = render_views(s, 6, args.size, jitter=True)[args.view]
+            ax.imshow(img, cmap="gray", vmin=0, vmax=255)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            variant = next((str(v) for k, v in s.params.items() if k == "kind"), "")
+            ax.set_title(f"{canonical(s.dims)} fill {footprint_fill(s.shape, s.params):.2f}"
+                         f"\n{variant}", fontsize=6, pad=2)
+        axes[r][0].set_ylabel(name, fontsize=8)
+    fig.tight_layout(pad=0.3)
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=80)
+    Image.open(buf).convert("L").save(args.out, optimize=True)
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
