@@ -12,7 +12,7 @@ import pytest
 
 from grasp_demo.data.generate import generate, generate_dataset, make_scene
 from grasp_demo.spec import STRATEGY_ORDER
-from grasp_demo.world.geometry import min_area_rect, union_area, convex_hull
+from grasp_demo.world.geometry import convex_hull, min_area_rect, union_area
 from grasp_demo.world.labeler import canonical, in_margin, valid_sequences
 from grasp_demo.world.render import object_hit, render_views
 from grasp_demo.world.sampler import SamplerOptions, family_names, sample_scene
@@ -59,7 +59,7 @@ def test_family_renders_and_is_seen(name):
 def test_balanced_sets_reach_every_strategy_with_labels_from_exact_dims(name):
     scenes = _scenes(name)
     assert [canonical(s.dims) for s in scenes] == [STRATEGY_ORDER[i % 7] for i in range(14)]
-    for i, s in enumerate(scenes):
+    for s in scenes:
         obj = build_object(s.shape, s.params)
         assert (s.w, s.l, s.h) == (round(obj.w, 6), round(obj.l, 6), round(obj.h, 6))
         assert not in_margin(s.dims)

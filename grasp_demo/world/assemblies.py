@@ -120,8 +120,8 @@ def _furniture_prims(p):
     inset = rng.uniform(0.0, 0.12)
     if kind == "bench":
         y = l / 2 - s / 2 - inset * l
-        return [top] + [Polytope.box([-w / 2, sy * y - s / 2, 0], [w / 2, sy * y + s / 2, seat - tt])
-                        for sy in (-1, 1)]
+        return [top] + [Polytope.box([-w / 2, sy * y - s / 2, 0],
+                                     [w / 2, sy * y + s / 2, seat - tt]) for sy in (-1, 1)]
     cx, cy = w / 2 - s / 2 - inset * w, l / 2 - s / 2 - inset * l
     legs = [Polytope.box([sx * cx - s / 2, sy * cy - s / 2, 0], [sx * cx + s / 2, sy * cy + s / 2,
                                                                  seat - tt])

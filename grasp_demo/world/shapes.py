@@ -19,8 +19,17 @@ from functools import lru_cache
 
 import numpy as np
 
-from .geometry import (Ellipsoid, Frustum, Polytope, Primitive, convex_hull, lying_matrix,
-                       min_area_rect, union_area, yaw_matrix)
+from .geometry import (
+    Ellipsoid,
+    Frustum,
+    Polytope,
+    Primitive,
+    convex_hull,
+    lying_matrix,
+    min_area_rect,
+    union_area,
+    yaw_matrix,
+)
 
 EYE = np.eye(3)
 ParamsFn = Callable[[float, float, float, np.random.Generator], "dict | None"]
