@@ -8,13 +8,15 @@ instead of the tiny random one).
 
 from __future__ import annotations
 
+import json
+import itertools
 import os
 import re
 import shutil
 import time
 
 import pytest
-from app_support import EXAMPLE_VIEWS, launch, make_checkpoint
+from app_support import EXAMPLE_VIEWS, REPO, launch, make_checkpoint
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -113,6 +115,7 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
             expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
             expect(page.locator("#predicted textarea, #predicted input").first).not_to_have_value(
                 "", timeout=20_000)
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)  # armed: answer in
             page.keyboard.press("Alt+a")
             page.keyboard.press("Alt+s")
             expect(page.locator("#status textarea, #status input").first).to_have_value(
@@ -124,3 +127,136 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
             browser.close()
     done = demo.grasp_ctx.store.query("SELECT done_by FROM session_items WHERE done IS NOT NULL")
     assert [r["done_by"] for r in done] == ["quinn"]
+
+
+SHIPPED = REPO / "weights" / "grasp_net.pt"
+FIELD = "#{} textarea, #{} input"
+
+
+def _field(page, elem_id: str):
+    return page.locator(FIELD.format(elem_id, elem_id)).first
+
+
+def _bound_records(ctx) -> list[dict]:
+    """Every stored record, checked: it names a prediction made on exactly its stored views, its
+    predicted sequence is that prediction's, and it is what the model answers on those views."""
+    from grasp_demo.app import corrections as C
+    from grasp_demo.app import handlers as H
+    from grasp_demo.app import predictions as P
+
+    out = []
+    for r in ctx.store.query("SELECT * FROM corrections ORDER BY id"):
+        shas = C.view_shas(ctx.store, r["id"])
+        assert r["prediction_id"], f"record {r['id']} was saved without its prediction id"
+        rec = P.lookup(ctx.store, r["prediction_id"])
+        assert rec.views == shas and rec.sequence == r["predicted"].split(), dict(r)
+        again = H.predict(ctx, [str(ctx.store.view_path(s)) for s in shas], 3, 3)
+        assert again["predicted"] == r["predicted"], (dict(r), again["predicted"])
+        if r["session_item"] is not None:
+            item = ctx.store.query("SELECT views FROM session_items WHERE id = ?",
+                                   (r["session_item"],))[0]
+            assert json.loads(item["views"]) == shas, dict(r)
+        out.append(dict(r))
+    return out
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="the shipped weights are not installed")
+def test_race_example_edge_then_side_then_save(tmp_path) -> None:
+    """Predict on example edge, pick example side, press Save: the side views are never stored
+    with the edge answer (the shipped model answers the two differently)."""
+    from playwright.sync_api import expect, sync_playwright
+
+    from grasp_demo.app import handlers as H
+
+    url, demo = launch("race-example", tmp_path / "data", SHIPPED)
+    ctx = demo.grasp_ctx
+    answer = {n: H.predict(ctx, H.example_files(ctx, n))["predicted"] for n in ("edge", "side")}
+    assert answer["edge"] != answer["side"]
+    count = "SELECT COUNT(*) FROM corrections"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(url)
+            _field(page, "annotator").fill("rita")
+            save, accept = page.locator("#save-btn"), page.locator("#accept-btn")
+            expect(save).to_be_disabled(timeout=15_000)  # no answer yet
+            page.locator("#example-edge").click()
+            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+            page.locator("#predict-btn").click()
+            expect(_field(page, "predicted")).to_have_value(answer["edge"], timeout=20_000)
+            expect(save).to_be_enabled(timeout=10_000)
+            page.locator("#example-side").click()
+            page.keyboard.press("Alt+s")  # at once, as the issue's annotator did
+            expect(save).to_be_disabled(timeout=2_000)
+            expect(accept).to_be_disabled()
+            expect(_field(page, "predicted")).to_have_value("", timeout=5_000)
+            expect(page.locator("#info")).to_contain_text("The views changed")
+            page.keyboard.press("Alt+a")
+            page.keyboard.press("Alt+s")
+            time.sleep(1.0)
+            assert ctx.store.query(count)[0][0] == 0
+            assert _field(page, "status").input_value() == ""
+
+            # the race in flight: Predict on edge, and side picked before the answer is in
+            page.locator("#example-edge").click()
+            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+            page.locator("#predict-btn").click()
+            page.locator("#example-side").click()
+            time.sleep(1.5)  # the edge answer has come back by now, for views no longer shown
+            page.keyboard.press("Alt+s")
+            time.sleep(1.0)
+            assert ctx.store.query(count)[0][0] == 0 or _bound_records(ctx)
+
+            # the honest path still works: predict on side, save, and the record is side's
+            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+            page.locator("#predict-btn").click()
+            expect(_field(page, "predicted")).to_have_value(answer["side"], timeout=20_000)
+            expect(save).to_be_enabled(timeout=10_000)
+            page.keyboard.press("Alt+s")
+            expect(_field(page, "status")).to_have_value(
+                re.compile(r"^rita accepted the prediction as record \d+\.$"), timeout=15_000)
+        finally:
+            browser.close()
+    records = _bound_records(ctx)
+    assert [r["predicted"] for r in records] == [answer["side"]]
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="the shipped weights are not installed")
+def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> None:
+    """Alt+N, Alt+A, Alt+S 250 ms apart, item after item: no record pairs the previous item's
+    answer with the next item's views."""
+    from playwright.sync_api import expect, sync_playwright
+
+    from grasp_demo.app import admin as A
+
+    url, demo = launch("race-queue", tmp_path / "data", SHIPPED)
+    ctx = demo.grasp_ctx
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    answers = {r["predicted"] for r in ctx.store.query("SELECT predicted FROM session_items")}
+    assert len(answers) > 1  # else a swapped answer could not be told from the right one
+    # Every other answer takes 0.7 s more (as on a busy server): it arrives after the Alt+A and
+    # Alt+S that follow 250 and 500 ms after Alt+N; the others arrive before them.
+    engine, delays = ctx.registry.engine, itertools.cycle([0.0, 0.7])
+    answer_now = engine.predict
+    engine.predict = lambda *a, **k: (time.sleep(next(delays)), answer_now(*a, **k))[1]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1024, "height": 768})
+            page.goto(url)
+            _field(page, "annotator").fill("quinn")
+            page.get_by_role("tab", name="Work queue").click()
+            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+            for _ in range(8):
+                for key in ("Alt+n", "Alt+a", "Alt+s"):
+                    page.keyboard.press(key)
+                    time.sleep(0.25)
+            time.sleep(1.5)
+        finally:
+            browser.close()
+    engine.predict = answer_now
+    records = _bound_records(ctx)
+    assert len(records) >= 2, "the guard let (almost) no save through"
+    items = [r["session_item"] for r in records]
+    assert len(set(items)) == len(items)  # no item saved twice

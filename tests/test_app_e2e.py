@@ -152,7 +152,7 @@ def test_retrain_promote_rollback_through_the_client(client) -> None:
             break
         time.sleep(0.3)
     assert details["state"] == "succeeded", line
-    assert {r[0] for r in comparison["data"]} >= {"generated"}
+    assert {r[0] for r in comparison["data"]} == {"regression", "corrections"}
     new = details["result"]["version"]
     assert predict(client)[0]["model_version"] == 1  # nothing changes until promoted
     msg, _ = client.predict("admin", new, api_name="/promote")
@@ -183,3 +183,35 @@ def test_auth_decides_who_saves_and_only_admins_administer(auth_url) -> None:
     boss = Client(auth_url, auth=("boss", "boss-pw"), verbose=False)
     assert "marked accepted by boss" in boss.predict("", cid, api_name="/review_accept")
     assert "Deleted record" in boss.predict("", cid, api_name="/delete_correction")
+
+
+def test_a_save_is_bound_to_the_views_predicted_on(client, server) -> None:
+    """/predict's trailing output is the prediction id; /save_correction's trailing argument."""
+    out = predict(client, EXAMPLE_VIEWS[:3])
+    assert len(out) == 10 and out[9] == out[0]["prediction_id"]
+    pid = out[9]
+    con = sqlite3.connect(server[2] / "grasp_app.sqlite3")
+    count = "SELECT COUNT(*) FROM corrections"
+    before = con.execute(count).fetchone()[0]
+    with pytest.raises(Exception, match="not the ones the answer was predicted on"):
+        client.predict(files(EXAMPLE_VIEWS[3:]), out[5], TOP, "erin", "", 1, pid,
+                       api_name="/save_correction")
+    assert con.execute(count).fetchone()[0] == before
+    msg, cid = client.predict(files(EXAMPLE_VIEWS[:3]), "fail", TOP, "erin", "", 7, pid,
+                              api_name="/save_correction")
+    assert msg == f"erin saved a correction as record {cid}." or msg.startswith("erin accepted")
+    row = con.execute("SELECT predicted, model_version, predicted_prob FROM corrections "
+                      "WHERE id = ?", (cid,)).fetchone()
+    assert row == (out[5], 1, pytest.approx(out[0]["prob"]))  # the server's record, not the call
+    with pytest.raises(Exception, match="already saved"):
+        client.predict(files(EXAMPLE_VIEWS[:3]), "", TOP, "erin", "", 1, pid,
+                       api_name="/save_correction")
+
+
+def test_an_old_style_save_without_a_prediction_id_still_works(client, server) -> None:
+    msg, cid = save(client, "frank")  # six arguments, as before prediction ids
+    assert msg == f"frank saved a correction as record {cid}."
+    con = sqlite3.connect(server[2] / "grasp_app.sqlite3")
+    row = con.execute("SELECT predicted, predicted_prob, prediction_id FROM corrections "
+                      "WHERE id = ?", (cid,)).fetchone()
+    assert row == ("reach:top fail", None, None)

@@ -224,3 +224,110 @@ def test_missing_weights_give_a_clear_message(tmp_path) -> None:
     assert "version 1 cannot be loaded" in ctx.registry.load_error
     with pytest.raises(gr.Error, match="no model is loaded"):
         H.predict(ctx, EXAMPLE_VIEWS[:1])
+
+
+# --------------------------------------------------------------------------- binding
+
+
+def _stored(ctx) -> list:
+    return ctx.store.query("SELECT * FROM corrections ORDER BY id")
+
+
+def test_predict_records_the_views_answer_probability_and_version(ctx) -> None:
+    from grasp_demo.app import predictions as P
+    from grasp_demo.app.store import sha256_bytes
+
+    out = H.predict(ctx, EXAMPLE_VIEWS[:3])
+    pid = out["prediction_id"]
+    assert pid and out["result"]["prediction_id"] == pid
+    rec = P.lookup(ctx.store, pid)
+    assert rec.views == [sha256_bytes(open(p, "rb").read()) for p in EXAMPLE_VIEWS[:3]]
+    assert rec.sequence == out["result"]["sequence"] and rec.model_version == 1
+    assert math.isclose(rec.prob, out["result"]["prob"])
+    assert H.predict(ctx, EXAMPLE_VIEWS[:3])["prediction_id"] != pid  # one id per answer
+
+
+def test_race_predict_edge_pick_side_save_is_refused(ctx) -> None:
+    """The reported race: predict on example edge, pick example side, press Save."""
+    edge, side = H.example_files(ctx, "edge"), H.example_files(ctx, "side")
+    out = H.predict(ctx, edge)
+    with pytest.raises(gr.Error, match="not the ones the answer was predicted on"):
+        H.save_correction(ctx, None, side, out["predicted"], out["predicted"], "ann", "",
+                          out["version"], None, out["prediction_id"])
+    with pytest.raises(gr.Error, match="view\\(s\\) 1, 2"):  # says which views differ
+        H.save_correction(ctx, None, side[:2] + edge[2:], out["predicted"], out["predicted"],
+                          "ann", "", 1, None, out["prediction_id"])
+    with pytest.raises(gr.Error, match="6 view\\(s\\) against 5"):
+        H.save_correction(ctx, None, side[:6], "", TOP, "ann", "", 1, None,
+                          H.predict(ctx, side[:5])["prediction_id"])
+    assert _stored(ctx) == []
+
+
+def test_a_bound_save_takes_answer_probability_and_version_from_the_server(ctx) -> None:
+    out = H.predict(ctx, EXAMPLE_VIEWS)
+    # a client that lies about the prediction and the version is not believed
+    saved = H.save_correction(ctx, None, EXAMPLE_VIEWS, "fail", TOP, "ann", "", 99, None,
+                              out["prediction_id"])
+    row = _stored(ctx)[0]
+    assert row["predicted"] == out["predicted"] and row["model_version"] == 1
+    assert math.isclose(row["predicted_prob"], out["result"]["prob"])
+    assert row["prediction_id"] == out["prediction_id"]
+    listed = dict(zip(H.C.COLUMNS, H.list_corrections(ctx)[0]))
+    assert listed["predicted_prob"] == round(out["result"]["prob"], 4)
+    # the same answer is saved once; an undo frees it
+    with pytest.raises(gr.Error, match=f"already saved as record {saved['id']}"):
+        H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", 1, None,
+                          out["prediction_id"])
+    H.undo(ctx, None, "ann")
+    H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", 1, None,
+                      out["prediction_id"])
+    with pytest.raises(gr.Error, match="there is no prediction 'nope'"):
+        H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", 1, None, "nope")
+    assert len(_stored(ctx)) == 1
+
+
+def test_an_unbound_save_still_works_without_a_probability(ctx) -> None:
+    cid = _save(ctx, "ann")["id"]
+    row = _stored(ctx)[0]
+    assert row["id"] == cid and row["predicted_prob"] is None and row["prediction_id"] is None
+    with pytest.raises(gr.Error, match="press Predict first"):
+        H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", 1, None, "  ")
+
+
+def test_race_next_accept_save_never_stores_the_previous_answer(ctx, tiny_dataset) -> None:
+    """The reported queue race, as the page's events reach the server: Alt+N claims the next
+    item, but Alt+A and Alt+S fire before its answer is in, carrying the previous answer (and,
+    when Next has not returned yet, the previous views)."""
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    first = A.next_item(ctx, None, "ann", sid)
+    p1 = H.predict(ctx, first["files"])
+    H.save_correction(ctx, None, first["files"], p1["predicted"], p1["predicted"], "ann", "",
+                      1, first["item"], p1["prediction_id"])
+    second = A.next_item(ctx, None, "ann", sid)
+    assert second["files"] != first["files"]
+    stale = (p1["predicted"], p1["predicted"], "ann", "", 1)
+    with pytest.raises(gr.Error, match="not the ones the answer was predicted on"):
+        H.save_correction(ctx, None, second["files"], *stale, second["item"],
+                          p1["prediction_id"])
+    with pytest.raises(gr.Error, match=f"not the views of work-queue item {second['item']}"):
+        H.save_correction(ctx, None, first["files"], *stale, second["item"])
+    with pytest.raises(gr.Error, match="already saved"):  # Save pressed twice (no item then)
+        H.save_correction(ctx, None, first["files"], *stale, None, p1["prediction_id"])
+    with pytest.raises(gr.Error, match="no work-queue item 999"):
+        H.save_correction(ctx, None, first["files"], *stale, 999)
+    assert len(_stored(ctx)) == 1
+    p2 = H.predict(ctx, second["files"])  # the answer for the second item arrives
+    H.save_correction(ctx, None, second["files"], "", p2["predicted"], "ann", "", 1,
+                      second["item"], p2["prediction_id"])
+    rows = ctx.store.query("SELECT i.id, i.views, c.predicted FROM session_items i JOIN "
+                           "corrections c ON c.id = i.correction_id ORDER BY c.id")
+    assert [(r["id"], r["predicted"]) for r in rows] == [
+        (first["item"], p1["predicted"]), (second["item"], p2["predicted"])]
+
+
+def test_bound_tells_the_page_when_to_arm_accept_and_save(ctx) -> None:
+    out = H.predict(ctx, EXAMPLE_VIEWS[:2])
+    assert H.bound(ctx, EXAMPLE_VIEWS[:2], out["prediction_id"])
+    assert not H.bound(ctx, EXAMPLE_VIEWS[1:3], out["prediction_id"])
+    assert not H.bound(ctx, EXAMPLE_VIEWS[:2], "")
+    assert not H.bound(ctx, None, out["prediction_id"])

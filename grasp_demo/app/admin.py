@@ -10,11 +10,11 @@ from . import sessions as S
 from .context import AppContext
 from .handlers import engine_of, fail, identify
 from .jobs import RetrainParams, job_row
+from .promotion import COMPARISON_COLUMNS, comparison_rows  # noqa: F401 (the page's headers)
 from .store import StoreError
 
-METRIC_KEYS = ("valid_rate", "canonical_rate", "edit_distance", "nll", "final_accuracy")
-VERSION_COLUMNS = ["version", "active", "source", "parent", "created", "valid rate (generated)",
-                   "agreement (corrections)", "note"]
+VERSION_COLUMNS = ["version", "active", "source", "parent", "created", "valid (regression set)",
+                   "right (held-out corrections)", "recommendation", "note"]
 
 
 # --------------------------------------------------------------------------- sessions
@@ -65,32 +65,29 @@ def next_item(ctx: AppContext, request, annotator: str, session_id) -> dict:
 # --------------------------------------------------------------------------- retraining
 
 
-def retrain(ctx: AppContext, request, annotator: str, epochs=2, n_generated=96,
-            accepted_only=False, lr=3e-4) -> dict:
-    """Admin: start a background retraining job on the saved corrections."""
+def retrain(ctx: AppContext, request, annotator: str, epochs=None, n_generated=None,
+            accepted_only=False, lr=None, again=False) -> dict:
+    """Admin: start a background retraining job on the saved corrections (blank settings keep
+    the recipe's defaults; ``again`` runs a job identical to a finished one)."""
     user = identify(ctx, request, annotator, admin=True)
     try:
-        params = RetrainParams(epochs=int(epochs), n_generated=int(n_generated),
-                               accepted_only=bool(accepted_only), lr=float(lr))
-        job_id = ctx.retrainer.start(user, params)
+        params = RetrainParams.of_form(epochs=None if epochs is None else int(epochs),
+                                       n_generated=None if n_generated is None
+                                       else int(n_generated),
+                                       lr=None if lr is None else float(lr),
+                                       accepted_only=bool(accepted_only))
+        job_id = ctx.retrainer.start(user, params, again=bool(again))
     except (StoreError, ValueError, TypeError) as exc:
         raise fail(exc) from exc
     return {"job": job_id, "message": f"Retraining job {job_id} started by {user}; the app "
                                       "stays usable while it runs."}
 
 
-def _fmt(m: dict | None, key: str) -> str:
-    v = (m or {}).get(key)
-    return "-" if v is None else f"{v:.3f}"
-
-
 def comparison(result: dict) -> list[list]:
-    """Old vs new model, side by side, on each held-out set."""
-    rows = []
-    for where, pair in (result.get("metrics") or {}).items():
-        for key in METRIC_KEYS:
-            rows.append([where, key, _fmt(pair.get("old"), key), _fmt(pair.get("new"), key)])
-    return rows
+    """Old vs new model, scene by scene, on the regression set and the held-out corrections."""
+    from ..training.regression import Paired
+    pairs = {k: Paired(**v) for k, v in (result.get("comparison") or {}).items()}
+    return comparison_rows(pairs)
 
 
 def retrain_status(ctx: AppContext, job_id=None) -> dict:
@@ -124,17 +121,23 @@ def cancel_retrain(ctx: AppContext, request, annotator: str) -> str:
 # --------------------------------------------------------------------------- versions
 
 
+def _valid(v, where: str) -> str:
+    got = ((v.metrics.get(where) or {}).get("new") or {}).get("valid_rate")
+    if got is None and v.source == "shipped":
+        return "(the reference)"
+    return "-" if got is None else f"{got:.3f}"
+
+
 def versions_table(ctx: AppContext) -> list[list]:
     active = ctx.registry.active_id()
     rows = []
     for v in ctx.registry.all():
-        gen = ((v.metrics.get("generated") or {}).get("new") or {}).get("valid_rate")
-        cor = ((v.metrics.get("corrections") or {}).get("new") or {}).get("valid_rate")
+        d = v.metrics.get("decision") or {}
+        rec = "" if not d else ("promote" if d.get("promote") else "do not promote")
         rows.append([v.id, "yes" if v.id == active else "", v.source,
                      "" if v.parent is None else v.parent,
-                     time.strftime("%Y-%m-%d %H:%M", time.localtime(v.created)),
-                     "-" if gen is None else f"{gen:.3f}", "-" if cor is None else f"{cor:.3f}",
-                     v.note])
+                     time.strftime("%Y-%m-%d %H:%M %Z", time.localtime(v.created)),
+                     _valid(v, "regression"), _valid(v, "corrections"), rec, v.note])
     return rows
 
 
@@ -146,12 +149,22 @@ def _activate(ctx: AppContext, version) -> str:
     return f"Model version {v.id} ({v.source}) is now answering."
 
 
-def promote(ctx: AppContext, request, annotator: str, version) -> str:
-    """Admin: make a version the active model, in the running app."""
+def promote(ctx: AppContext, request, annotator: str, version, confirm=False) -> str:
+    """Admin: make a version the active model, in the running app. A version significantly
+    worse than its parent on the regression set is promoted only with ``confirm``."""
     identify(ctx, request, annotator, admin=True)
     if version in (None, ""):
         raise fail("give the version number to promote (see the versions table)")
-    return _activate(ctx, version)
+    try:
+        v = ctx.registry.get(int(version))
+    except (StoreError, ValueError, TypeError) as exc:
+        raise fail(exc) from exc
+    d = v.metrics.get("decision") or {}
+    if d.get("needs_confirm") and not confirm:
+        raise fail(f"version {v.id} is significantly worse than version {v.parent} on the "
+                   f"regression set ({d.get('reason')}). Tick 'promote anyway' to promote it "
+                   "all the same")
+    return _activate(ctx, v.id)
 
 
 def rollback(ctx: AppContext, request, annotator: str, version=None) -> str:

@@ -24,7 +24,7 @@ from .store import Store, StoreError
 REVIEWS = ("pending", "accepted", "rejected")
 EXPORT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 COLUMNS = ["id", "created", "annotator", "model_version", "predicted", "corrected", "strategy",
-           "accepted_prediction", "review", "reviewer", "note", "views"]
+           "accepted_prediction", "review", "reviewer", "note", "views", "predicted_prob"]
 
 
 class PermissionDenied(StoreError):
@@ -68,18 +68,30 @@ def check_tokens(tokens: list[str], what: str = "the corrected sequence") -> lis
 
 def save(store: Store, views: list[View], *, predicted: list[str], corrected: list[str],
          annotator: str, note: str = "", model_version: int | None = None,
-         session_item: int | None = None) -> int:
-    """Store the views and one correction in one transaction; returns the correction id."""
+         session_item: int | None = None, predicted_prob: float | None = None,
+         prediction_id: str | None = None) -> int:
+    """Store the views and one correction in one transaction; returns the correction id.
+
+    A prediction is saved at most once (undo frees it): a second save of the same answer would
+    be a duplicate training item, and is what a double key press or a stale page produces.
+    """
     check_tokens(corrected)
     with store.transaction() as con:
+        if prediction_id:
+            dup = con.execute("SELECT id FROM corrections WHERE prediction_id = ?",
+                              (prediction_id,)).fetchone()
+            if dup is not None:
+                raise StoreError(f"this answer was already saved as record {dup['id']}; press "
+                                 "Predict (or Next item) for new views, or undo that record")
         shas = [store.put_view(con, v.data, ext=v.ext, width=v.width, height=v.height,
                                mode=v.mode) for v in views]
         cur = con.execute(
             "INSERT INTO corrections (created, annotator, model_version, predicted, corrected, "
-            "strategy, accepted_prediction, note, session_item) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            "strategy, accepted_prediction, note, session_item, predicted_prob, prediction_id) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (time.time(), annotator, model_version, seq_key(predicted), seq_key(corrected),
              strategy_name(corrected), int(list(predicted) == list(corrected)), note,
-             session_item))
+             session_item, predicted_prob, prediction_id or None))
         cid = int(cur.lastrowid)
         con.executemany("INSERT INTO correction_views (correction_id, position, sha256) "
                         "VALUES (?, ?, ?)", [(cid, i, s) for i, s in enumerate(shas)])
@@ -102,6 +114,8 @@ def rows(store: Store, filters: Filters | None = None, limit: int = 500) -> list
         d["created"] = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(r["created"]))
         d["strategy"] = d["strategy"] or "other"
         d["accepted_prediction"] = bool(d["accepted_prediction"])
+        if d["predicted_prob"] is not None:
+            d["predicted_prob"] = round(float(d["predicted_prob"]), 4)
         result.append(d)
     return result
 
@@ -195,7 +209,8 @@ def export(store: Store, name: str, filters: Filters | None = None) -> tuple[Pat
         items.append((Record(id=f"c{r['id']:06d}", views=[], azimuth_deg=[
             round(360.0 * k / len(grays), 6) for k in range(len(grays))],
             label=r["corrected"].split(" "), scene={"source": "correction", **{
-                k: r[k] for k in ("annotator", "model_version", "review", "note")}}), views))
+                k: r[k] for k in ("annotator", "model_version", "predicted", "predicted_prob",
+                                  "review", "note")}}), views))
     write_dataset(out, items, overwrite=True,
                   info={"made_by": "grasp_demo app export", "filters": (filters or Filters()).__dict__,
                         "n": len(items)})

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_name
 from . import corrections as C
+from . import predictions as P
 from . import render
 from .context import AppContext
 from .engine import Engine, Prediction
@@ -133,6 +134,10 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
     pred = engine.predict([v.gray for v in views], beam=int(beam or 3), n_best=int(n_best or 3))
     best = pred.best
     base = pred.markov
+    try:  # remembered server-side, so a save can be bound to exactly these views
+        pid = P.record(ctx.store, views, best.tokens, best.prob, pred.version)
+    except StoreError as exc:
+        raise fail(exc) from exc
     total_ms = (time.perf_counter() - t0) * 1000
     result = {
         "sequence": best.tokens, "strategy": strategy_name(best.tokens),
@@ -142,7 +147,8 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
                           "prob": a.prob} for a in pred.alternatives],
         "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
         "model_version": pred.version,
-        "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views)}
+        "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views),
+        "prediction_id": pid}
     base_txt = ("no baseline is stored with this model" if base is None else
                 f"**{' '.join(base.tokens)}** ({strategy_name(base.tokens) or 'other'}, "
                 f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
@@ -154,7 +160,17 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
                  f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."
                  + confidence_note(best.prob)),
         "result": result, "predicted": " ".join(best.tokens),
-        "version": pred.version, "choices": token_choices(best.tokens)}
+        "version": pred.version, "choices": token_choices(best.tokens), "prediction_id": pid}
+
+
+def bound(ctx: AppContext, files, prediction_id: str | None) -> bool:
+    """Whether the answer ``prediction_id`` was predicted on exactly these views (the page arms
+    Accept and Save only then)."""
+    try:
+        views = read_views(files)
+    except UploadError:
+        return False
+    return P.matches(ctx.store, prediction_id, views)
 
 
 def _explained(ctx: AppContext, files, sequence: str, choice: str | None,
@@ -254,11 +270,18 @@ def set_strategy(name: str) -> str:
 
 def save_correction(ctx: AppContext, request, files, predicted: str, corrected: str,
                     annotator: str, note: str = "", model_version=None,
-                    session_item: int | None = None) -> dict:
-    """Store the views and the correction in one transaction; returns its id and a message."""
+                    session_item: int | None = None, prediction_id: str | None = None) -> dict:
+    """Store the views and the correction in one transaction; returns its id and a message.
+
+    With ``prediction_id`` (what ``predict`` returned) the views must be the ones predicted on,
+    and the predicted sequence, its probability and the model version come from the server's
+    record of that prediction; ``predicted`` and ``model_version`` are then ignored. A queue save
+    (``session_item``) must carry that item's own views.
+    """
     user = identify(ctx, request, annotator)
-    pred = parse_tokens(predicted) if predicted else []
-    if not pred:
+    pid = (prediction_id or "").strip() or None
+    pred = parse_tokens(predicted) if predicted and not pid else []
+    if not pred and not pid:
         raise fail("there is no prediction to correct; press Predict first")
     corr = parse_tokens(corrected)
     views = load_views(files)
@@ -266,8 +289,18 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     if len(note) > 2000:
         raise fail("the note is longer than 2000 characters; shorten it")
     version = int(model_version) if model_version not in (None, "") else None
-    cid = C.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user, note=note,
-                 model_version=version, session_item=session_item)
+    prob = None
+    try:
+        if pid:
+            rec = P.check(ctx.store, pid, views)
+            pred, prob, version = rec.sequence, rec.prob, rec.model_version
+        if session_item is not None:
+            P.check_item(ctx.store, int(session_item), views)
+        cid = C.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user,
+                     note=note, model_version=version, session_item=session_item,
+                     predicted_prob=prob, prediction_id=pid)
+    except StoreError as exc:
+        raise fail(exc) from exc
     verb = "accepted the prediction" if pred == corr else "saved a correction"
     return {"id": cid, "message": f"{user} {verb} as record {cid}."}
 

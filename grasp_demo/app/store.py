@@ -67,6 +67,15 @@ MIGRATIONS: list[tuple[str, str]] = [
             message TEXT NOT NULL DEFAULT '', result TEXT NOT NULL DEFAULT '{}',
             owner TEXT NOT NULL, heartbeat REAL, finished REAL);
         """),
+    ("predictions bound to their views", """
+        CREATE TABLE predictions (
+            id TEXT PRIMARY KEY, created REAL NOT NULL, views TEXT NOT NULL,
+            predicted TEXT NOT NULL, prob REAL NOT NULL, model_version INTEGER);
+        CREATE INDEX predictions_created ON predictions(created);
+        ALTER TABLE corrections ADD COLUMN predicted_prob REAL;
+        ALTER TABLE corrections ADD COLUMN prediction_id TEXT;
+        CREATE UNIQUE INDEX corrections_prediction ON corrections(prediction_id);
+        """),
 ]
 
 

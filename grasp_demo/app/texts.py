@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 from ..spec import MEANINGS, STRATEGIES
 
 INTRO = """
@@ -63,7 +65,12 @@ SHORTCUTS = """
     if (!id) return;
     const root = document.querySelector("gradio-app")?.shadowRoot || document;
     const btn = root.getElementById(id) || document.getElementById(id);
-    if (btn) { ev.preventDefault(); btn.click(); }
+    if (!btn) return;
+    ev.preventDefault();
+    // the same guard as the mouse: Accept and Save stay disabled until the answer for the
+    // views shown is in (a disabled button ignores click(); checked here to say so)
+    if (btn.disabled) return;
+    btn.click();
   });
 })();
 </script>
@@ -74,3 +81,19 @@ CSS = """
 .gradio-container { max-width: 1400px !important; }
 #saliency img, #pseudo img, #input-gallery img { image-rendering: pixelated; }
 """
+
+VIEWS_CHANGED = ("The views changed: press **Predict** for their answer (Accept and Save wait "
+                 "for it).")
+
+
+def clear_answer_js(step_headers: list[str], alt_headers: list[str]) -> str:
+    """A browser-only event (no server round trip, so it runs the moment the views change):
+    clears the answer and disables Accept and Save. Its outputs, in order: predicted, corrected,
+    prediction id, model version, info, raw result, steps, alternatives, baseline, pseudo-colour,
+    saliency, share, Accept, Save (``wiring.answer_outputs``)."""
+    table = "h => ({__type__: 'update', value: {headers: h, data: []}})"
+    return ("() => { const off = {__type__: 'update', interactive: false}; "
+            f"const table = {table}; "
+            f"return ['', '', '', null, {json.dumps(VIEWS_CHANGED)}, null, "
+            f"table({json.dumps(step_headers)}), table({json.dumps(alt_headers)}), '', "
+            "null, null, null, off, off]; }")

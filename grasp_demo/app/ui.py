@@ -78,6 +78,8 @@ def _correct_panel() -> SimpleNamespace:
                               precision=0)
         w.corrected = gr.Textbox(label="Corrected sequence", elem_id="corrected",
                                  interactive=False, scale=2)
+    # the server's id of the answer shown: a save names it, so it is bound to the views predicted on
+    w.prediction_id = gr.Textbox(label="Prediction id", elem_id="prediction-id", visible=False)
     with gr.Row():
         w.op = gr.Dropdown(list(H.EDIT_OPS), value="replace", label="Edit", elem_id="edit-op")
         w.step = gr.Number(value=1, precision=0, label="Step", elem_id="edit-step", minimum=1)
@@ -88,10 +90,13 @@ def _correct_panel() -> SimpleNamespace:
         w.strategy = gr.Dropdown(list(STRATEGIES), value=None, label="Whole strategy",
                                  elem_id="strategy")
         w.strategy_btn = gr.Button("Use strategy", elem_id="strategy-btn")
-        w.accept_btn = gr.Button("Accept prediction (Alt+A)", elem_id="accept-btn")
+        # Accept and Save are armed only while the answer shown is for the views shown
+        w.accept_btn = gr.Button("Accept prediction (Alt+A)", elem_id="accept-btn",
+                                 interactive=False)
     w.note = gr.Textbox(label="Note (optional)", elem_id="note", max_lines=3)
     with gr.Row():
-        w.save_btn = gr.Button("Save (Alt+S)", variant="primary", elem_id="save-btn")
+        w.save_btn = gr.Button("Save (Alt+S)", variant="primary", elem_id="save-btn",
+                               interactive=False)
         w.undo_btn = gr.Button("Undo my last save", elem_id="undo-btn")
     w.status = gr.Textbox(label="Status", elem_id="status", interactive=False)
     w.last_id = gr.Number(label="Last saved record", elem_id="last-id", interactive=False,
@@ -141,21 +146,26 @@ def _queue_panel(ctx: AppContext) -> SimpleNamespace:
 
 
 def _retrain_panel() -> SimpleNamespace:
-    w = SimpleNamespace()
+    from ..training.fine_tune import FineTuneOptions
+    tune, w = FineTuneOptions(), SimpleNamespace()  # the form starts at the recipe's defaults
     with gr.Row():
-        w.epochs = gr.Number(value=2, precision=0, minimum=1, label="Epochs", elem_id="rt-epochs")
-        w.n_generated = gr.Number(value=96, precision=0, minimum=0,
+        w.epochs = gr.Number(value=tune.epochs, precision=0, minimum=1, label="Epochs",
+                             elem_id="rt-epochs")
+        w.n_generated = gr.Number(value=tune.n_replay, precision=0, minimum=0,
                                   label="Generated scenes mixed in", elem_id="rt-generated")
-        w.lr = gr.Number(value=3e-4, label="Learning rate", elem_id="rt-lr")
+        w.lr = gr.Number(value=tune.lr, label="Learning rate", elem_id="rt-lr")
         w.accepted_only = gr.Checkbox(label="Only reviewer-accepted corrections",
                                       elem_id="rt-accepted")
+        w.again = gr.Checkbox(label="Run again anyway (same as a finished job)",
+                              elem_id="rt-again")
     with gr.Row():
         w.retrain_btn = gr.Button("Start retraining (admin)", elem_id="retrain-btn",
                                   variant="primary")
         w.cancel_btn = gr.Button("Cancel", elem_id="cancel-btn")
     w.retrain_line = gr.Textbox(label="Retraining", elem_id="retrain-status", interactive=False)
-    w.comparison = gr.Dataframe(headers=["held-out set", "metric", "old", "new"],
-                                label="Old vs new model", elem_id="comparison", interactive=False)
+    w.comparison = gr.Dataframe(headers=A.COMPARISON_COLUMNS, label="Old vs new model, scene by "
+                                "scene (exact sign test)", elem_id="comparison",
+                                interactive=False)
     with gr.Accordion("Job details (JSON)", open=False):
         w.job = gr.JSON(elem_id="job-json", label="Job")
     w.timer = gr.Timer(1.0, active=False)  # polls retrain_status while a job runs
@@ -164,6 +174,8 @@ def _retrain_panel() -> SimpleNamespace:
     with gr.Row():
         w.version_no = gr.Number(label="Version", precision=0, elem_id="version-number")
         w.promote_btn = gr.Button("Promote (admin)", elem_id="promote-btn")
+        w.promote_anyway = gr.Checkbox(label="Promote anyway (significantly worse)",
+                                       elem_id="promote-anyway")
         w.rollback_btn = gr.Button("Roll back (admin)", elem_id="rollback-btn")
         w.versions_btn = gr.Button("Refresh versions", elem_id="versions-btn")
     w.version_msg = gr.Textbox(label="Versions", elem_id="version-status", interactive=False)

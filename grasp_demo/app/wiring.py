@@ -9,14 +9,53 @@ import gradio as gr
 from . import admin as A
 from . import handlers as H
 from .context import AppContext
+from .texts import VIEWS_CHANGED, clear_answer_js
+
+
+def answer_outputs(w: SimpleNamespace) -> list:
+    """What a change of views clears, in ``texts.clear_answer_js``'s order."""
+    return [w.predicted, w.corrected, w.prediction_id, w.version, w.info, w.result, w.steps,
+            w.alternatives, w.markov, w.pseudo, w.saliency, w.share, w.accept_btn, w.save_btn]
+
+
+def cleared_answer() -> tuple:
+    """The server-side twin of ``clear_answer_js`` (same outputs, same values)."""
+    off = gr.update(interactive=False)
+    return ("", "", "", None, VIEWS_CHANGED, None,
+            gr.update(value={"headers": H.STEP_COLUMNS, "data": []}),
+            gr.update(value={"headers": H.ALT_COLUMNS, "data": []}), "", None, None, None,
+            off, off)
+
+
+def _guard(ctx: AppContext, w: SimpleNamespace):
+    """Accept and Save are disabled the moment the views change (in the browser, no round
+    trip) and armed again only once an answer made on the views now shown is in."""
+    clear_js = clear_answer_js(H.STEP_COLUMNS, H.ALT_COLUMNS)
+    cleared = answer_outputs(w)
+
+    def clear_on(event_listener) -> None:
+        event_listener(None, None, cleared, js=clear_js, queue=False)
+
+    def arm(files, prediction_id):
+        if H.bound(ctx, files, prediction_id):
+            on = gr.update(interactive=True)
+            return (*(gr.skip() for _ in cleared[:-2]), on, on)
+        return cleared_answer()  # the views changed while the model answered
+
+    def arm_after(event):
+        return event.success(arm, [w.views, w.prediction_id], cleared, queue=False,
+                             api_visibility="private")
+    return clear_on, arm_after
 
 
 def _wire_demo(ctx: AppContext, w: SimpleNamespace):
+    clear_on, arm_after = _guard(ctx, w)
+
     def predict(files, beam, n_best):
         o = H.predict(ctx, files, beam, n_best)
         return (o["result"], o["info"], o["steps"], o["alternatives"], o["markov"],
                 o["predicted"], o["predicted"], o["version"],
-                gr.update(choices=o["choices"], value=H.WHOLE))
+                gr.update(choices=o["choices"], value=H.WHOLE), o["prediction_id"])
 
     def visualize(files, predicted):
         o = H.visualize(ctx, files, predicted)
@@ -26,8 +65,9 @@ def _wire_demo(ctx: AppContext, w: SimpleNamespace):
         o = H.explain(ctx, files, predicted, choice)
         return o["saliency"], o["share"]
 
+    # prediction_id last: callers that read the first nine outputs keep working
     outs = [w.result, w.info, w.steps, w.alternatives, w.markov, w.predicted, w.corrected,
-            w.version, w.explain_token]
+            w.version, w.explain_token, w.prediction_id]
     pictures = [w.pseudo, w.saliency, w.share]
 
     def queue_pictures(files, predicted, item):
@@ -36,7 +76,9 @@ def _wire_demo(ctx: AppContext, w: SimpleNamespace):
         return visualize(files, predicted)
 
     def answer_then_pictures(event, queue_item=None):
-        """Once an answer is in, its pictures are drawn (a second event: the answer shows first)."""
+        """Once an answer is in, its pictures are drawn (a second event: the answer shows first)
+        and Accept and Save are armed if it is for the views shown."""
+        arm_after(event)
         if queue_item is None:
             return event.success(visualize, [w.views, w.predicted], pictures,
                                  api_name="visualize", concurrency_limit=2)
@@ -45,11 +87,14 @@ def _wire_demo(ctx: AppContext, w: SimpleNamespace):
                              concurrency_limit=2)
 
     w.views.change(H.preview, w.views, w.gallery, api_name="preview")
+    clear_on(w.views.change)  # upload, example, Next, or the views removed
+    clear_on(w.next_btn.click)  # at the press already, before the next item's views arrive
     def load_example(name):
         return H.example_files(ctx, name)
 
     w.example.change(load_example, w.example, w.views, api_name="load_example")
     for name, btn in w.example_btns.items():
+        clear_on(btn.click)
         btn.click(lambda n=name: H.example_files(ctx, n), None, w.views,
                   api_name=f"example_{name}", api_visibility="undocumented")
     cleared = w.predict_btn.click(lambda: (None, None, None), None, pictures, queue=False,
@@ -75,9 +120,9 @@ def _filters(w: SimpleNamespace) -> list:
 
 def _wire_correct(ctx: AppContext, w: SimpleNamespace) -> None:
     def save(files, predicted, corrected, annotator, note, model_version, item,
-             request: gr.Request):
+             prediction_id=None, request: gr.Request = None):
         o = H.save_correction(ctx, request, files, predicted, corrected, annotator, note,
-                              model_version, item)
+                              model_version, item, prediction_id)
         return o["message"], o["id"], None
 
     def listing(annotator, version, strategy, review):
@@ -91,7 +136,8 @@ def _wire_correct(ctx: AppContext, w: SimpleNamespace) -> None:
 
     w.accept_btn.click(accept, w.predicted, w.corrected, api_name="accept")
     w.save_btn.click(save, [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version,
-                            w.item], [w.status, w.last_id, w.item], api_name="save_correction",
+                            w.item, w.prediction_id], [w.status, w.last_id, w.item],
+                     api_name="save_correction",
                      concurrency_limit=8).success(listing, _filters(w), w.table,
                                                   api_name="refresh_after_save", api_visibility="undocumented")
     def undo(annotator, request: gr.Request):
@@ -168,28 +214,29 @@ def _status(ctx: AppContext):
 
 
 def _wire_retrain(ctx: AppContext, w: SimpleNamespace) -> None:
-    def retrain(annotator, epochs, n_generated, accepted_only, lr, request: gr.Request):
-        A.retrain(ctx, request, annotator, epochs, n_generated, accepted_only, lr)
+    def retrain(annotator, epochs, n_generated, accepted_only, lr, again=False,
+                request: gr.Request = None):
+        A.retrain(ctx, request, annotator, epochs, n_generated, accepted_only, lr, again)
         return _status(ctx)
 
-    def activate(fn):
-        def run(annotator, version, request: gr.Request):
-            return fn(ctx, request, annotator, version), A.versions_table(ctx)
-        return run
+    def promote(annotator, version, confirm=False, request: gr.Request = None):
+        return A.promote(ctx, request, annotator, version, confirm), A.versions_table(ctx)
 
-    status_outs = [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
-    w.retrain_btn.click(retrain, [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr],
-                        status_outs, api_name="retrain")
-    w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
-                 show_progress="hidden")
+    def rollback(annotator, version, request: gr.Request):
+        return A.rollback(ctx, request, annotator, version), A.versions_table(ctx)
+
     def cancel(annotator, request: gr.Request):
         return A.cancel_retrain(ctx, request, annotator)
 
-    w.cancel_btn.click(cancel, w.annotator,
-                       w.retrain_line, api_name="cancel_retrain")
-    w.promote_btn.click(activate(A.promote), [w.annotator, w.version_no],
+    status_outs = [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
+    w.retrain_btn.click(retrain, [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr,
+                                  w.again], status_outs, api_name="retrain")
+    w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
+                 show_progress="hidden")
+    w.cancel_btn.click(cancel, w.annotator, w.retrain_line, api_name="cancel_retrain")
+    w.promote_btn.click(promote, [w.annotator, w.version_no, w.promote_anyway],
                         [w.version_msg, w.versions], api_name="promote")
-    w.rollback_btn.click(activate(A.rollback), [w.annotator, w.version_no],
+    w.rollback_btn.click(rollback, [w.annotator, w.version_no],
                          [w.version_msg, w.versions], api_name="rollback")
     w.versions_btn.click(lambda: A.versions_table(ctx), None, w.versions,
                          api_name="list_versions")
