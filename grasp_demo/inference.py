@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +22,7 @@ from PIL import Image
 
 from .checkpoint import DEFAULT_WEIGHTS, Checkpoint, load_checkpoint
 from .model.batch import to_input
-from .model.decode import Hypothesis, LSTMStepper, beam_search
+from .model.decode import CellTables, Hypothesis, LSTMCellStepper, beam_search
 from .model.explain import grad_cam
 from .model.vocab import decode, encode
 from .spec import strategy_name
@@ -46,12 +48,23 @@ class Answer:
 
 @dataclass
 class Prediction:
-    """The n-best answers, the Markov baseline's answer, the pseudo-coloured views and timing."""
+    """The n-best answers, the Markov baseline's answer, timing and the pseudo-coloured views.
+
+    ``colored_views`` ((S, S, 3) uint8 each: what the backbone sees) is drawn on first use: a
+    robot asking for an answer does not pay for pictures.
+    """
 
     sequences: list[Answer]
     markov: Answer | None
-    colored_views: list[np.ndarray]          # (S, S, 3) uint8 each: what the backbone sees
     timing_ms: dict[str, float] = field(default_factory=dict)
+    inputs: torch.Tensor | None = field(default=None, repr=False)  # (1, V, 1, S, S) model input
+    colorize: Callable[[torch.Tensor], list[np.ndarray]] | None = field(default=None, repr=False)
+
+    @cached_property
+    def colored_views(self) -> list[np.ndarray]:
+        if self.inputs is None or self.colorize is None:
+            return []
+        return self.colorize(self.inputs)
 
     def to_dict(self) -> dict:
         return {"sequences": [s.to_dict() for s in self.sequences],
@@ -126,8 +139,12 @@ class Predictor:
         self.vocab = self.ckpt.vocab
         self.markov = self.ckpt.markov()
         if markov is not None:
-            from .evaluate import load_markov
+            from .training.evaluate import load_markov
             self.markov = load_markov(Path(markov))
+        # Made once: the model is fixed for the Predictor's life (a new version = a new Predictor)
+        self._cell = CellTables.of(self.model.decoder)
+        self._lut = self._color_table()
+        self._markov_answers: dict[int, tuple[Any, Answer]] = {}  # beam -> (model, its answer)
 
     def prepare(self, views: list[Any]) -> tuple[torch.Tensor, list[tuple[int, int]]]:
         """Views -> ((1, V, 1, S, S) float input, original sizes)."""
@@ -140,7 +157,25 @@ class Predictor:
     def _answer(self, h: Hypothesis, vocab) -> Answer:
         tokens = decode(h.ids, vocab)
         return Answer(tokens, strategy_name(tokens), float(np.exp(h.logprob)),
-                         [float(np.exp(lp)) for lp in h.token_logprobs])
+                      [float(np.exp(lp)) for lp in h.token_logprobs])
+
+    def _decode(self, x: torch.Tensor, mask: torch.Tensor, beam: int, n_best: int
+                ) -> list[list[Hypothesis]]:
+        """(B, V, 1, S, S) views and their (B, V) mask -> the n-best hypotheses per scene."""
+        feat = self.model.encode(x, mask, mirror=self.mirror)  # (B, E), one pass with mirrors
+        stepper = LSTMCellStepper(self.model.decoder, feat, self._cell)
+        return beam_search(stepper, x.shape[0], beam=beam, n_best=n_best)
+
+    def _markov_answer(self, beam: int) -> Answer | None:
+        """The image-blind baseline's answer: the same for every view set, so decoded once."""
+        if self.markov is None:
+            return None
+        model, answer = self._markov_answers.get(beam, (None, None))
+        if model is not self.markov:  # first call, or the baseline was replaced
+            mh = beam_search(self.markov.stepper(), 1, beam=beam, n_best=1)[0][0]
+            answer = self._answer(mh, self.markov.vocab)
+            self._markov_answers[beam] = (self.markov, answer)
+        return Answer(list(answer.tokens), answer.strategy, answer.prob, list(answer.token_probs))
 
     @torch.inference_mode()
     def predict(self, views: list[Any], beam: int = 3, n_best: int = 3) -> Prediction:
@@ -148,34 +183,56 @@ class Predictor:
         t0 = time.perf_counter()
         x, _ = self.prepare(views)
         t1 = time.perf_counter()
-        mask = torch.ones(x.shape[:2], dtype=torch.bool)
-        feat = self.model.encode(x, mask, mirror=self.mirror)  # (1, E)
-        hyps = beam_search(LSTMStepper(self.model.decoder, feat), 1, beam=beam, n_best=n_best)[0]
+        hyps = self._decode(x, torch.ones(x.shape[:2], dtype=torch.bool), beam, n_best)[0]
         t2 = time.perf_counter()
-        markov = None
-        if self.markov is not None:
-            mh = beam_search(self.markov.stepper(), 1, beam=beam, n_best=1)[0][0]
-            markov = self._answer(mh, self.markov.vocab)
-        colored = self.colorize(x)
+        answers = [self._answer(h, self.vocab) for h in hyps]
+        markov = self._markov_answer(beam)
         t3 = time.perf_counter()
-        return Prediction([self._answer(h, self.vocab) for h in hyps], markov, colored,
-                          {"preprocess": 1e3 * (t1 - t0), "model": 1e3 * (t2 - t1),
-                           "total": 1e3 * (t3 - t0)})
+        return Prediction(answers, markov, {"preprocess": 1e3 * (t1 - t0),
+                                            "model": 1e3 * (t2 - t1), "total": 1e3 * (t3 - t0)},
+                          inputs=x, colorize=self.colorize)
+
+    @torch.inference_mode()
+    def predict_many(self, view_sets: list[list[Any]], beam: int = 3, n_best: int = 3
+                     ) -> list[Prediction]:
+        """``predict`` for several scenes in one encoder pass and one beam search (padded views
+        masked out); the answers equal ``predict``'s scene by scene up to float rounding."""
+        t0 = time.perf_counter()
+        inputs = [self.prepare(v)[0] for v in view_sets]  # (1, V_i, 1, S, S) each
+        B, V = len(inputs), max(x.shape[1] for x in inputs)
+        x = inputs[0].new_zeros(B, V, *inputs[0].shape[2:])
+        mask = torch.zeros(B, V, dtype=torch.bool)
+        for b, xi in enumerate(inputs):
+            x[b, :xi.shape[1]], mask[b, :xi.shape[1]] = xi[0], True
+        t1 = time.perf_counter()
+        hyps = self._decode(x, mask, beam, n_best)
+        t2 = time.perf_counter()
+        out = []
+        for xi, hs in zip(inputs, hyps):
+            timing = {"preprocess": 1e3 * (t1 - t0) / B, "model": 1e3 * (t2 - t1) / B}
+            out.append(Prediction([self._answer(h, self.vocab) for h in hs],
+                                  self._markov_answer(beam), timing, inputs=xi,
+                                  colorize=self.colorize))
+        total = 1e3 * (time.perf_counter() - t0) / B
+        for p in out:
+            p.timing_ms["total"] = total
+        return out
+
+    @torch.no_grad()
+    def _color_table(self) -> torch.Tensor:
+        """(256, 3) uint8: the input stage's curve per gray level, each channel stretched to
+        0..255 over the 256 levels for display."""
+        levels = torch.linspace(0, 1, 256).view(256, 1)
+        curve = self.model.color.curve(levels)  # (256, C)
+        lo, hi = curve.min(dim=0).values, curve.max(dim=0).values
+        lut = ((curve - lo) / (hi - lo).clamp(min=1e-6) * 255).round().clamp(0, 255)
+        return lut.to(torch.uint8).expand(-1, 3) if lut.shape[1] == 1 else lut.to(torch.uint8)
 
     @torch.inference_mode()
     def colorize(self, x: torch.Tensor) -> list[np.ndarray]:
-        """(1, V, 1, S, S) -> the input stage's output per view as (S, S, 3) uint8 RGB.
-
-        Each channel's curve is stretched to 0..255 over the 256 gray levels for display.
-        """
-        stage = self.model.color
-        levels = torch.linspace(0, 1, 256).view(256, 1)
-        curve = stage.curve(levels)  # (256, C)
-        lo, hi = curve.min(dim=0).values, curve.max(dim=0).values
-        lut = ((curve - lo) / (hi - lo).clamp(min=1e-6) * 255).round().clamp(0, 255)
-        lut = lut.to(torch.uint8).expand(-1, 3) if lut.shape[1] == 1 else lut.to(torch.uint8)
+        """(1, V, 1, S, S) -> the input stage's output per view as (S, S, 3) uint8 RGB."""
         idx = (x[0, :, 0] * 255).round().long()  # (V, S, S)
-        return [lut[idx[v]].numpy() for v in range(idx.shape[0])]
+        return [self._lut[idx[v]].numpy() for v in range(idx.shape[0])]
 
     def explain(self, views: list[Any], tokens: list[str] | None = None,
                 token_index: int | None = None) -> ViewExplanation:
@@ -187,9 +244,7 @@ class Predictor:
         x, sizes = self.prepare(views)
         if tokens is None:
             with torch.inference_mode():
-                feat = self.model.encode(x, torch.ones(x.shape[:2], dtype=torch.bool),
-                                         mirror=self.mirror)
-                best = beam_search(LSTMStepper(self.model.decoder, feat), 1, beam=3, n_best=1)
+                best = self._decode(x, torch.ones(x.shape[:2], dtype=torch.bool), 3, 1)
             tokens = decode(best[0][0].ids, self.vocab)
         if token_index is not None and not 0 <= token_index <= len(tokens):
             raise InputError(f"token_index must be from 0 to {len(tokens)}, got {token_index}")
