@@ -111,6 +111,25 @@ def strategy_breakdown(preds: Sequence[Sequence[str]], valids: Sequence[dict[str
             "confusions": [[c, q, k] for (c, q), k in wrong.most_common(top)]}
 
 
+FILL_BINS = (0.4, 0.6, 0.8)  # the edges of the footprint-fill bins: < 0.4, 0.4-0.6, 0.6-0.8, >= 0.8
+
+
+def fill_breakdown(preds: Sequence[Sequence[str]], valids: Sequence[dict[str, float]],
+                   fills: Sequence[float], edges: Sequence[float] = FILL_BINS) -> dict:
+    """Valid rate by footprint fill (projected area / (w * l)): {"by_fill": [[lo, hi, n,
+    valid_rate], ...]}, one row a bin (lo 0 and hi 1 at the ends; valid_rate None when empty)."""
+    if not len(preds) == len(valids) == len(fills):
+        raise ValueError(f"{len(preds)} predictions, {len(valids)} scenes, {len(fills)} fills")
+    bounds = [0.0, *edges, 1.0]
+    ok = answered_right(preds, valids)
+    rows = []
+    for k, (lo, hi) in enumerate(zip(bounds, bounds[1:])):
+        last = k == len(bounds) - 2
+        inside = [r for r, f in zip(ok, fills) if lo <= f < hi or (last and f >= hi)]
+        rows.append([lo, hi, len(inside), sum(inside) / len(inside) if inside else None])
+    return {"by_fill": rows}
+
+
 def calibration(preds: Sequence[Sequence[str]], probs: Sequence[float],
                 valids: Sequence[dict[str, float]], bins: int = 10,
                 thresholds: Sequence[float] = (0.5, 0.7, 0.9)) -> dict:

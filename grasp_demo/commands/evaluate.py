@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from ..metrics import calibration, strategy_breakdown
+from ..metrics import calibration, fill_breakdown, strategy_breakdown
 from ..training.evaluate import (JSON_KEYS, EvaluationError, _metrics, evaluate_markov,  # noqa: F401
                                  load_markov, predict_scenes)
 
@@ -39,6 +39,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also give how often answers given with each probability were valid: "
                              "ten bins of p, the expected calibration error and the valid rate of "
                              "the answers with p >= 0.5, 0.7, 0.9 (key calibration)")
+    parser.add_argument("--by-fill", action="store_true",
+                        help="also give the valid rate by footprint fill (projected area over the "
+                             "footprint rectangle's): < 0.4, 0.4-0.6, 0.6-0.8, >= 0.8 (key by_fill)")
+
+
+def scene_fills(data: str) -> list[float]:
+    """Each scene's footprint fill: the manifest's ``fill``, else computed from its shape."""
+    from ..data.dataset_io import read_manifest
+    from ..world.shapes import footprint_fill
+
+    fills = []
+    for r in read_manifest(data):
+        scene = r.scene or {}
+        if "fill" in scene:
+            fills.append(float(scene["fill"]))
+        elif "shape" in scene and "params" in scene:
+            fills.append(footprint_fill(scene["shape"], scene["params"]))
+        else:
+            raise EvaluationError(f"{data}: scene {r.id} says neither its fill nor its shape; "
+                                  "--by-fill needs generated scenes")
+    return fills
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -51,7 +72,8 @@ def run(args: argparse.Namespace) -> dict:
     if args.beam < 1:
         raise EvaluationError(f"--beam must be at least 1, got {args.beam}")
     for flag, wanted in (("--by-strategy", args.by_strategy),
-                         ("--calibration", args.calibration)):
+                         ("--calibration", args.calibration),
+                         ("--by-fill", args.by_fill)):
         if wanted and args.model == "markov":
             raise EvaluationError(f"{flag} needs --model lstm: the Markov baseline gives every "
                                   "scene the same answer")
@@ -78,6 +100,8 @@ def run(args: argparse.Namespace) -> dict:
         out.update(strategy_breakdown(preds, scenes.valids))
     if args.calibration:
         out.update(calibration(preds, probs, scenes.valids))
+    if args.by_fill:
+        out.update(fill_breakdown(preds, scenes.valids, scene_fills(args.data)))
     return out
 
 
@@ -109,6 +133,9 @@ def _print_text(out: dict) -> None:
         print(f"{name:>15}: valid {r['valid_rate']:.3f} of {r['n']}")
     for c, q, k in out.get("confusions", []):
         print(f"{c + ' as ' + q:>15}: {k}")
+    for lo, hi, n, rate in out.get("by_fill", []):
+        got = "-" if rate is None else f"{rate:.3f}"
+        print(f"{f'fill {lo:.1f}-{hi:.1f}':>15}: valid {got} of {n}")
     if "calibration" in out:
         cal = out["calibration"]
         for lo, hi, n, mean_p, rate in cal["bins"]:
