@@ -2,7 +2,8 @@
 
 A checkpoint is a dict of plain data: the model's state dict (saved from the unwrapped module),
 its config, vocabulary, preprocessing, metrics, the data recipe, the git commit, and optionally the
-optimizer/schedule state for resuming and the Markov baseline. It is written atomically (temp file
+optimizer/schedule state for resuming, the Markov baseline and the OOD statistics
+(``grasp_demo.ood``, under "ood"). It is written atomically (temp file
 in the same folder, then ``os.replace``) and read with ``torch.load(weights_only=True)``.
 """
 
@@ -46,6 +47,20 @@ class Checkpoint:
         from .model.markov import MarkovModel
         return MarkovModel.from_dict(self.raw["markov"]) if self.raw.get("markov") else None
 
+    @property
+    def ood(self):
+        """The OOD statistics stored under "ood" (``grasp_demo.ood.OODStats``), or None when
+        the checkpoint has none (OOD is then unavailable). Read once; a malformed entry raises
+        CheckpointError."""
+        if "_ood" not in self.__dict__:
+            from .ood import OODError, OODStats
+            entry = self.raw.get("ood")
+            try:
+                self.__dict__["_ood"] = OODStats.from_dict(entry) if entry else None
+            except OODError as exc:
+                raise CheckpointError(f"{self.path}: {exc}") from None
+        return self.__dict__["_ood"]
+
 
 def git_commit() -> str | None:
     """The repository's HEAD commit (with "-dirty" when tracked files changed), or None."""
@@ -73,6 +88,19 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *,
             "preprocessing": cfg.preprocessing(), "metrics": dict(metrics or {}),
             "data_recipe": dict(data_recipe or {}), "git_commit": git_commit(),
             "torch_version": str(torch.__version__), **(extra or {})}
+    return _write_atomic(path, ckpt)
+
+
+def save_ood(path: str | os.PathLike, stats: Any) -> Path:
+    """Store OOD statistics (``grasp_demo.ood.OODStats``) in the checkpoint at ``path`` under
+    "ood", atomically; every other entry, the weights first, is written back as it was read."""
+    ckpt = read_checkpoint(path)
+    ckpt["ood"] = stats.to_dict()
+    return _write_atomic(Path(path), ckpt)
+
+
+def _write_atomic(path: str | os.PathLike, ckpt: dict) -> Path:
+    """torch.save to a temp file in the same folder, fsync, then os.replace: never half-written."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
