@@ -50,6 +50,7 @@ class FineTuneOptions:
     lr: float = 3e-4               # peak (after warm-up) of the cosine schedule
     weight_decay: float = 0.0      # AdamW's decay towards zero (``pull`` is towards the parent)
     repeat: int = 1                # copies of the corrections in each pass
+    focus: int = 0                 # extra copies of those the parent answers otherwise
     n_replay: int = 96             # generated scenes mixed in, so the model keeps what it knew
     replay: str = "parent"         # how they are drawn: REPLAYS
     n_val: int = 48                # generated scenes (margins applied) scored before and after
@@ -57,6 +58,8 @@ class FineTuneOptions:
     pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
     ema: float = 0.0               # decay of a moving average of the weights (0: off)
     keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
+    blend: float = 1.0             # share of the fine-tuned weights in the result, the rest the
+    #                                parent's (weight-space ensembling, as WiSE-FT; 1: off)
     augment: AugmentConfig | None = field(default_factory=_augment)
     seed: int = 0
     budget_s: float | None = 600.0  # wall-clock budget of the training loop
@@ -66,13 +69,15 @@ class FineTuneOptions:
         """Raise ValueError, with a message a user can act on, for a knob out of bounds."""
         if not 1 <= self.epochs <= 100 or self.batch_size < 1 or not 0 < self.lr < 1:
             raise ValueError("fine-tuning needs 1..100 epochs, batch size >= 1 and 0 < lr < 1")
-        if self.repeat < 1 or self.n_replay < 0 or self.n_val < 1 or self.workers < 1:
-            raise ValueError("fine-tuning needs repeat >= 1, n_replay >= 0, n_val >= 1 and "
-                             "workers >= 1")
+        if min(self.repeat, self.n_val, self.workers) < 1 or min(self.focus, self.n_replay) < 0:
+            raise ValueError("fine-tuning needs repeat >= 1, focus >= 0, n_replay >= 0, "
+                             "n_val >= 1 and workers >= 1")
         if self.replay not in REPLAYS or self.keep not in KEEPS:
             raise ValueError(f"replay must be one of {REPLAYS} and keep one of {KEEPS}")
         if self.pull < 0 or self.weight_decay < 0 or not 0 <= self.ema < 1:
             raise ValueError("pull and weight_decay must be >= 0, and ema from 0 to below 1")
+        if not 0 < self.blend <= 1:
+            raise ValueError("blend (the fine-tuned weights' share) must be in (0, 1]")
         return self
 
     def to_dict(self) -> dict:
@@ -137,9 +142,16 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
         raise ValueError("fine-tuning needs at least one labelled example")
     base, new = load_checkpoint(checkpoint), load_checkpoint(checkpoint)
     size = base.config.image_size
-    own = SceneSet.from_items([(v, list(lab), None) for v, lab in examples] * o.repeat, size)
+    exact = SceneSet.from_items([(v, list(lab), None) for v, lab in examples], size)
+    parts = [SceneSet.from_items([(v, list(lab), None) for v, lab in examples] * o.repeat, size)]
+    missed = []
+    if o.focus > 0:  # the examples that teach something new: the parent answers them otherwise
+        before = predict_scenes(base.model, exact, mirror=True).preds
+        missed = [e for e, p in zip(examples, before) if p != list(e[1])]
+        if missed:
+            parts.append(SceneSet.from_items(
+                [(v, list(lab), None) for v, lab in missed] * o.focus, size))
     recipe = replay_recipe(base.data_recipe, o.replay)
-    parts = [own]
     if o.n_replay > 0:
         parts.append(_draw(recipe, o.n_replay, o.seed, size, o.workers))
     train = _concat(parts)
@@ -150,11 +162,13 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
                           ema=o.ema, freeze_bn=o.freeze_bn, pull=o.pull, progress_bar=False,
                           callback=progress)
     result = fit(new.model, train, val, fit_opts)
+    if o.blend < 1:
+        blend_into(new.model, base.model, o.blend)
     new.model.eval()
-    exact = SceneSet.from_items([(v, list(lab), None) for v, lab in examples], size)
     preds = predict_scenes(new.model, exact, mirror=True).preds  # as the app will answer them
     metrics = {"before": evaluate(base.model, val), "after": result["kept"],
                "examples_exact": sum(p == lab for p, lab in zip(preds, exact.labels)) / len(preds),
+               "missed_before": len(missed) if o.focus > 0 else None,
                "steps": result["steps"], "elapsed_s": result["elapsed_s"],
                "options": o.to_dict()}
     data_recipe = {"source": "fine_tune", "parent": str(checkpoint), "examples": len(examples),
@@ -165,6 +179,16 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
         extra["augment"] = o.augment.to_dict()
     path = save_checkpoint(out, new.model, metrics=metrics, data_recipe=data_recipe, extra=extra)
     return path, metrics
+
+
+@torch.no_grad()
+def blend_into(model: torch.nn.Module, parent: torch.nn.Module, share: float) -> None:
+    """model <- share x model + (1 - share) x parent, parameters and float buffers (BatchNorm's
+    running statistics) alike; integer buffers (batch counters) stay the model's."""
+    theirs = parent.state_dict()
+    for name, t in model.state_dict().items():
+        if t.is_floating_point():
+            t.mul_(share).add_(theirs[name], alpha=1 - share)
 
 
 def _concat(parts: list[SceneSet]) -> SceneSet:

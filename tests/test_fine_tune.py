@@ -1,0 +1,50 @@
+"""fine_tune's recipe parts: focus on the examples the parent misses, and weight blending."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from app_support import make_checkpoint
+from model_support import synthetic_scenes
+
+from grasp_demo.checkpoint import load_checkpoint
+from grasp_demo.training.evaluate import predict_scenes
+from grasp_demo.training.fine_tune import FineTuneOptions, blend_into, fine_tune
+
+
+def _net() -> torch.nn.Module:
+    return torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.BatchNorm1d(4))
+
+
+def test_blend_mixes_parameters_and_running_statistics_but_not_counters() -> None:
+    torch.manual_seed(0)
+    a, b = _net(), _net()
+    a.train()(torch.randn(8, 3))  # a's running statistics and batch counter move
+    before = {k: v.clone() for k, v in a.state_dict().items()}
+    blend_into(a, b, 0.25)
+    for name, t in a.state_dict().items():
+        if t.is_floating_point():
+            assert torch.allclose(t, 0.25 * before[name] + 0.75 * b.state_dict()[name]), name
+        else:
+            assert torch.equal(t, before[name]), name  # num_batches_tracked stays a's
+
+
+@pytest.mark.parametrize("bad", [{"blend": 0.0}, {"blend": 1.5}, {"focus": -1}])
+def test_out_of_range_recipe_knobs_are_refused(bad) -> None:
+    with pytest.raises(ValueError):
+        FineTuneOptions(**bad).check()
+
+
+def test_focus_repeats_only_the_examples_the_parent_answers_otherwise(tmp_path) -> None:
+    parent = make_checkpoint(tmp_path / "p.pt")
+    scenes = synthetic_scenes(6)
+    answers = predict_scenes(load_checkpoint(parent).model, scenes, mirror=True).preds
+    # three examples labelled with the parent's own answer, three with a different one
+    labels = [answers[i] if i < 3 else ["reach:top", "close:power"]
+              if answers[i] != ["reach:top", "close:power"] else ["fail"] for i in range(6)]
+    examples = [(scenes.views[i].numpy(), labels[i]) for i in range(6)]
+    opts = FineTuneOptions(n_replay=0, n_val=2, epochs=1, batch_size=1, focus=2, blend=0.5)
+    path, metrics = fine_tune(parent, examples, out=tmp_path / "ft.pt", options=opts)
+    assert metrics["missed_before"] == 3
+    assert metrics["steps"] == 6 + 3 * 2  # every example once, the missed ones twice more
+    assert load_checkpoint(path).data_recipe["options"]["blend"] == 0.5
