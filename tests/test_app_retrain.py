@@ -11,17 +11,19 @@ import gradio as gr
 import pytest
 from app_support import EXAMPLE_VIEWS, make_checkpoint
 
+from grasp_demo import checkpoint
 from grasp_demo.app import admin as A
 from grasp_demo.app import handlers as H
-from grasp_demo import checkpoint
 from grasp_demo.app.context import AppContext
 
 TINY = dict(epochs=1, n_generated=6, lr=1e-3)
+REGRESSION_N = 40  # a small regression set keeps the tests fast; the app's default is 1000
 
 
 def _context(tmp_path, isolate: bool) -> AppContext:
     weights = make_checkpoint(tmp_path / "w" / "grasp_net.pt")
-    c = AppContext.create(tmp_path / "data", weights, isolate_jobs=isolate)
+    c = AppContext.create(tmp_path / "data", weights, isolate_jobs=isolate,
+                          regression_n=REGRESSION_N)
     for k, seq in enumerate(["reach:top close:power", "reach:side close:power",
                              "reach:top close:pinch"]):
         H.save_correction(c, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
@@ -64,12 +66,12 @@ def test_tiny_retrain_registers_a_version_without_changing_the_active_one(isolat
     res = job["result"]
     assert res["version"] == 2 and res["parent"] == 1
     reg, cor = res["comparison"]["regression"], res["comparison"]["corrections"]
-    assert reg["n"] == 1000 and cor["n"] == 1  # the fixed set, and the 1 of 3 held out
+    assert reg["n"] == REGRESSION_N and cor["n"] == 1  # the fixed set, and the 1 of 3 held out
     for pair in (reg, cor):
         assert 0 <= pair["only_old"] + pair["only_new"] <= pair["n"] and 0 < pair["p"] <= 1
     assert res["decision"]["reason"] and isinstance(res["decision"]["promote"], bool)
     assert [r[0] for r in s["comparison"]] == ["regression", "corrections"]
-    assert s["comparison"][0][1] == 1000
+    assert s["comparison"][0][1] == REGRESSION_N
     assert ctx.registry.active_id() == 1 and ctx.registry.engine.version == 1
     v2 = ctx.registry.get(2)
     assert v2.parent == 1 and v2.data["corrections_heldout"] and v2.metrics["decision"]

@@ -43,7 +43,8 @@ def test_focus_repeats_only_the_examples_the_parent_answers_otherwise(tmp_path) 
     labels = [answers[i] if i < 3 else ["reach:top", "close:power"]
               if answers[i] != ["reach:top", "close:power"] else ["fail"] for i in range(6)]
     examples = [(scenes.views[i].numpy(), labels[i]) for i in range(6)]
-    opts = FineTuneOptions(n_replay=0, n_val=2, epochs=1, batch_size=1, focus=2, blend=0.5)
+    opts = FineTuneOptions(n_replay=0, n_val=2, epochs=1, batch_size=1, repeat=1, focus=2,
+                           blend=0.5)
     path, metrics = fine_tune(parent, examples, out=tmp_path / "ft.pt", options=opts)
     assert metrics["missed_before"] == 3
     assert metrics["steps"] == 6 + 3 * 2  # every example once, the missed ones twice more

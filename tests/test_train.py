@@ -274,7 +274,7 @@ def test_fine_tune_on_corrections(trained, tmp_path):
     scenes = synthetic_scenes(4)
     examples = [(scenes.views[i].numpy(), scenes.labels[i]) for i in range(4)]
     seen = []
-    options = FineTuneOptions(n_replay=8, n_val=4, epochs=1, batch_size=4)
+    options = FineTuneOptions(n_replay=8, n_val=4, epochs=1, batch_size=4, repeat=1)
     path, metrics = fine_tune(trained, examples, out=tmp_path / "ft.pt", options=options,
                               progress=seen.append)
     assert path.is_file() and seen and seen[-1]["step"] == seen[-1]["total"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from . import sessions as S
@@ -76,6 +77,7 @@ def retrain(ctx: AppContext, request, annotator: str, epochs=None, n_generated=N
                                        else int(n_generated),
                                        lr=None if lr is None else float(lr),
                                        accepted_only=bool(accepted_only))
+        params = replace(params, regression_n=ctx.regression_n)
         job_id = ctx.retrainer.start(user, params, again=bool(again))
     except (StoreError, ValueError, TypeError) as exc:
         raise fail(exc) from exc

@@ -12,8 +12,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..checkpoint import DEFAULT_WEIGHTS
-from .auth import (AuthFileError, LoginThrottle, LoginThrottled, User,  # noqa: F401
-                   login_client, read_auth_file, verify_password)
+from ..training.regression import REGRESSION_N
+from .auth import (  # noqa: F401
+    AuthFileError,
+    LoginThrottle,
+    LoginThrottled,
+    User,
+    login_client,
+    read_auth_file,
+    verify_password,
+)
 from .jobs import Retrainer
 from .store import Store
 from .versions import Registry
@@ -34,18 +42,19 @@ class AppContext:
     examples_dir: Path = EXAMPLES_DIR
     options: dict = field(default_factory=dict)
     throttle: LoginThrottle = field(default_factory=LoginThrottle)
+    regression_n: int = REGRESSION_N  # scenes of the regression set a retraining is judged on
 
     @classmethod
     def create(cls, data_dir: str | os.PathLike = "data",
                weights: str | os.PathLike = DEFAULT_WEIGHTS,
                users: dict[str, User] | None = None,
                examples_dir: str | os.PathLike = EXAMPLES_DIR,
-               isolate_jobs: bool = True) -> "AppContext":
+               isolate_jobs: bool = True, regression_n: int = REGRESSION_N) -> "AppContext":
         store = Store(data_dir)
         registry = Registry(store, weights)
         return cls(store=store, registry=registry,
                    retrainer=Retrainer(store, registry, isolate_jobs), users=users,
-                   examples_dir=Path(examples_dir))
+                   examples_dir=Path(examples_dir), regression_n=int(regression_n))
 
     @property
     def auth_on(self) -> bool:

@@ -45,20 +45,20 @@ def _augment() -> AugmentConfig:
 class FineTuneOptions:
     """Every knob of a fine-tune, its default the recipe docs/fine_tuning.md measured."""
 
-    epochs: int = 2                # passes over corrections x repeat + replay scenes
+    epochs: int = 3                # passes over corrections x repeat + replay scenes
     batch_size: int = 16
     lr: float = 3e-4               # peak (after warm-up) of the cosine schedule
     weight_decay: float = 0.0      # AdamW's decay towards zero (``pull`` is towards the parent)
-    repeat: int = 1                # copies of the corrections in each pass
+    repeat: int = 4                # copies of the corrections in each pass
     focus: int = 0                 # extra copies of those the parent answers otherwise
-    n_replay: int = 96             # generated scenes mixed in, so the model keeps what it knew
+    n_replay: int = 320            # generated scenes mixed in, so the model keeps what it knew
     replay: str = "parent"         # how they are drawn: REPLAYS
     n_val: int = 48                # generated scenes (margins applied) scored before and after
-    freeze_bn: bool = False        # BatchNorm running statistics stay the parent's
+    freeze_bn: bool = True         # BatchNorm running statistics stay the parent's
     pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
     ema: float = 0.0               # decay of a moving average of the weights (0: off)
     keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
-    blend: float = 1.0             # share of the fine-tuned weights in the result, the rest the
+    blend: float = 0.8             # share of the fine-tuned weights in the result, the rest the
     #                                parent's (weight-space ensembling, as WiSE-FT; 1: off)
     augment: AugmentConfig | None = field(default_factory=_augment)
     seed: int = 0
