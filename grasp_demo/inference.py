@@ -24,6 +24,7 @@ from .checkpoint import DEFAULT_WEIGHTS, Checkpoint, load_checkpoint
 from .model.batch import to_input
 from .model.decode import CellTables, Hypothesis, LSTMCellStepper, beam_search
 from .model.explain import grad_cam
+from .model.frozen import for_inference
 from .model.vocab import decode, encode
 from .spec import strategy_name
 
@@ -142,6 +143,7 @@ class Predictor:
             from .training.evaluate import load_markov
             self.markov = load_markov(Path(markov))
         # Made once: the model is fixed for the Predictor's life (a new version = a new Predictor)
+        self.net = for_inference(self.model)  # predict's copy; explain differentiates the model
         self._cell = CellTables.of(self.model.decoder)
         self._lut = self._color_table()
         self._markov_answers: dict[int, tuple[Any, Answer]] = {}  # beam -> (model, its answer)
@@ -162,8 +164,8 @@ class Predictor:
     def _decode(self, x: torch.Tensor, mask: torch.Tensor, beam: int, n_best: int
                 ) -> list[list[Hypothesis]]:
         """(B, V, 1, S, S) views and their (B, V) mask -> the n-best hypotheses per scene."""
-        feat = self.model.encode(x, mask, mirror=self.mirror)  # (B, E), one pass with mirrors
-        stepper = LSTMCellStepper(self.model.decoder, feat, self._cell)
+        feat = self.net.encode(x, mask, mirror=self.mirror)  # (B, E), one pass with mirrors
+        stepper = LSTMCellStepper(self.net.decoder, feat, self._cell)
         return beam_search(stepper, x.shape[0], beam=beam, n_best=n_best)
 
     def _markov_answer(self, beam: int) -> Answer | None:
