@@ -61,6 +61,12 @@ def markov_for(ckpt: Checkpoint) -> MarkovModel | None:
     return None
 
 
+def limits(beam: int, n_best: int) -> tuple[int, int]:
+    """Beam width within 1..MAX_BEAM and at most beam + 1 answers (the greedy one joins in)."""
+    beam = int(min(max(1, beam), MAX_BEAM))
+    return beam, int(min(max(1, n_best), beam + 1))
+
+
 def _alt(answer) -> Alternative:
     return Alternative(tokens=list(answer.tokens), token_probs=list(answer.token_probs),
                        prob=float(answer.prob))
@@ -88,10 +94,21 @@ class Engine:
 
     def predict(self, grays: list[np.ndarray], beam: int = 3, n_best: int = 3) -> Prediction:
         """The n_best sequences by beam search and the baseline's answer (pictures: ``colorize``)."""
-        beam = int(min(max(1, beam), MAX_BEAM))
-        n_best = int(min(max(1, n_best), beam + 1))
+        beam, n_best = limits(beam, n_best)
         with self._lock:
             p = self.predictor.predict(grays, beam=beam, n_best=n_best)
+        return self._prediction(p)
+
+    def predict_many(self, view_sets: list[list[np.ndarray]], beam: int = 3, n_best: int = 3
+                     ) -> list[Prediction]:
+        """``predict`` for several scenes in one encoder pass and one beam search (the HTTP API
+        batches concurrent requests so); the same answers up to float rounding."""
+        beam, n_best = limits(beam, n_best)
+        with self._lock:
+            ps = self.predictor.predict_many(view_sets, beam=beam, n_best=n_best)
+        return [self._prediction(p) for p in ps]
+
+    def _prediction(self, p) -> Prediction:
         return Prediction(alternatives=[_alt(a) for a in p.sequences],
                           markov=_alt(p.markov) if p.markov is not None else None,
                           version=self.version, ms=float(p.timing_ms.get("total", 0.0)))

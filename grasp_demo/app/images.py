@@ -86,12 +86,22 @@ def read_view(path: str | os.PathLike, name: str | None = None) -> View:
         size = os.path.getsize(path)
     except OSError as exc:
         raise UploadError(f"{name}: the upload cannot be read ({exc}); upload it again") from exc
+    check_size(size, name)
+    return view_of_bytes(Path(path).read_bytes(), name)
+
+
+def check_size(size: int, name: str) -> None:
+    """Refuse an empty file or one past MAX_FILE_BYTES, before it is read."""
     if size == 0:
         raise UploadError(f"{name}: the file is empty; upload an image")
     if size > MAX_FILE_BYTES:
         raise UploadError(f"{name}: {size / 2**20:.1f} MB is more than the limit of "
                           f"{MAX_FILE_BYTES // 2**20} MB per view; compress or downscale it")
-    data = Path(path).read_bytes()
+
+
+def view_of_bytes(data: bytes, name: str) -> View:
+    """Check one uploaded file's bytes (as ``read_view`` does a file's); raises UploadError."""
+    check_size(len(data), name)
     img = _open_checked(data, name)
     w, h = img.size
     if min(w, h) < MIN_SIDE:
@@ -124,12 +134,17 @@ def _paths_of(files) -> list[str]:
 def read_views(files) -> list[View]:
     """Check a whole upload (1..12 views, in upload order); raises UploadError for the first fault."""
     paths = _paths_of(files)
-    if len(paths) < MIN_VIEWS:
-        raise UploadError("no views: upload 1 to 12 images of the object (or pick an example)")
-    if len(paths) > MAX_VIEWS:
-        raise UploadError(f"{len(paths)} views is too many: upload at most {MAX_VIEWS} views of "
-                          "one object")
+    check_count(len(paths))
     return [read_view(p) for p in paths]
+
+
+def check_count(n: int) -> None:
+    """Refuse fewer than MIN_VIEWS or more than MAX_VIEWS views."""
+    if n < MIN_VIEWS:
+        raise UploadError("no views: upload 1 to 12 images of the object (or pick an example)")
+    if n > MAX_VIEWS:
+        raise UploadError(f"{n} views is too many: upload at most {MAX_VIEWS} views of "
+                          "one object")
 
 
 def common_size(grays: list[np.ndarray]) -> np.ndarray:

@@ -207,11 +207,13 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
 
 
 def launch_kwargs(demo: gr.Blocks) -> dict:
-    """What ``launch()`` needs for this app: limits, allowed paths, auth, head script, CSS."""
+    """What ``launch()`` needs for this app: limits, allowed paths, auth, head script, CSS, and
+    the HTTP API at /api/v1 (``api.py``)."""
+    from .api import mount
     ctx: AppContext = demo.grasp_ctx
     kw = dict(max_file_size=MAX_FILE_BYTES, head=SHORTCUTS, css=CSS, footer_links=["api"],
               allowed_paths=[str(ctx.store.data_dir), str(ctx.examples_dir)],
-              enable_monitoring=False)
+              enable_monitoring=False, app_kwargs={"routes": [mount(ctx)]})
     if ctx.auth_on:
         kw["auth"] = ctx.check_login
         kw["auth_message"] = "Log in with the account your admin gave you."

@@ -1,0 +1,242 @@
+"""The robot-facing HTTP API: ``POST /api/v1/predict`` beside the page, on the app's own server.
+
+A FastAPI app mounted at ``/api/v1`` (docs at ``/api/v1/docs``, their scripts served by the
+``fastapi-offline`` package, not a CDN): multipart views in, the answer as JSON out, with none
+of the page's queue in between. Uploads are checked by ``images.py`` exactly as the page checks
+them, the answer comes from the registry's active model, and requests that arrive together share
+one forward pass (``batching.Batcher``). With ``--auth``
+the users of the users file log in with HTTP Basic, or with a bearer token from
+``POST /api/v1/token`` (no scrypt check per request), throttled as the page's login is.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import secrets
+import threading
+import time
+
+from fastapi import Depends, FastAPI, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.security import (
+    HTTPAuthorizationCredentials,
+    HTTPBasic,
+    HTTPBasicCredentials,
+    HTTPBearer,
+)
+from fastapi_offline import FastAPIOffline
+from pydantic import BaseModel, Field
+from starlette.datastructures import UploadFile
+from starlette.routing import Mount
+
+from ..spec import MAX_VIEWS, strategy_name
+from .auth import login_client
+from .batching import Batcher
+from .context import AppContext
+from .engine import MAX_BEAM
+from .handlers import LOW_CONFIDENCE
+from .images import MAX_FILE_BYTES, UploadError, View, check_count, check_size, view_of_bytes
+
+PREFIX = "/api/v1"
+TOKEN_TTL_S = 12 * 3600.0
+MAX_BODY = MAX_VIEWS * MAX_FILE_BYTES + 2 ** 20  # twelve views at the limit, plus the form
+
+
+class AlternativeOut(BaseModel):
+    sequence: list[str] = Field(description="primitive tokens, without <eos>")
+    strategy: str | None = Field(description="the §1 strategy it spells, or null")
+    prob: float = Field(description="p(sequence, <eos> | views)")
+
+
+class PredictOut(BaseModel):
+    sequence: list[str] = Field(description="the best sequence of primitive tokens")
+    strategy: str | None = Field(description="its strategy's name, or null if it is none")
+    prob: float = Field(description="its probability given the views")
+    alternatives: list[AlternativeOut] = Field(description="the n_best answers, best first")
+    low_confidence: bool = Field(description=f"prob below {LOW_CONFIDENCE}: check the answer")
+    model_version: int | None = Field(description="the model version that answered")
+    ms: float = Field(description="server time for this request (upload checks + model), ms")
+    unusual: bool | None = Field(None, description="views unlike the training world (null: "
+                                 "the model has no out-of-distribution statistics)")
+    ood_score: float | None = Field(None, description="the out-of-distribution score")
+
+
+class TokenOut(BaseModel):
+    token: str
+    token_type: str = "bearer"
+    expires_in: int = Field(description="seconds")
+
+
+VIEWS_BODY = {"required": True, "content": {"multipart/form-data": {"schema": {
+    "type": "object", "required": ["views"], "properties": {
+        "views": {"type": "array", "minItems": 1, "maxItems": MAX_VIEWS,
+                  "items": {"type": "string", "format": "binary"},
+                  "description": f"1 to {MAX_VIEWS} views of one object, in ring order (PNG, "
+                                 f"JPEG, WebP, BMP or TIFF, at most "
+                                 f"{MAX_FILE_BYTES // 2 ** 20} MB each)"},
+        "beam": {"type": "integer", "minimum": 1, "maximum": MAX_BEAM, "default": 3},
+        "n_best": {"type": "integer", "minimum": 1, "maximum": MAX_BEAM + 1, "default": 3,
+                   "description": "answers returned (at most beam + 1)"}}}}}}
+ERRORS = {400: {"description": "a bad upload; `detail` says what to do"},
+          401: {"description": "not logged in (only with --auth)"},
+          413: {"description": "the request is larger than twelve views at the limit"},
+          422: {"description": "beam or n_best is not a whole number in range"},
+          429: {"description": "too many failed logins"},
+          503: {"description": "no model is loaded"}}
+
+
+class Tokens:
+    """Bearer tokens handed out by ``POST /token``, in memory (a restart asks for new ones)."""
+
+    def __init__(self, ttl_s: float = TOKEN_TTL_S, clock=time.monotonic) -> None:
+        self.ttl, self.clock = ttl_s, clock
+        self._users: dict[str, tuple[str, float]] = {}
+        self._lock = threading.Lock()
+
+    def issue(self, name: str) -> str:
+        token = secrets.token_urlsafe(32)
+        now = self.clock()
+        with self._lock:
+            self._users = {t: v for t, v in self._users.items() if v[1] > now}
+            self._users[token] = (name, now + self.ttl)
+        return token
+
+    def user(self, token: str) -> str | None:
+        with self._lock:
+            name, until = self._users.get(token, (None, 0.0))
+        return name if until > self.clock() else None
+
+
+def _refuse(status: int, detail: str) -> HTTPException:
+    return HTTPException(status_code=status, detail=detail,
+                         headers={"WWW-Authenticate": 'Basic realm="grasp_demo"'}
+                         if status == 401 else None)
+
+
+def _form_int(form, key: str, default: int, high: int) -> int:
+    raw = form.get(key)
+    if raw is None or raw == "":
+        return default
+    try:
+        value = int(str(raw))
+    except ValueError:
+        value = None
+    if value is None or not 1 <= value <= high:
+        raise HTTPException(422, f"{key} must be a whole number from 1 to {high}, got {raw!r}")
+    return value
+
+
+def _views(blobs: list[tuple[bytes, str]]) -> list[View]:
+    try:
+        return [view_of_bytes(data, name) for data, name in blobs]
+    except UploadError as exc:
+        raise HTTPException(400, str(exc)) from None
+
+
+def build_api(ctx: AppContext) -> FastAPI:
+    """The API app for one app context (mount it at PREFIX; ``mount(ctx)`` does)."""
+    api = FastAPIOffline(title="GraspWorld API", version="1", docs_url="/docs", redoc_url=None,
+                         openapi_url="/openapi.json",
+                         description="How to grasp an object, from 1 to 12 views of it. "
+                                     "With --auth, log in with HTTP Basic or a bearer token "
+                                     "from POST /token.")
+    api.state.batcher = batcher = Batcher()
+    api.state.tokens = tokens = Tokens()
+    basic_scheme, bearer_scheme = HTTPBasic(auto_error=False), HTTPBearer(auto_error=False)
+
+    def basic_login(request: Request, cred: HTTPBasicCredentials | None) -> str:
+        if cred is None:
+            raise _refuse(401, "log in: send HTTP Basic credentials (curl -u name:password) or "
+                               f"'Authorization: Bearer <token>' from POST {PREFIX}/token")
+        mark = login_client.set(request.client.host if request.client else None)
+        try:
+            ok = ctx.check_login(cred.username, cred.password)  # 429 while throttled
+        finally:
+            login_client.reset(mark)
+        if not ok:
+            raise _refuse(401, "wrong user name or password")
+        return cred.username
+
+    def user(request: Request, basic: HTTPBasicCredentials | None = Depends(basic_scheme),
+             bearer: HTTPAuthorizationCredentials | None = Depends(bearer_scheme)
+             ) -> str | None:
+        """Who calls (None without --auth); refuses with 401 (or 429) otherwise."""
+        if not ctx.auth_on:
+            return None
+        if bearer is not None:
+            name = tokens.user(bearer.credentials)
+            if name is None or name not in ctx.users:
+                raise _refuse(401, f"the token is unknown or expired; get a new one from "
+                                   f"POST {PREFIX}/token")
+            return name
+        return basic_login(request, basic)
+
+    @api.post("/token", response_model=TokenOut, responses={401: ERRORS[401],
+                                                            429: ERRORS[429]})
+    def token(request: Request, basic: HTTPBasicCredentials | None = Depends(basic_scheme)):
+        """A bearer token for the user of the HTTP Basic credentials (only with --auth)."""
+        if not ctx.auth_on:
+            raise HTTPException(404, "this app runs without --auth: call /predict directly")
+        name = basic_login(request, basic)
+        return TokenOut(token=tokens.issue(name), expires_in=int(tokens.ttl))
+
+    @api.post("/predict", response_model=PredictOut, responses=ERRORS,
+              openapi_extra={"requestBody": VIEWS_BODY})
+    async def predict(request: Request, _user: str | None = Depends(user)):
+        """The grasp sequence for 1 to 12 views of one object (multipart field `views`,
+        repeated), its alternatives, and whether it needs checking."""
+        t0 = time.perf_counter()
+        size = request.headers.get("content-length")
+        if size is not None and size.isdigit() and int(size) > MAX_BODY:
+            raise HTTPException(413, f"the request is {int(size) / 2 ** 20:.0f} MB, more than "
+                                     f"{MAX_VIEWS} views at {MAX_FILE_BYTES // 2 ** 20} MB; "
+                                     "compress or downscale the views")
+        async with request.form(max_files=4 * MAX_VIEWS, max_fields=16) as form:
+            files = form.getlist("views")
+            try:
+                check_count(len(files))
+            except UploadError as exc:
+                raise HTTPException(400, str(exc)) from None
+            if not all(isinstance(f, UploadFile) for f in files):
+                raise HTTPException(400, "views must be files: send each view as a file part "
+                                         "named 'views' (curl -F views=@v0.png)")
+            beam = _form_int(form, "beam", 3, MAX_BEAM)
+            n_best = _form_int(form, "n_best", 3, MAX_BEAM + 1)
+            blobs = []
+            for k, f in enumerate(files):
+                name = f.filename or f"view {k + 1}"
+                try:  # refused before it is read
+                    check_size(f.size if f.size is not None else 1, name)
+                except UploadError as exc:
+                    raise HTTPException(400, str(exc)) from None
+                blobs.append((await f.read(), name))
+        views = await run_in_threadpool(_views, blobs)
+        ctx.registry.refresh()
+        engine = ctx.registry.engine
+        if engine is None:
+            raise HTTPException(503, f"no model is loaded ({ctx.registry.load_error}); an admin "
+                                     "must install the weights or roll back")
+        pred = await asyncio.wrap_future(
+            batcher.submit(engine, [v.gray for v in views], beam, n_best))
+        return answer(pred, 1e3 * (time.perf_counter() - t0))
+
+    return api
+
+
+def answer(pred, ms: float) -> dict:
+    """An ``engine.Prediction`` as the API's JSON (``PredictOut``)."""
+    best = pred.best
+    ood = getattr(pred, "ood", None)
+    return {"sequence": best.tokens, "strategy": strategy_name(best.tokens), "prob": best.prob,
+            "alternatives": [{"sequence": a.tokens, "strategy": strategy_name(a.tokens),
+                              "prob": a.prob} for a in pred.alternatives],
+            "low_confidence": best.prob < LOW_CONFIDENCE, "model_version": pred.version,
+            "ms": round(ms, 2),
+            "unusual": None if ood is None else bool(ood.unusual),
+            "ood_score": None if ood is None else float(ood.score)}
+
+
+def mount(ctx: AppContext) -> Mount:
+    """The API as a route of the Gradio server: ``launch(app_kwargs={"routes": [mount(ctx)]})``
+    puts it ahead of Gradio's own routes."""
+    return Mount(PREFIX, app=build_api(ctx))

@@ -1,0 +1,187 @@
+"""The HTTP API (``POST /api/v1/predict``) through a real server: answers, refusals, login,
+and concurrent requests batched into one forward pass."""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from app_support import EXAMPLE_VIEWS, image_bytes, launch, make_checkpoint
+from PIL import Image
+
+from grasp_demo.app import api as A
+from grasp_demo.app import handlers as H
+from grasp_demo.app.context import User
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+KEYS = ("sequence", "strategy", "prob", "alternatives", "low_confidence", "model_version")
+
+
+def parts(paths) -> list[tuple]:
+    return [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in paths]
+
+
+def batcher_of(demo):
+    """The batcher of the API mounted in a launched demo."""
+    mount = next(r for r in demo.app.routes if getattr(r, "path", "") == A.PREFIX)
+    return mount.app.state.batcher
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    root = tmp_path_factory.mktemp("api")
+    url, demo = launch("api", root / "data", make_checkpoint(root / "w" / "grasp_net.pt"))
+    return url, demo
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    with httpx.Client(base_url=server[0], timeout=60) as c:
+        yield c
+
+
+def test_predict_answers_as_the_page_does(client, server) -> None:
+    ctx = server[1].grasp_ctx
+    for beam, n_best in ((3, 3), (1, 1), (5, 4)):
+        r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS),
+                        data={"beam": str(beam), "n_best": str(n_best)})
+        assert r.status_code == 200, r.text
+        got = r.json()
+        want = H.predict(ctx, EXAMPLE_VIEWS, beam, n_best)["result"]
+        assert {k: got[k] for k in KEYS} == {k: want[k] for k in KEYS}
+        assert len(got["alternatives"]) == min(n_best, beam + 1)
+        assert got["ms"] > 0 and got["model_version"] == 1
+        assert "unusual" in got and "ood_score" in got  # null: the test model has no statistics
+
+
+def test_the_defaults_are_the_pages(client, server) -> None:
+    r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:2]))
+    want = H.predict(server[1].grasp_ctx, EXAMPLE_VIEWS[:2])["result"]
+    assert r.status_code == 200 and r.json()["alternatives"] == want["alternatives"]
+
+
+def _huge_png() -> bytes:
+    """A 7000 x 7000 gray PNG: 49 M pixels (past the 40 M limit) in a few tens of kB."""
+    buf = io.BytesIO()
+    Image.new("L", (7000, 7000)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_bad_uploads_get_a_4xx_with_a_message(client, monkeypatch) -> None:
+    png = image_bytes()
+    bad = {
+        "no views": (400, [], {}),
+        "13 views is too many": (400, parts(EXAMPLE_VIEWS * 2 + EXAMPLE_VIEWS[:1]), {}),
+        "not an image file": (400, [("views", ("n.png", b"plain text", "image/png"))], {}),
+        "more than the limit of 40,000,000 pixels":
+            (400, [("views", ("big.png", _huge_png(), "image/png"))], {}),
+        "the file is empty": (400, [("views", ("e.png", b"", "image/png"))], {}),
+        "too small": (400, [("views", ("s.png", image_bytes(size=(4, 4)), "image/png"))], {}),
+        "views must be files": (400, [], {"views": "v0.png"}),
+        "beam must be a whole number from 1 to 8": (422, [("views", ("a.png", png))],
+                                                    {"beam": "9"}),
+        "n_best must be a whole number": (422, [("views", ("a.png", png))], {"n_best": "x"}),
+    }
+    for message, (status, files, data) in bad.items():
+        r = client.post("/api/v1/predict", files=files or None, data=data)
+        assert r.status_code == status, (message, r.text)
+        assert message in r.json()["detail"], (message, r.text)
+    monkeypatch.setattr(A, "MAX_BODY", 1000)  # a request past the body limit is not parsed
+    r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS))
+    assert r.status_code == 413 and "compress or downscale" in r.json()["detail"]
+
+
+def test_docs_and_schema_are_served_offline(client) -> None:
+    r = client.get("/api/v1/docs")
+    assert r.status_code == 200 and "/api/v1/openapi.json" in r.text
+    assert "cdn." not in r.text  # the page's scripts come from this server
+    assert client.get("/api/v1/static-offline-docs/swagger-ui-bundle.js").status_code == 200
+    schema = client.get("/api/v1/openapi.json").json()
+    body = schema["paths"]["/predict"]["post"]["requestBody"]["content"]["multipart/form-data"]
+    assert body["schema"]["properties"]["views"]["maxItems"] == 12
+
+
+def _views_of(name: str, n: int) -> list[str]:
+    return sorted(str(p) for p in (EXAMPLES / name).glob("s*/v*.png"))[:n]
+
+
+def test_concurrent_requests_are_batched_with_the_same_answers(client, server) -> None:
+    ctx = server[1].grasp_ctx
+    batcher = batcher_of(server[1])
+    sets = [_views_of(name, n) for name, n in
+            (("top", 6), ("side", 5), ("edge", 4), ("wall", 6), ("flip", 3), ("pinch", 1),
+             ("fail", 6), ("top", 2))]
+    want = [H.predict(ctx, s)["result"] for s in sets]
+    before, submitted = sum(k * v for k, v in batcher.sizes.items() if k > 1), batcher.submitted
+    got: list = [None] * len(sets)
+
+    def call(k: int) -> None:
+        with httpx.Client(base_url=server[0], timeout=60) as c:
+            got[k] = c.post("/api/v1/predict", files=parts(sets[k]))
+
+    engine = ctx.registry.engine
+    with engine._lock:  # the model is busy: the requests queue up behind the first
+        threads = [threading.Thread(target=call, args=(k,)) for k in range(len(sets))]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + 30
+        while batcher.submitted - submitted < len(sets) and time.monotonic() < deadline:
+            time.sleep(0.01)
+    for t in threads:
+        t.join(60)
+    batched = sum(k * v for k, v in batcher.sizes.items() if k > 1) - before
+    assert batched >= len(sets) - 1  # at least the seven queued behind the first share a pass
+    for r, w in zip(got, want):
+        assert r.status_code == 200, r.text
+        a = r.json()
+        assert a["sequence"] == w["sequence"] and a["strategy"] == w["strategy"]
+        assert a["prob"] == pytest.approx(w["prob"], rel=1e-5)
+        assert [x["sequence"] for x in a["alternatives"]] == \
+            [x["sequence"] for x in w["alternatives"]]
+        assert [x["prob"] for x in a["alternatives"]] == \
+            pytest.approx([x["prob"] for x in w["alternatives"]], rel=1e-5, abs=1e-7)
+
+
+@pytest.fixture(scope="module")
+def auth_server(tmp_path_factory):
+    from grasp_demo.app.auth import hash_password
+    root = tmp_path_factory.mktemp("api-auth")
+    users = {"ann": User("ann", hash_password("ann-pw")), "boss": User("boss", "b", "admin")}
+    url, _ = launch("api-auth", root / "data", make_checkpoint(root / "w.pt"), users=users)
+    return url
+
+
+def test_with_auth_a_login_is_required(auth_server) -> None:
+    with httpx.Client(base_url=auth_server, timeout=60) as c:
+        r = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS))
+        assert r.status_code == 401 and "log in" in r.json()["detail"]
+        assert r.headers["www-authenticate"].startswith("Basic")
+        r = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS), auth=("ann", "nope"))
+        assert r.status_code == 401 and "wrong user name or password" in r.json()["detail"]
+        r = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS), auth=("ann", "ann-pw"))
+        assert r.status_code == 200 and r.json()["sequence"]
+        token = c.post("/api/v1/token", auth=("boss", "b")).json()["token"]
+        bearer = {"Authorization": f"Bearer {token}"}
+        r = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS), headers=bearer)
+        assert r.status_code == 200 and r.json()["sequence"]
+        r = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS),
+                   headers={"Authorization": "Bearer not-a-token"})
+        assert r.status_code == 401 and "unknown or expired" in r.json()["detail"]
+        r = c.post("/api/v1/token", auth=("boss", "wrong"))
+        assert r.status_code == 401
+
+
+def test_api_logins_are_throttled_like_the_page(tmp_path) -> None:
+    users = {"ann": User("ann", "ann-pw"), "boss": User("boss", "b", "admin")}
+    url, _ = launch("api-throttle", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"),
+                    users=users)
+    with httpx.Client(base_url=url, timeout=60) as c:
+        codes = [c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]),
+                        auth=("ann", f"wrong{i}")).status_code for i in range(11)]
+        last = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]), auth=("ann", "ann-pw"))
+    assert codes[:10] == [401] * 10 and codes[10] == 429
+    assert last.status_code == 429 and "too many failed logins" in last.json()["detail"]
