@@ -192,3 +192,29 @@ def test_predictions_on_the_examples_equal_the_frozen_reference():
     elif "shipped" not in want:
         pytest.fail("the golden file holds no answers of the shipped weights")
     _assert_close(got, want, "golden")
+
+
+@pytest.mark.parametrize("kw", [{}, {"fovea": 16, "context_size": 16, "resize_first": True}])
+def test_the_inference_copy_computes_what_the_model_does(kw):
+    import torch
+
+    from grasp_demo.model.frozen import for_inference
+    net = tiny_net(5, **kw).eval()
+    g = torch.Generator().manual_seed(0)
+    for m in net.modules():  # BatchNorm statistics away from 0 and 1, so folding them matters
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g))
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.weight.data.copy_(torch.randn(m.num_features, generator=g))
+    frozen = for_inference(net)
+    x = torch.rand(3, 4, 1, 32, 32, generator=g)
+    for mask in (torch.ones(3, 4, dtype=torch.bool),
+                 torch.tensor([[1, 1, 1, 1], [1, 0, 0, 0], [1, 1, 0, 0]], dtype=torch.bool)):
+        for mirror in (False, True):
+            with torch.inference_mode():
+                want = net.encode(x, mask, mirror=mirror)
+                got = frozen.encode(x, mask, mirror=mirror)
+            assert torch.allclose(got, want, rtol=1e-5, atol=1e-5)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in frozen.modules())
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # left as it was
+    assert all(p.requires_grad for p in net.parameters())

@@ -196,13 +196,16 @@ class GraspNet(nn.Module):
         ``views``.
         """
         B, V = mask.shape
+        dense = bool(mask.all())  # no padding: reshapes instead of a gather and a scatter
         if streams is None:
-            streams = self.stream_inputs(views[mask])  # of the N real views
+            streams = self.stream_inputs(views.flatten(0, 1) if dense else views[mask])
         # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
         # crop equals cropping the coloured view, and only the resize order changes the
         # model: with resize_first it colours the resized view, never the full-resolution one.
         feats = [net(self.color(t) if self.config.resize_first else t)  # (N, C, h, w)
                  for (net, _, _), t in zip(self.streams(), streams)]
+        if dense:
+            return tuple(f.unflatten(0, (B, V)) for f in feats)
         out = []
         for f in feats:
             full = f.new_zeros((B, V) + f.shape[1:])

@@ -27,6 +27,8 @@ class ViewPool(nn.Module):
             raise ValueError("every scene needs at least one view")
         m = mask.view(B, V, 1, 1, 1)
         if self.mode == "max":
+            if bool(mask.all()):  # nothing to mask out: no masked copy of x
+                return x.amax(dim=1)  # (B, C, H, W)
             return x.masked_fill(~m, float("-inf")).amax(dim=1)  # (B, C, H, W)
         count = mask.sum(dim=1).view(B, 1, 1, 1).to(x.dtype)
         return (x * m).sum(dim=1) / count  # (B, C, H, W)
