@@ -1,12 +1,18 @@
-"""Round-trip time of the app's ``predict`` through gradio_client (6 views) and page load time.
+"""Round trips of a prediction (6 views): the HTTP API via httpx beside gradio_client; page load.
 
-    python benchmarks/bench_app.py [--n 20] [--weights weights/grasp_net.pt]
+    python benchmarks/bench_app.py [--n 20] [--clients 8] [--threads 2]
+                                   [--weights weights/grasp_net.pt]
 
-Starts the app in-process on a free port with a throw-away data folder. Uses the shipped weights
-when they exist; otherwise a randomly initialised model of the shipped *config* (same compute, so
-the timing holds; the answers are meaningless) and says so. Page load is measured in Debian's
-Chromium when Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads).
-Target of issue 4: predict median <= 300 ms.
+Starts the app as users do (``python app.py``, its own process, ``--threads`` torch threads) on
+a free port with a throw-away data folder; the clients run in this process, on the same machine.
+Uses the shipped weights when they exist; otherwise a randomly initialised model of the shipped
+*config* (same compute, so the timing holds; the answers are meaningless) and says so. Measures,
+in one run: ``POST /api/v1/predict`` through one keep-alive ``httpx.Client``, then ``/predict``
+through ``gradio_client``; predictions/s with ``--clients`` concurrent clients of each kind (the
+API batches concurrent requests into one forward pass); and page load in Debian's Chromium when
+Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads).
+Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
+median <= 300 ms (issue 4).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import argparse
 import os
 import socket
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -25,7 +32,9 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-TARGET_MS = 300.0
+TARGET_MS = 300.0      # gradio_client round trip (issue 4)
+API_TARGET_MS = 50.0   # httpx round trip of POST /api/v1/predict (issue 33)
+API_TARGET_RATE = 30.0  # predictions/s under 8 concurrent API clients (issue 33)
 
 
 def _weights(path: Path, tmp: Path) -> tuple[Path, str]:
@@ -72,14 +81,14 @@ def bench_predict(url: str, n: int, views: list[str]) -> dict[str, list[float]]:
         files = [handle_file(p) for p in views]
         handler: list[float] = []
 
-        def call():
+        def call(client=client, files=files, handler=handler):
             out = client.predict(files, 3, 3, api_name="/predict")
             handler.append(out[0]["total_ms"])
             return out
         res[label], _ = _timed(call, n)
         res[f"server handler ({label})"] = handler[3:]
 
-        def page_work():
+        def page_work(client=client, files=files):
             out = client.predict(files, 3, 3, api_name="/predict")
             return client.predict(files, out[5], api_name="/visualize")
         res[f"/predict then /visualize ({label})"], _ = _timed(page_work, n)
@@ -87,6 +96,104 @@ def bench_predict(url: str, n: int, views: list[str]) -> dict[str, list[float]]:
     res["no-file endpoint (list_corrections)"], _ = _timed(
         lambda: client.predict("", "", "", "", api_name="/list_corrections"), n)
     return res
+
+
+def bench_api(url: str, n: int, views: list[str]) -> dict[str, list[float]]:
+    """Round trips of ``POST /api/v1/predict`` through one keep-alive ``httpx.Client`` (the views
+    read once; each call uploads them again), and the server's own time for each (``ms``)."""
+    import httpx
+    files = [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in views]
+    server: list[float] = []
+    with httpx.Client(base_url=url, timeout=60) as c:
+        def call():
+            r = c.post("/api/v1/predict", files=files, data={"beam": "3", "n_best": "3"})
+            r.raise_for_status()
+            server.append(r.json()["ms"])
+        times, _ = _timed(call, n)
+    return {"httpx, POST /api/v1/predict": times, "server time (API)": server[3:]}
+
+
+def concurrent_rate(call_factory, clients: int, per_client: int) -> float:
+    """Predictions/s of ``clients`` threads, each making its client (``call_factory()``, a
+    function that predicts once) and calling it ``per_client`` times after one warm-up call."""
+    import threading
+    calls = [call_factory() for _ in range(clients)]
+    for call in calls:
+        call()
+    start = threading.Barrier(clients + 1)
+    errors: list[BaseException] = []
+
+    def run(call):
+        start.wait()
+        try:
+            for _ in range(per_client):
+                call()
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+    threads = [threading.Thread(target=run, args=(c,)) for c in calls]
+    for t in threads:
+        t.start()
+    start.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    return clients * per_client / (time.perf_counter() - t0)
+
+
+def bench_concurrent(url: str, views: list[str], clients: int, per_client: int
+                     ) -> dict[str, float]:
+    """Predictions/s with ``clients`` concurrent clients: of the API, and of gradio_client."""
+    import httpx
+    from gradio_client import Client, handle_file
+    files = [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in views]
+
+    def api_client():
+        c = httpx.Client(base_url=url, timeout=120)
+        return lambda: c.post("/api/v1/predict", files=files).raise_for_status()
+
+    def gradio_client():
+        c = Client(url, verbose=False, ssl_verify=False)
+        handles = [handle_file(p) for p in views]
+        return lambda: c.predict(handles, 3, 3, api_name="/predict")
+    return {"httpx API": concurrent_rate(api_client, clients, per_client),
+            "gradio_client (ssl_verify=False)": concurrent_rate(gradio_client, clients,
+                                                                max(2, per_client // 8))}
+
+
+def start_app(data_dir: Path, weights: Path, threads: int) -> tuple[str, subprocess.Popen]:
+    """``python app.py`` on a free port, as users start it; returns (url, process) when the page
+    answers."""
+    import httpx
+    port = _port()
+    env = dict(os.environ, OMP_NUM_THREADS=str(threads))
+    proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--port", str(port),
+                             "--data-dir", str(data_dir), "--weights", str(weights)],
+                            cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}/"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"app.py exited: {proc.stderr.read().decode()[-2000:]}")
+        try:
+            if httpx.get(url, timeout=5).status_code == 200:
+                return url, proc
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.5)
+    proc.kill()
+    raise RuntimeError("app.py did not answer within 180 s")
+
+
+def _line(label: str, t: list[float], target: float | None = None) -> str:
+    med = statistics.median(t)
+    verdict = "" if target is None else \
+        f" (target <= {target:.0f} ms: {'met' if med <= target else 'NOT met'})"
+    return (f"predict, 6 views, beam 3 - {label}: median {med:.1f} ms, "
+            f"p90 {sorted(t)[int(0.9 * (len(t) - 1))]:.1f} ms, min {min(t):.1f} ms, "
+            f"n={len(t)}{verdict}")
 
 
 def bench_page(url: str, n: int = 5) -> list[float] | None:
@@ -116,30 +223,39 @@ def bench_page(url: str, n: int = 5) -> list[float] | None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=20, help="timed predict calls (default 20)")
+    ap.add_argument("--n", type=int, default=20, help="timed gradio_client calls (default 20; "
+                    "the API gets 3 times as many)")
+    ap.add_argument("--clients", type=int, default=8, help="concurrent clients (default 8)")
+    ap.add_argument("--threads", type=int, default=2, help="the server's torch threads")
     ap.add_argument("--weights", default=str(REPO / "weights" / "grasp_net.pt"))
     args = ap.parse_args()
-    import torch
-
-    import app
-    from grasp_demo.app import launch_kwargs
     views = sorted(str(p) for p in (REPO / "examples" / "top" / "s000000").glob("*.png"))
     with tempfile.TemporaryDirectory() as tmp:
         weights, what = _weights(Path(args.weights), Path(tmp))
-        demo = app.build_demo(Path(tmp) / "data", weights=weights)
-        _, url, _ = demo.queue().launch(server_name="127.0.0.1", server_port=_port(),
-                                        prevent_thread_lock=True, quiet=True,
-                                        **launch_kwargs(demo))
+        url, proc = start_app(Path(tmp) / "data", weights, args.threads)
         try:
-            print(f"model: {what}; torch threads: {torch.get_num_threads()}; "
-                  f"cpus: {os.cpu_count()}")
-            for label, t in bench_predict(url, args.n, views).items():
-                med = statistics.median(t)
-                verdict = "" if label not in ("default client", "ssl_verify=False") else \
-                    f" (target <= {TARGET_MS:.0f} ms: {'met' if med <= TARGET_MS else 'NOT met'})"
-                print(f"predict, {len(views)} views, beam 3 - {label}: median {med:.0f} ms, "
-                      f"p90 {sorted(t)[int(0.9 * (len(t) - 1))]:.0f} ms, min {min(t):.0f} ms, "
-                      f"n={len(t)}{verdict}")
+            print(f"model: {what}; server: app.py with {args.threads} torch threads; "
+                  f"cpus: {os.cpu_count()}; load average before: {os.getloadavg()[0]:.2f}")
+            api = bench_api(url, 3 * args.n, views)
+            grad = bench_predict(url, args.n, views)
+            api_med = statistics.median(api["httpx, POST /api/v1/predict"])
+            for label, t in api.items():
+                print(_line(label, t, API_TARGET_MS if label.startswith("httpx") else None))
+            for label, t in grad.items():
+                target = TARGET_MS if label in ("default client", "ssl_verify=False") else None
+                print(_line(f"gradio_client, {label}", t, target))
+            for label in ("default client", "ssl_verify=False"):
+                print(f"  the API is {statistics.median(grad[label]) / api_med:.1f} x faster "
+                      f"than gradio_client ({label})")
+            rates = bench_concurrent(url, views, args.clients, per_client=10)
+            for label, rate in rates.items():
+                verdict = "" if label != "httpx API" else \
+                    f" (target >= {API_TARGET_RATE:.0f}: " \
+                    f"{'met' if rate >= API_TARGET_RATE else 'NOT met'})"
+                print(f"{args.clients} concurrent clients, {label}: {rate:.1f} predictions/s"
+                      f"{verdict}")
+            ratio = rates["httpx API"] / rates["gradio_client (ssl_verify=False)"]
+            print(f"  the API serves {ratio:.1f} x as many predictions/s")
             pages = bench_page(url)
             if pages is None:
                 print("page load: skipped (playwright or /usr/bin/chromium missing)")
@@ -147,8 +263,10 @@ def main() -> None:
                 print(f"page load in chromium (until the page's controls exist): first "
                       f"{pages[0]:.0f} ms, median of the rest {statistics.median(pages[1:]):.0f}"
                       " ms")
+            print(f"load average after: {os.getloadavg()[0]:.2f}")
         finally:
-            demo.close()
+            proc.terminate()
+            proc.wait(30)
 
 
 if __name__ == "__main__":

@@ -5,9 +5,13 @@
 
 Measures, with random inputs: one prediction (6 views, 128 px, beam 3, n-best 3, preprocessing
 included) and one explanation (Grad-CAM of the best sequence) through ``Predictor``, as the app
-and the CLIs run it (mirror averaging on) and in one pass (``--no-mirror``); batch throughput of
-the encoder plus greedy decoding (scenes/s); and the same prediction in one pass with a randomly
-initialised VGG16-BN backbone at 224 px (the thesis-scale setup) for the speed ratio.
+and the CLIs run it (mirror averaging on) and in one pass (``--no-mirror``); the same prediction
+on the plain eval-mode model instead of the Predictor's inference copy (``model/frozen.py``);
+the floating-point operations of one prediction (``torch.utils.flop_counter``) and the share of
+the machine's matmul peak they reach (the peak measured in the same run: a 2048 x 2048 float32
+matmul on the same threads); batch throughput of the encoder plus greedy decoding (scenes/s);
+and the same prediction in one pass with a randomly initialised VGG16-BN backbone at 224 px (the
+thesis-scale setup) for the speed ratio.
 Without trained weights a randomly initialised default model is timed (same architecture).
 With ``--fovea F`` a randomly initialised model with that fovea (and ``--context-size``) is timed
 too, in the same run, and its ratio to the default model printed.
@@ -16,6 +20,7 @@ too, in the same run, and its ratio to the default model printed.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import tempfile
@@ -50,6 +55,22 @@ def predictor_for(config: GraspNetConfig, weights: Path | None, tmp: Path,
     torch.manual_seed(0)
     return Predictor(save_checkpoint(tmp / f"{config.backbone}.pt", GraspNet(config)),
                      mirror=mirror)
+
+
+def matmul_peak(n: int = 2048, repeats: int = 10) -> float:
+    """GFLOP/s of the best of ``repeats`` float32 n x n matmuls: the machine's practical peak."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    best = min(median_ms(lambda: a @ b, 1, warmup=2) for _ in range(repeats))
+    return 2 * n ** 3 / (best / 1e3) / 1e9
+
+
+def flops_of(fn) -> tuple[float, dict[str, float]]:
+    """Floating-point operations of one call of ``fn`` (a multiply-add counts 2), and by op."""
+    from torch.utils.flop_counter import FlopCounterMode
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    by_op = {str(k): float(v) for k, v in counter.get_flop_counts().get("Global", {}).items()}
+    return float(counter.get_total_flops()), by_op
 
 
 def throughput(p: Predictor, batch: int, size: int, seconds: float = 5.0) -> float:
@@ -87,7 +108,12 @@ def main() -> int:
         ours = predictor_for(GraspNetConfig(), args.weights, Path(tmp))
         S = ours.size
         views = [rng.integers(0, 256, (S, S), dtype=np.uint8) for _ in range(6)]
+        peak = matmul_peak()
         pred, expl, tput = timings(ours, views, args.repeats, args.batch)
+        flops, by_op = flops_of(lambda: ours.predict(views, beam=3, n_best=3))
+        net, ours.net = ours.net, ours.model  # the same prediction on the plain eval model
+        plain = median_ms(lambda: ours.predict(views, beam=3, n_best=3), args.repeats)
+        ours.net = net
         ours.mirror = False
         one_pred, one_expl, one_tput = timings(ours, views, args.repeats, args.batch)
         ours.mirror = True
@@ -102,8 +128,16 @@ def main() -> int:
                            warmup=1)
     source = str(args.weights) if args.weights.exists() else "random init (no weights yet)"
     params = sum(p.numel() for p in ours.model.parameters())
-    print(f"threads: {torch.get_num_threads()}   model: {source}   parameters: {params / 1e6:.2f} M")
-    print(f"predict  (6 views, {S} px, beam 3): {pred:8.1f} ms median  (target <= 30)")
+    print(f"threads: {torch.get_num_threads()}   model: {source}   parameters: "
+          f"{params / 1e6:.2f} M   load average: {os.getloadavg()[0]:.2f}")
+    print(f"predict  (6 views, {S} px, beam 3): {pred:8.1f} ms median  (target <= 12: "
+          f"{'met' if pred <= 12 else 'NOT met'})")
+    print(f"  on the plain eval model: {plain:.1f} ms; the inference copy is {plain / pred:.2f} x "
+          "as fast")
+    ops = ", ".join(f"{k.split('.')[-1]} {v / 1e6:.0f}" for k, v in by_op.items())
+    print(f"  {flops / 1e9:.3f} GFLOP a prediction (MFLOP: {ops}): {flops / pred / 1e6:.1f} "
+          f"GFLOP/s, {flops / pred / 1e6 / peak:.0%} of the matmul peak ({peak:.1f} GFLOP/s, "
+          f"2048^2 float32 on {torch.get_num_threads()} threads)")
     print(f"explain  (Grad-CAM, 6 views):        {expl:8.1f} ms median  (target <= 150)")
     print(f"throughput (batch {args.batch}, greedy):        {tput:8.1f} scenes/s")
     print(f"one pass (--no-mirror): predict {one_pred:.1f} ms, explain {one_expl:.1f} ms, "
