@@ -90,6 +90,10 @@ def test_bad_uploads_get_a_4xx_with_a_message(client, monkeypatch) -> None:
         r = client.post("/api/v1/predict", files=files or None, data=data)
         assert r.status_code == status, (message, r.text)
         assert message in r.json()["detail"], (message, r.text)
+    chunks = iter([b"--x\r\n", b"never read"])  # a stream of unknown length
+    r = client.post("/api/v1/predict", content=chunks,
+                    headers={"content-type": "multipart/form-data; boundary=x"})
+    assert r.status_code == 411 and "Content-Length" in r.json()["detail"]
     monkeypatch.setattr(A, "MAX_BODY", 1000)  # a request past the body limit is not parsed
     r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS))
     assert r.status_code == 413 and "compress or downscale" in r.json()["detail"]

@@ -33,7 +33,7 @@ from ..spec import MAX_VIEWS, strategy_name
 from .auth import login_client
 from .batching import Batcher
 from .context import AppContext
-from .engine import MAX_BEAM
+from .engine import MAX_BEAM, Engine
 from .handlers import LOW_CONFIDENCE
 from .images import MAX_FILE_BYTES, UploadError, View, check_count, check_size, view_of_bytes
 
@@ -79,6 +79,7 @@ VIEWS_BODY = {"required": True, "content": {"multipart/form-data": {"schema": {
                    "description": "answers returned (at most beam + 1)"}}}}}}
 ERRORS = {400: {"description": "a bad upload; `detail` says what to do"},
           401: {"description": "not logged in (only with --auth)"},
+          411: {"description": "no Content-Length header (a chunked upload)"},
           413: {"description": "the request is larger than twelve views at the limit"},
           422: {"description": "beam or n_best is not a whole number in range"},
           429: {"description": "too many failed logins"},
@@ -144,6 +145,16 @@ def build_api(ctx: AppContext) -> FastAPI:
     api.state.tokens = tokens = Tokens()
     basic_scheme, bearer_scheme = HTTPBasic(auto_error=False), HTTPBearer(auto_error=False)
 
+    def _checked(blobs: list[tuple[bytes, str]]) -> tuple[list[View], Engine]:
+        """The decoded views and the engine now answering (off the event loop: both block)."""
+        views = _views(blobs)
+        ctx.registry.refresh()
+        engine = ctx.registry.engine
+        if engine is None:
+            raise HTTPException(503, f"no model is loaded ({ctx.registry.load_error}); an admin "
+                                     "must install the weights or roll back")
+        return views, engine
+
     def basic_login(request: Request, cred: HTTPBasicCredentials | None) -> str:
         if cred is None:
             raise _refuse(401, "log in: send HTTP Basic credentials (curl -u name:password) or "
@@ -184,10 +195,13 @@ def build_api(ctx: AppContext) -> FastAPI:
               openapi_extra={"requestBody": VIEWS_BODY})
     async def predict(request: Request, _user: str | None = Depends(user)):
         """The grasp sequence for 1 to 12 views of one object (multipart field `views`,
-        repeated), its alternatives, and whether it needs checking."""
+        repeated), its alternatives, and whether it needs checking. Nothing is stored."""
         t0 = time.perf_counter()
         size = request.headers.get("content-length")
-        if size is not None and size.isdigit() and int(size) > MAX_BODY:
+        if size is None or not size.isdigit():  # a stream of unknown length is not spooled
+            raise HTTPException(411, "send the views with a Content-Length header (curl and "
+                                     "httpx do), not as a chunked stream")
+        if int(size) > MAX_BODY:
             raise HTTPException(413, f"the request is {int(size) / 2 ** 20:.0f} MB, more than "
                                      f"{MAX_VIEWS} views at {MAX_FILE_BYTES // 2 ** 20} MB; "
                                      "compress or downscale the views")
@@ -210,12 +224,7 @@ def build_api(ctx: AppContext) -> FastAPI:
                 except UploadError as exc:
                     raise HTTPException(400, str(exc)) from None
                 blobs.append((await f.read(), name))
-        views = await run_in_threadpool(_views, blobs)
-        ctx.registry.refresh()
-        engine = ctx.registry.engine
-        if engine is None:
-            raise HTTPException(503, f"no model is loaded ({ctx.registry.load_error}); an admin "
-                                     "must install the weights or roll back")
+        views, engine = await run_in_threadpool(_checked, blobs)
         pred = await asyncio.wrap_future(
             batcher.submit(engine, [v.gray for v in views], beam, n_best))
         return answer(pred, 1e3 * (time.perf_counter() - t0))
