@@ -80,7 +80,7 @@ def throughput(p: Predictor, batch: int, size: int, seconds: float = 5.0) -> flo
     n, t0 = 0, time.perf_counter()
     with torch.inference_mode():
         while time.perf_counter() - t0 < seconds:
-            greedy(LSTMStepper(p.model.decoder, p.model.encode(x, mask, mirror=p.mirror)),
+            greedy(LSTMStepper(p.net.decoder, p.net.encode(x, mask, mirror=p.mirror)),
                    batch)
             n += batch
     return n / (time.perf_counter() - t0)
