@@ -91,12 +91,13 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *,
     return _write_atomic(path, ckpt)
 
 
-def save_ood(path: str | os.PathLike, stats: Any) -> Path:
+def save_ood(path: str | os.PathLike, stats: Any, out: str | os.PathLike | None = None) -> Path:
     """Store OOD statistics (``grasp_demo.ood.OODStats``) in the checkpoint at ``path`` under
-    "ood", atomically; every other entry, the weights first, is written back as it was read."""
+    "ood", atomically, in place or as a new checkpoint ``out``; every other entry, the weights
+    first, is written back as it was read."""
     ckpt = read_checkpoint(path)
     ckpt["ood"] = stats.to_dict()
-    return _write_atomic(Path(path), ckpt)
+    return _write_atomic(Path(out if out is not None else path), ckpt)
 
 
 def _write_atomic(path: str | os.PathLike, ckpt: dict) -> Path:

@@ -25,6 +25,8 @@ LAZY_COMMANDS: dict[str, tuple[str, str]] = {
     "predict": ("grasp_demo.commands.predict", "predict the grasp strategy for a scene's views"),
     "compare": ("grasp_demo.commands.compare",
                 "compare two models scene by scene (paired sign test)"),
+    "calibrate-ood": ("grasp_demo.commands.calibrate_ood",
+                      "store the out-of-distribution score's statistics in a checkpoint"),
     "add-user": ("grasp_demo.commands.add_user",
                  "add a user (hashed password) to the app's users file"),
 }

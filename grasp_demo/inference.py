@@ -25,6 +25,7 @@ from .model.batch import to_input
 from .model.decode import CellTables, Hypothesis, LSTMCellStepper, beam_search
 from .model.explain import grad_cam
 from .model.vocab import decode, encode
+from .ood import Unusual
 from .spec import strategy_name
 
 
@@ -50,13 +51,15 @@ class Answer:
 class Prediction:
     """The n-best answers, the Markov baseline's answer, timing and the pseudo-coloured views.
 
-    ``colored_views`` ((S, S, 3) uint8 each: what the backbone sees) is drawn on first use: a
-    robot asking for an answer does not pay for pictures.
+    ``ood`` says how unlike the training world the views are (``grasp_demo.ood``), None when
+    the checkpoint holds no OOD statistics. ``colored_views`` ((S, S, 3) uint8 each: what the
+    backbone sees) is drawn on first use: a robot asking for an answer does not pay for pictures.
     """
 
     sequences: list[Answer]
     markov: Answer | None
     timing_ms: dict[str, float] = field(default_factory=dict)
+    ood: Unusual | None = None
     inputs: torch.Tensor | None = field(default=None, repr=False)  # (1, V, 1, S, S) model input
     colorize: Callable[[torch.Tensor], list[np.ndarray]] | None = field(default=None, repr=False)
 
@@ -67,9 +70,19 @@ class Prediction:
         return self.colorize(self.inputs)
 
     def to_dict(self) -> dict:
+        """Plain data; ``unusual`` is None and ``ood`` None when there are no OOD statistics."""
         return {"sequences": [s.to_dict() for s in self.sequences],
                 "markov": self.markov.to_dict() if self.markov else None,
-                "timing_ms": self.timing_ms}
+                "unusual": self.ood.unusual if self.ood else None,
+                "ood": ood_dict(self.ood), "timing_ms": self.timing_ms}
+
+
+def ood_dict(verdict: Unusual | None) -> dict | None:
+    """An OOD verdict as plain data: score, percentile and threshold (None: no statistics)."""
+    if verdict is None:
+        return None
+    return {"score": verdict.score, "percentile": verdict.percentile,
+            "threshold": verdict.threshold}
 
 
 @dataclass
@@ -138,6 +151,7 @@ class Predictor:
         self.size = self.ckpt.config.image_size
         self.vocab = self.ckpt.vocab
         self.markov = self.ckpt.markov()
+        self.ood = self.ckpt.ood  # OODStats or None; read (and checked) once
         if markov is not None:
             from .training.evaluate import load_markov
             self.markov = load_markov(Path(markov))
@@ -160,11 +174,13 @@ class Predictor:
                       [float(np.exp(lp)) for lp in h.token_logprobs])
 
     def _decode(self, x: torch.Tensor, mask: torch.Tensor, beam: int, n_best: int
-                ) -> list[list[Hypothesis]]:
-        """(B, V, 1, S, S) views and their (B, V) mask -> the n-best hypotheses per scene."""
+                ) -> tuple[list[list[Hypothesis]], list[Unusual | None]]:
+        """(B, V, 1, S, S) views and their (B, V) mask -> the n-best hypotheses per scene and
+        each scene's OOD verdict, both from one encoder pass."""
         feat = self.model.encode(x, mask, mirror=self.mirror)  # (B, E), one pass with mirrors
         stepper = LSTMCellStepper(self.model.decoder, feat, self._cell)
-        return beam_search(stepper, x.shape[0], beam=beam, n_best=n_best)
+        hyps = beam_search(stepper, x.shape[0], beam=beam, n_best=n_best)
+        return hyps, self.ood.assess(feat) if self.ood else [None] * x.shape[0]
 
     def _markov_answer(self, beam: int) -> Answer | None:
         """The image-blind baseline's answer: the same for every view set, so decoded once."""
@@ -183,14 +199,14 @@ class Predictor:
         t0 = time.perf_counter()
         x, _ = self.prepare(views)
         t1 = time.perf_counter()
-        hyps = self._decode(x, torch.ones(x.shape[:2], dtype=torch.bool), beam, n_best)[0]
+        hyps, ood = self._decode(x, torch.ones(x.shape[:2], dtype=torch.bool), beam, n_best)
         t2 = time.perf_counter()
-        answers = [self._answer(h, self.vocab) for h in hyps]
+        answers = [self._answer(h, self.vocab) for h in hyps[0]]
         markov = self._markov_answer(beam)
         t3 = time.perf_counter()
         return Prediction(answers, markov, {"preprocess": 1e3 * (t1 - t0),
                                             "model": 1e3 * (t2 - t1), "total": 1e3 * (t3 - t0)},
-                          inputs=x, colorize=self.colorize)
+                          ood=ood[0], inputs=x, colorize=self.colorize)
 
     @torch.inference_mode()
     def predict_many(self, view_sets: list[list[Any]], beam: int = 3, n_best: int = 3
@@ -205,13 +221,13 @@ class Predictor:
         for b, xi in enumerate(inputs):
             x[b, :xi.shape[1]], mask[b, :xi.shape[1]] = xi[0], True
         t1 = time.perf_counter()
-        hyps = self._decode(x, mask, beam, n_best)
+        hyps, ood = self._decode(x, mask, beam, n_best)
         t2 = time.perf_counter()
         out = []
-        for xi, hs in zip(inputs, hyps):
+        for xi, hs, verdict in zip(inputs, hyps, ood):
             timing = {"preprocess": 1e3 * (t1 - t0) / B, "model": 1e3 * (t2 - t1) / B}
             out.append(Prediction([self._answer(h, self.vocab) for h in hs],
-                                  self._markov_answer(beam), timing, inputs=xi,
+                                  self._markov_answer(beam), timing, ood=verdict, inputs=xi,
                                   colorize=self.colorize))
         total = 1e3 * (time.perf_counter() - t0) / B
         for p in out:
@@ -244,7 +260,7 @@ class Predictor:
         x, sizes = self.prepare(views)
         if tokens is None:
             with torch.inference_mode():
-                best = self._decode(x, torch.ones(x.shape[:2], dtype=torch.bool), 3, 1)
+                best, _ = self._decode(x, torch.ones(x.shape[:2], dtype=torch.bool), 3, 1)
             tokens = decode(best[0][0].ids, self.vocab)
         if token_index is not None and not 0 <= token_index <= len(tokens):
             raise InputError(f"token_index must be from 0 to {len(tokens)}, got {token_index}")

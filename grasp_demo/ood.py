@@ -45,10 +45,11 @@ class OODError(ValueError):
 @dataclass(frozen=True)
 class Unusual:
     """One input's verdict: its score, its percentile among held-out in-distribution scenes
-    (0..100), and whether it lies above the calibrated threshold."""
+    (0..100), the calibrated threshold, and whether the score lies above it."""
 
     score: float
     percentile: float
+    threshold: float
     unusual: bool
 
     def to_dict(self) -> dict:
@@ -97,7 +98,7 @@ class OODStats:
     def judge(self, score: float) -> Unusual:
         """The verdict for one score."""
         s = float(score)
-        return Unusual(s, self.percentile(s), s > self.threshold)
+        return Unusual(s, self.percentile(s), self.threshold, s > self.threshold)
 
     def assess(self, feat: torch.Tensor) -> list[Unusual]:
         """The verdict for each of B features (B, E)."""
@@ -136,12 +137,15 @@ class OODStats:
 @torch.inference_mode()
 def features(model: torch.nn.Module, scenes, mirror: bool = True,
              batch_size: int = BATCH) -> torch.Tensor:
-    """Pooled image features (N, E) of a SceneSet, as the Predictor computes them."""
+    """Pooled image features (N, E) of a SceneSet, as the Predictor computes them (on the
+    model's device; returned on the CPU)."""
     model.eval()
+    device = next(model.parameters()).device
     out = []
     for i in range(0, len(scenes), batch_size):
         b = scenes.batch(torch.arange(i, min(i + batch_size, len(scenes))), targets=False)
-        out.append(model.encode(b.views, b.mask, mirror=mirror))  # (B, E)
+        feat = model.encode(b.views.to(device), b.mask.to(device), mirror=mirror)  # (B, E)
+        out.append(feat.float().cpu())
     return torch.cat(out)
 
 
@@ -184,7 +188,8 @@ def fit_ood(model: torch.nn.Module, scenes, calib_scenes, quantile: float = DEFA
     """Fit the statistics on ``scenes`` (drawn like the training data) and calibrate them on
     ``calib_scenes`` (held-out scenes of the same world); both SceneSets."""
     return fit_stats(features(model, scenes), features(model, calib_scenes), quantile,
-                     {"n_fit": len(scenes), "n_calib": len(calib_scenes), **(info or {})})
+                     {"n_fit": len(scenes), "n_calib": len(calib_scenes), "mirror": True,
+                      **(info or {})})
 
 
 def recipe_sets(recipe: dict) -> tuple[dict, dict]:

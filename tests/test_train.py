@@ -40,9 +40,11 @@ def trained(tiny_dataset, tmp_path_factory) -> Path:
 def test_train_writes_checkpoint_markov_and_run_config(trained):
     ckpt = read_checkpoint(trained)
     for key in ("model", "config", "vocab", "preprocessing", "metrics", "data_recipe",
-                "git_commit", "markov", "train_args"):
+                "git_commit", "markov", "train_args", "ood"):
         assert key in ckpt, key
     assert ckpt["data_recipe"]["source"] == "data" and ckpt["data_recipe"]["n_train"] == 6
+    ood = load_checkpoint(trained).ood  # fitted on the training scenes, calibrated on validation
+    assert (ood.info["n_fit"], ood.info["n_calib"], len(ood.calib)) == (6, 2, 2)
     assert ckpt["metrics"]["val"]["n"] == 2 and ckpt["metrics"]["steps"] == 4
     assert json.loads((trained.parent / "markov.json").read_text())["kind"] == "markov"
     cfg = json.loads((trained.parent / "run" / "config.json").read_text())

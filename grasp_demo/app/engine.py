@@ -18,6 +18,7 @@ import torch
 from ..checkpoint import Checkpoint, load_checkpoint
 from ..inference import Predictor, to_gray_square
 from ..model.markov import MarkovModel
+from ..ood import Unusual
 
 MAX_BEAM = 8
 
@@ -43,6 +44,7 @@ class Prediction:
     markov: Alternative | None      # the image-blind baseline's answer
     version: int | None
     ms: float                       # model time (preprocess + decoding), milliseconds
+    ood: Unusual | None = None      # how unlike the training world (None: no statistics)
 
     @property
     def best(self) -> Alternative:
@@ -94,7 +96,8 @@ class Engine:
             p = self.predictor.predict(grays, beam=beam, n_best=n_best)
         return Prediction(alternatives=[_alt(a) for a in p.sequences],
                           markov=_alt(p.markov) if p.markov is not None else None,
-                          version=self.version, ms=float(p.timing_ms.get("total", 0.0)))
+                          version=self.version, ms=float(p.timing_ms.get("total", 0.0)),
+                          ood=p.ood)
 
     def colorize(self, grays: list[np.ndarray]) -> list[np.ndarray]:
         """The input stage's output per view, (S, S, 3) uint8 RGB (what the backbone sees)."""

@@ -12,6 +12,7 @@ from pathlib import Path
 import gradio as gr
 import numpy as np
 
+from ..inference import ood_dict
 from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_name
 from . import corrections as C
 from . import predictions as P
@@ -147,6 +148,7 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
                           "prob": a.prob} for a in pred.alternatives],
         "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
         "model_version": pred.version,
+        "unusual": pred.ood.unusual if pred.ood else None, "ood": ood_dict(pred.ood),
         "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views),
         "prediction_id": pid}
     base_txt = ("no baseline is stored with this model" if base is None else
@@ -159,7 +161,8 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
         "info": (f"Answered by **model version {pred.version}** in {pred.ms:.0f} ms of model "
                  f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."
                  + confidence_note(best.prob)),
-        "result": result, "predicted": " ".join(best.tokens),
+        "result": result, "unusual": result["unusual"], "ood": result["ood"],
+        "predicted": " ".join(best.tokens),
         "version": pred.version, "choices": token_choices(best.tokens), "prediction_id": pid}
 
 

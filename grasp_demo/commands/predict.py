@@ -53,5 +53,11 @@ def main(args: argparse.Namespace) -> int:
     if result.markov is not None:
         m = result.markov
         print(f"Markov baseline (image-blind): p={m.prob:.3f}  {m.strategy} {' '.join(m.tokens)}")
+    if result.ood is not None:
+        o = result.ood
+        verdict = ("UNUSUAL: these views are unlike the training world; do not trust the answer"
+                   if o.unusual else "like the training world")
+        print(f"OOD score {o.score:.2f} (threshold {o.threshold:.2f}, above "
+              f"{o.percentile:.1f} % of held-out scenes): {verdict}")
     print(f"({result.timing_ms['total']:.1f} ms)")
     return 0

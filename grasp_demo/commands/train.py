@@ -308,6 +308,7 @@ def _prepare_run(args: argparse.Namespace, d: Dist) -> Path:
 def run(args: argparse.Namespace, d: Dist) -> dict:
     """The train command without its error handling; returns the final metrics."""
     from ..checkpoint import save_checkpoint
+    from ..ood import DEFAULT_N_FIT, fit_ood
     from ..training.evaluate import evaluate_markov
 
     t0 = time.time()
@@ -339,9 +340,13 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
                "val_markov": evaluate_markov(markov, val.labels, val.valids),
                **{k: result[k] for k in ("steps", "epochs", "elapsed_s", "scenes_seen",
                                          "scenes_per_s")}, "world_size": d.world}
+    # OOD statistics: fitted on training scenes, thresholded on the held-out validation set
+    ood = fit_ood(net, train.subset(range(min(len(train), DEFAULT_N_FIT))), val,
+                  info={"fit": "training set", "calib": "validation set"})
     out = save_checkpoint(args.out, net, metrics=metrics, data_recipe=recipe,
                           extra={"markov": markov.to_dict(), "train_args": train_args,
-                                 "augment": opts.augment and opts.augment.to_dict()})
+                                 "augment": opts.augment and opts.augment.to_dict(),
+                                 "ood": ood.to_dict()})
     markov_out = Path(args.markov_out) if args.markov_out else out.with_name("markov.json")
     _write_json(markov_out, markov.to_dict())
     with open(run_dir / "log.jsonl", "w") as f:

@@ -1,0 +1,201 @@
+"""The out-of-distribution score: statistics, their storage, and the verdict predictions carry."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from model_support import synthetic_scenes, tiny_net
+from PIL import Image
+
+from grasp_demo.checkpoint import (
+    DEFAULT_WEIGHTS,
+    CheckpointError,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+    save_ood,
+)
+from grasp_demo.inference import Predictor
+from grasp_demo.model.batch import SceneSet
+from grasp_demo.ood import OODError, fit_ood, fit_stats, ledoit_wolf
+
+ROOT = Path(__file__).resolve().parent.parent
+QUANTILE = 0.95
+
+
+def _noise_scenes(n: int, seed: int = 9, views: int = 3, size: int = 32) -> SceneSet:
+    """Uniform noise in every pixel: nothing like the dark views with a bright bar."""
+    rng = np.random.default_rng(seed)
+    return SceneSet.from_items(((rng.integers(0, 256, (views, size, size), dtype=np.uint8),
+                                 None, None) for _ in range(n)), size)
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    """A tiny model whose statistics come from synthetic scenes (seed 0), held-out seed 1."""
+    net = tiny_net(3).eval()
+    stats = fit_ood(net, synthetic_scenes(160, seed=0), synthetic_scenes(80, seed=1), QUANTILE)
+    path = save_checkpoint(tmp_path_factory.mktemp("w") / "grasp_net.pt", net)
+    save_ood(path, stats)
+    return net, stats, path
+
+
+def test_ledoit_wolf_shrinks_towards_a_scaled_identity():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(20, 10)) * np.arange(1, 11)  # fewer samples than a good estimate needs
+    mean, cov, shrink = ledoit_wolf(x)
+    s = np.cov(x, rowvar=False, bias=True)
+    mu = np.trace(s) / 10
+    assert 0 < shrink < 1 and np.allclose(mean, x.mean(axis=0))
+    assert np.allclose(cov, shrink * mu * np.eye(10) + (1 - shrink) * s)
+    assert np.linalg.eigvalsh(cov).min() > 0  # invertible although n is small
+
+
+def test_stats_round_trip_through_the_checkpoint(fitted):
+    net, stats, path = fitted
+    back = load_checkpoint(path).ood
+    assert back == stats and back.info["n_fit"] == 160 and back.info["n_calib"] == 80
+    feat = torch.randn(5, stats.dim)
+    assert torch.equal(back.score(feat), stats.score(feat))
+    raw, fresh = read_checkpoint(path), net.state_dict()  # the weights are untouched
+    assert all(torch.equal(raw["model"][k], fresh[k]) for k in fresh)
+    assert json.loads(json.dumps(stats.to_dict())) == stats.to_dict()  # JSON-safe
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"format": "other"}, "not OOD statistics"),
+    ({"format": "grasp_demo.ood/1", "method": "energy"}, "unknown OOD method 'energy'"),
+    ({"format": "grasp_demo.ood/1", "method": "mahalanobis", "mean": [0.0]}, "malformed"),
+    ({"format": "grasp_demo.ood/1", "method": "mahalanobis", "mean": [0.0, 1.0],
+      "precision": [[1.0]], "shrinkage": 0.1, "calib": [1.0], "quantile": 0.9,
+      "threshold": 1.0}, "shapes do not agree"),
+])
+def test_a_malformed_entry_gives_a_clear_error(fitted, tmp_path, entry, message):
+    _, _, path = fitted
+    raw = read_checkpoint(path)
+    raw["ood"] = entry
+    bad = tmp_path / "bad.pt"
+    torch.save(raw, bad)
+    with pytest.raises(CheckpointError, match=message) as err:
+        _ = load_checkpoint(bad).ood
+    assert str(bad) in str(err.value)
+    with pytest.raises(CheckpointError, match=message):
+        Predictor(bad)
+
+
+def test_bad_fit_arguments_are_refused():
+    feat = torch.randn(10, 4)
+    with pytest.raises(OODError, match="quantile"):
+        fit_stats(feat, feat, quantile=1.0)
+    with pytest.raises(OODError, match="at least 2 fit"):
+        fit_stats(feat[:1], feat)
+    with pytest.raises(OODError, match=r"features must be \(B, 4\)"):
+        fit_stats(feat, feat).score(torch.randn(3, 5))
+
+
+def test_held_out_scenes_score_below_and_broken_inputs_above_the_threshold(fitted):
+    net, stats, _ = fitted
+    from grasp_demo.ood import features
+
+    iid = stats.score(features(net, synthetic_scenes(80, seed=2)))
+    noise = stats.score(features(net, _noise_scenes(40)))
+    assert (iid <= stats.threshold).float().mean() >= 0.85  # the threshold is their 95 % quantile
+    assert (noise > stats.threshold).all()
+    assert stats.judge(float(noise.min())).percentile == 100.0
+    v = stats.judge(float(iid.median()))
+    assert not v.unusual and 20 < v.percentile < 80 and v.threshold == stats.threshold
+
+
+def test_predictions_carry_the_verdict_from_their_own_encoder_pass(fitted):
+    _, stats, path = fitted
+    p = Predictor(path)
+    iid = [list(v.numpy()) for v in synthetic_scenes(8, seed=4).views]
+    noise = [list(v.numpy()) for v in _noise_scenes(2).views]
+    one = [p.predict(v) for v in iid + noise]
+    many = p.predict_many(iid + noise)
+    assert [r.ood.unusual for r in one] == [r.ood.unusual for r in many]
+    assert [r.ood.score for r in many] == pytest.approx([r.ood.score for r in one], rel=1e-4)
+    assert sum(r.ood.unusual for r in one[:8]) <= 1 and all(r.ood.unusual for r in one[8:])
+    d = one[-1].to_dict()
+    assert d["unusual"] is True and d["ood"] == {
+        "score": one[-1].ood.score, "percentile": 100.0, "threshold": stats.threshold}
+
+
+def test_a_checkpoint_without_stats_predicts_with_no_verdict(tmp_path):
+    path = save_checkpoint(tmp_path / "plain.pt", tiny_net(3))
+    r = Predictor(path).predict([np.zeros((32, 32), np.uint8)] * 2)
+    assert r.ood is None and r.to_dict()["unusual"] is None and r.to_dict()["ood"] is None
+
+
+def test_predict_json_prints_the_verdict(fitted, tmp_path):
+    _, stats, path = fitted
+    files = []
+    for k, v in enumerate(_noise_scenes(1).views[0].numpy()):
+        files.append(str(tmp_path / f"v{k}.png"))
+        Image.fromarray(v).save(files[-1])
+    r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", *files, "--weights",
+                        str(path), "--json", "--threads", "1"], capture_output=True, text=True,
+                       cwd=ROOT, timeout=120)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["unusual"] is True and out["ood"]["threshold"] == pytest.approx(stats.threshold)
+    assert out["ood"]["score"] > stats.threshold and out["ood"]["percentile"] == 100.0
+
+
+def test_app_predict_result_carries_the_verdict(fitted, tmp_path):
+    from app_support import EXAMPLE_VIEWS
+
+    from grasp_demo.app import handlers as H
+    from grasp_demo.app.context import AppContext
+
+    _, stats, path = fitted
+    out = H.predict(AppContext.create(tmp_path / "data", path), EXAMPLE_VIEWS)
+    res = out["result"]
+    assert isinstance(res["unusual"], bool) and set(res["ood"]) == {"score", "percentile",
+                                                                    "threshold"}
+    assert res["ood"]["threshold"] == stats.threshold
+    assert res["unusual"] == (res["ood"]["score"] > stats.threshold)
+    assert out["unusual"] == res["unusual"] and out["ood"] == res["ood"]
+    json.dumps(res)  # what /predict returns as JSON
+
+
+def test_calibrate_ood_command_is_deterministic_and_keeps_the_weights(fitted, tmp_path):
+    from grasp_demo.data.generate import generate_dataset
+    from grasp_demo.world.sampler import SamplerOptions
+
+    _, _, path = fitted
+    fit_dir, calib_dir = tmp_path / "fit", tmp_path / "calib"
+    for d, seed in ((fit_dir, 5), (calib_dir, 6)):
+        generate_dataset(d, 6, seed=seed, n_views=3, size=32, options=SamplerOptions(),
+                         workers=1, progress=False)
+    outs = []
+    for name in ("a.pt", "b.pt"):
+        outs.append(tmp_path / name)
+        r = subprocess.run([sys.executable, "-m", "grasp_demo", "calibrate-ood", "--weights",
+                            str(path), "--out", str(outs[-1]), "--data", str(fit_dir),
+                            "--calib-data", str(calib_dir), "--threads", "1", "--quiet"],
+                           capture_output=True, text=True, cwd=ROOT, timeout=120)
+        assert r.returncode == 0, r.stderr
+        assert "wrote OOD statistics" in r.stderr
+    a, b, src = (read_checkpoint(p) for p in (*outs, path))
+    assert a["ood"] == b["ood"] and a["ood"]["info"]["n_fit"] == 6
+    assert all(torch.equal(a["model"][k], src["model"][k]) for k in src["model"])
+    r = subprocess.run([sys.executable, "-m", "grasp_demo", "calibrate-ood", "--weights",
+                        str(path), "--data", str(fit_dir)], capture_output=True, text=True,
+                       cwd=ROOT, timeout=120)
+    assert r.returncode == 2 and "give --data and --calib-data together" in r.stderr
+
+
+@pytest.mark.skipif(not DEFAULT_WEIGHTS.exists(), reason="the shipped weights are not present")
+def test_the_shipped_weights_hold_calibrated_stats():
+    ckpt = load_checkpoint(DEFAULT_WEIGHTS)
+    stats = ckpt.ood
+    assert stats is not None, "run python -m grasp_demo calibrate-ood"
+    assert stats.dim == ckpt.config.embed_dim and stats.info["n_calib"] == len(stats.calib)
+    assert stats.threshold == pytest.approx(np.quantile(stats.calib, stats.quantile))
