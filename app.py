@@ -1,7 +1,8 @@
 """GraspWorld app: ``python app.py [--host 127.0.0.1] [--port 7860] [--data-dir data] [--auth FILE]``.
 
-Thin by design: it parses the arguments, refuses to listen beyond this machine without auth, and
-launches ``grasp_demo.app.build_demo``. Tests import ``build_demo`` without launching anything.
+Thin by design: it parses the arguments, refuses to listen beyond this machine without auth or
+on a data folder it cannot write (one line, exit status 2), and launches
+``grasp_demo.app.build_demo``. Tests import ``build_demo`` without launching anything.
 """
 
 from __future__ import annotations
@@ -36,9 +37,19 @@ def is_loopback(host: str) -> bool:
     if host == "localhost":
         return True
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
     except ValueError:
         return False
+
+
+def server_name(host: str) -> str:
+    """The host as Gradio takes it: an IPv6 address in brackets (``[::1]``), so the URL it
+    builds and checks is valid; Gradio binds to the address inside them."""
+    bare = host.strip("[]")
+    try:
+        return f"[{bare}]" if ipaddress.ip_address(bare).version == 6 else bare
+    except ValueError:
+        return host
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,9 +67,28 @@ def main(argv: list[str] | None = None) -> int:
         except (OSError, AuthFileError) as exc:
             print(f"cannot use --auth {args.auth}: {exc}", file=sys.stderr)
             return 2
-    demo = build_demo(args.data_dir, weights=args.weights, users=users)
+    from grasp_demo.app.store import DataFolderFull, DataFolderReadOnly, Store, StoreError
+    folder = os.path.abspath(args.data_dir)
+    try:
+        Store.check_writable(folder)
+    except DataFolderFull:  # reading and predicting still work; saves say why not
+        print(f"warning: the data folder {folder} is full: saves will be refused until space "
+              "is freed", file=sys.stderr)
+    except DataFolderReadOnly:
+        print(f"cannot start: the data folder {folder} is read-only; the app keeps its "
+              "database, views, models and exports there. Make it writable, or give another "
+              "with --data-dir", file=sys.stderr)
+        return 2
+    except StoreError as exc:
+        print(f"cannot start: {exc}", file=sys.stderr)
+        return 2
+    try:
+        demo = build_demo(args.data_dir, weights=args.weights, users=users)
+    except StoreError as exc:
+        print(f"cannot start: {exc}", file=sys.stderr)
+        return 2
     demo.queue(default_concurrency_limit=4).launch(
-        server_name=args.host, server_port=args.port, **launch_kwargs(demo))
+        server_name=server_name(args.host), server_port=args.port, **launch_kwargs(demo))
     return 0
 
 

@@ -108,7 +108,7 @@ def test_save_list_export(client, server) -> None:
     paths, message = client.predict("carol", "carol-only", "carol", "", "", "",
                                     api_name="/export")
     assert "Exported 1 correction" in message
-    folder = server[2] / "exports" / "carol-only"
+    folder = server[2] / "exports" / "carol" / "carol-only"  # each user's exports apart
     assert [r.label for r in read_manifest(folder)] == [TOP.split()]
     assert {Path(p).suffix for p in paths} == {".zip", ".csv"}
     with pytest.raises(Exception, match="export name"):

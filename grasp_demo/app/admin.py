@@ -7,6 +7,7 @@ import time
 from pathlib import Path
 
 from . import sessions as S
+from .checks import plain_name, whole_number
 from .context import AppContext
 from .handlers import engine_of, fail, identify
 from .jobs import RetrainParams, job_row
@@ -30,9 +31,10 @@ def import_session(ctx: AppContext, request, annotator: str, folder: str, name: 
                    "folder (one holding manifest.jsonl)")
     cb = None if progress is None else (lambda i, n: progress((i, n), desc="scoring scenes"))
     try:
-        sid = S.import_dataset(ctx.store, path, engine_of(ctx), user=user, name=name or "",
+        name = plain_name(name, "the session name") if str(name or "").strip() else ""
+        sid = S.import_dataset(ctx.store, path, engine_of(ctx), user=user, name=name,
                                progress=cb)
-    except StoreError as exc:
+    except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     done, total = S.progress(ctx.store, sid)
     return {"id": sid, "message": f"Imported session {sid} with {total} item(s).",
@@ -50,15 +52,17 @@ def next_item(ctx: AppContext, request, annotator: str, session_id) -> dict:
     if session_id in (None, ""):
         raise fail("choose a correction session first (an admin imports one)")
     try:
-        done, total = S.progress(ctx.store, int(session_id))
-        item = S.next_item(ctx.store, int(session_id), user)
-    except StoreError as exc:
+        sid = whole_number(session_id, "session")
+        done, total = S.progress(ctx.store, sid)
+        item = S.next_item(ctx.store, sid, user)
+        files = None if item is None else ctx.outbox.hand(item.view_paths)
+    except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     if item is None:
         return {"item": None, "files": None,
                 "progress": f"{done} of {total} done: nothing left in this session."}
     conf = "" if item.confidence is None else f"; model confidence {item.confidence:.0%}"
-    return {"item": item.id, "files": [str(p) for p in item.view_paths],
+    return {"item": item.id, "files": files,
             "progress": f"{done} of {total} done. Now: scene {item.scene_id}{conf}."}
 
 
@@ -141,9 +145,9 @@ def versions_table(ctx: AppContext) -> list[list]:
     return rows
 
 
-def _activate(ctx: AppContext, version) -> str:
+def _activate(ctx: AppContext, version, user: str, action: str) -> str:
     try:
-        v = ctx.registry.activate(int(version))
+        v = ctx.registry.activate(whole_number(version, "version"), user, action)
     except (StoreError, ValueError, TypeError) as exc:
         raise fail(exc) from exc
     return f"Model version {v.id} ({v.source}) is now answering."
@@ -152,11 +156,11 @@ def _activate(ctx: AppContext, version) -> str:
 def promote(ctx: AppContext, request, annotator: str, version, confirm=False) -> str:
     """Admin: make a version the active model, in the running app. A version significantly
     worse than its parent on the regression set is promoted only with ``confirm``."""
-    identify(ctx, request, annotator, admin=True)
+    user = identify(ctx, request, annotator, admin=True)
     if version in (None, ""):
         raise fail("give the version number to promote (see the versions table)")
     try:
-        v = ctx.registry.get(int(version))
+        v = ctx.registry.get(whole_number(version, "version"))
     except (StoreError, ValueError, TypeError) as exc:
         raise fail(exc) from exc
     d = v.metrics.get("decision") or {}
@@ -164,20 +168,23 @@ def promote(ctx: AppContext, request, annotator: str, version, confirm=False) ->
         raise fail(f"version {v.id} is significantly worse than version {v.parent} on the "
                    f"regression set ({d.get('reason')}). Tick 'promote anyway' to promote it "
                    "all the same")
-    return _activate(ctx, v.id)
+    return _activate(ctx, v.id, user, "promote")
 
 
 def rollback(ctx: AppContext, request, annotator: str, version=None) -> str:
     """Admin: return to an earlier version (default: the active version's parent)."""
-    identify(ctx, request, annotator, admin=True)
+    user = identify(ctx, request, annotator, admin=True)
     active = ctx.registry.get(ctx.registry.active_id())
-    target = active.parent if version in (None, "", 0) else int(version)
+    try:
+        target = active.parent if version in (None, "", 0) else whole_number(version, "version")
+    except ValueError as exc:
+        raise fail(exc) from exc
     if target is None:
         raise fail(f"version {active.id} has no parent; give the version to roll back to")
     if int(target) >= active.id:
         raise fail(f"rollback goes to an earlier version than {active.id}; use promote for "
                    f"version {target}")
-    return _activate(ctx, target)
+    return _activate(ctx, target, user, "rollback")
 
 
 def job_json(ctx: AppContext) -> str:

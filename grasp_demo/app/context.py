@@ -14,6 +14,8 @@ from pathlib import Path
 from ..checkpoint import DEFAULT_WEIGHTS
 from .auth import (AuthFileError, LoginThrottle, LoginThrottled, User,  # noqa: F401
                    login_client, read_auth_file, verify_password)
+from .checks import plain_name
+from .files import Outbox
 from .jobs import Retrainer
 from .store import Store
 from .versions import Registry
@@ -34,6 +36,7 @@ class AppContext:
     examples_dir: Path = EXAMPLES_DIR
     options: dict = field(default_factory=dict)
     throttle: LoginThrottle = field(default_factory=LoginThrottle)
+    outbox: Outbox = field(default_factory=Outbox)  # copies of stored files handed to users
 
     @classmethod
     def create(cls, data_dir: str | os.PathLike = "data",
@@ -42,6 +45,7 @@ class AppContext:
                examples_dir: str | os.PathLike = EXAMPLES_DIR,
                isolate_jobs: bool = True) -> "AppContext":
         store = Store(data_dir)
+        store.sweep_views()  # what a save cut short or a killed delete left behind
         registry = Registry(store, weights)
         return cls(store=store, registry=registry,
                    retrainer=Retrainer(store, registry, isolate_jobs), users=users,
@@ -75,10 +79,8 @@ class AppContext:
             if not name or name not in self.users:
                 raise ValueError("you are not logged in; reload the page and log in")
             return name, self.users[name].admin
-        name = (typed or "").strip()
-        if not name:
+        if not str(typed or "").strip():
             raise ValueError("fill in your name (the 'Annotator' box) before saving, so "
                              "corrections can be attributed")
-        if len(name) > MAX_NAME or any(ord(c) < 32 for c in name):
-            raise ValueError(f"a name is at most {MAX_NAME} printable characters")
-        return name, True  # local mode: the machine's user is its admin
+        # local mode: the machine's user is its admin
+        return plain_name(str(typed), "your name (the 'Annotator' box)", MAX_NAME), True

@@ -1,34 +1,35 @@
 """Saved corrections: save, list and filter, undo, delete, review, and export.
 
-Every write is one store transaction; a save writes its view files first (content-addressed, atomic)
-and then the rows, so a save that was acknowledged is wholly in the database and one that was cut
-short leaves at most an unreferenced view file.
+Every write is one store transaction; a save writes its view files first (content-addressed,
+atomic) and then the rows, so a save that was acknowledged is wholly in the database and one that
+was cut short leaves at most an unreferenced view file (swept at the next start). A delete removes
+the view files no other record uses. Each change adds its event to the log (``events``) in the
+same transaction.
 """
 
 from __future__ import annotations
 
 import csv
-import re
+import shutil
+import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
-from ..data.dataset_io import Record, to_gray, write_dataset
+from ..data.dataset_io import Record, write_dataset
 from ..spec import seq_key, sequence_problem, strategy_name
-from .images import View, common_size
+from . import events
+from .files import EXPORT_NAME, PermissionDenied, export_paths, place  # noqa: F401
+from .images import View, common_size, gray_of_file
 from .store import Store, StoreError
 
 REVIEWS = ("pending", "accepted", "rejected")
-EXPORT_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+_EXPORTING = threading.Lock()  # one export is placed at a time (names are checked, then taken)
 COLUMNS = ["id", "created", "annotator", "model_version", "predicted", "corrected", "strategy",
            "accepted_prediction", "review", "reviewer", "note", "views", "predicted_prob"]
-
-
-class PermissionDenied(StoreError):
-    """The user may not do this (not their record, or not an admin)."""
 
 
 @dataclass
@@ -98,6 +99,9 @@ def save(store: Store, views: list[View], *, predicted: list[str], corrected: li
         if session_item is not None:
             con.execute("UPDATE session_items SET done_by = ?, done = ?, correction_id = ? "
                         "WHERE id = ?", (annotator, time.time(), cid, session_item))
+        events.log(con, annotator, "save", cid, predicted=seq_key(predicted),
+                   corrected=seq_key(corrected), model_version=model_version, views=len(shas),
+                   prediction_id=prediction_id or None, session_item=session_item)
     return cid
 
 
@@ -127,16 +131,24 @@ def _owner(store: Store, cid: int) -> str:
     return found[0]["annotator"]
 
 
-def delete(store: Store, cid: int, user: str, *, admin: bool = False) -> None:
-    """Delete one correction: your own, or anyone's for an admin."""
+def delete(store: Store, cid: int, user: str, *, admin: bool = False,
+           undo: bool = False) -> None:
+    """Delete one correction: your own, or anyone's for an admin. Its view files go too, unless
+    another record or a work-queue item uses them."""
     owner = _owner(store, cid)
     if owner != user and not admin:
         raise PermissionDenied(f"correction {cid} was saved by {owner!r}; only they or an admin "
                                "can delete it")
-    with store.transaction() as con:
+    with store.releasing_views() as (con, release):
+        shas = [r["sha256"] for r in con.execute(
+            "SELECT sha256 FROM correction_views WHERE correction_id = ?", (int(cid),))]
+        row = con.execute("SELECT corrected FROM corrections WHERE id = ?", (int(cid),)).fetchone()
         con.execute("UPDATE session_items SET done = NULL, done_by = NULL, correction_id = NULL "
                     "WHERE correction_id = ?", (int(cid),))
         con.execute("DELETE FROM corrections WHERE id = ?", (int(cid),))
+        release(shas)
+        events.log(con, user, "delete", cid, annotator=owner, undo=undo,
+                   corrected=row["corrected"] if row else None)
 
 
 def undo_last(store: Store, user: str) -> int:
@@ -145,19 +157,25 @@ def undo_last(store: Store, user: str) -> int:
     if not found or found[0]["id"] is None:
         raise StoreError(f"{user!r} has no saved correction to undo")
     cid = int(found[0]["id"])
-    delete(store, cid, user)
+    delete(store, cid, user, undo=True)
     return cid
 
 
-def review(store: Store, cid: int, reviewer: str, decision: str, *, admin: bool = False) -> None:
-    """A reviewer accepts or rejects someone else's correction (admins may review any)."""
+def review(store: Store, cid: int, reviewer: str, decision: str) -> None:
+    """A reviewer accepts or rejects someone else's correction; nobody, admins included,
+    reviews their own. A later review replaces the state; the log keeps every one."""
     if decision not in REVIEWS:
         raise ValueError(f"review must be one of {', '.join(REVIEWS)}, not {decision!r}")
-    if _owner(store, cid) == reviewer and not admin:
+    if _owner(store, cid) == reviewer:
         raise PermissionDenied("you cannot review your own correction; ask another reviewer")
     with store.transaction() as con:
+        before = con.execute("SELECT review, reviewer FROM corrections WHERE id = ?",
+                             (int(cid),)).fetchone()
         con.execute("UPDATE corrections SET review = ?, reviewer = ?, reviewed = ? WHERE id = ?",
                     (decision, reviewer, time.time(), int(cid)))
+        events.log(con, reviewer, "review", cid, decision=decision,
+                   before=before["review"] if before else None,
+                   before_by=before["reviewer"] if before else None)
 
 
 def view_shas(store: Store, cid: int) -> list[str]:
@@ -167,10 +185,8 @@ def view_shas(store: Store, cid: int) -> list[str]:
 
 
 def load_gray(store: Store, sha: str) -> np.ndarray:
-    """A stored view as an 8-bit gray array."""
-    with Image.open(store.view_path(sha)) as img:
-        img.load()
-        return to_gray(img)
+    """A stored view as an 8-bit gray array, read as uploads are (``images.read_view``)."""
+    return gray_of_file(store.view_path(sha))
 
 
 def training_items(store: Store, accepted_only: bool = False) -> list[tuple[list[np.ndarray],
@@ -184,21 +200,12 @@ def training_items(store: Store, accepted_only: bool = False) -> list[tuple[list
     return out
 
 
-def export_dir(store: Store, name: str) -> Path:
-    """Where an export called ``name`` goes: always inside ``<data dir>/exports``."""
-    if not EXPORT_NAME.match(name or "") or ".." in name:
-        raise ValueError(f"export name {name!r}: use 1-64 letters, digits, '.', '_' or '-' "
-                         "(it names a folder inside the data folder)")
-    base = (store.data_dir / "exports").resolve()
-    out = (base / name).resolve()
-    if base not in out.parents:
-        raise PermissionDenied("exports can only be written inside the data folder")
-    return out
-
-
-def export(store: Store, name: str, filters: Filters | None = None) -> tuple[Path, Path]:
-    """Write the matching corrections as a §6 dataset folder and a CSV; returns both paths."""
-    out = export_dir(store, name)
+def export(store: Store, name: str, filters: Filters | None = None, *,
+           user: str = "") -> tuple[Path, Path, Path]:
+    """Write the matching corrections as a §6 dataset folder, a CSV and a zip of the folder, in
+    ``user``'s own export folder; returns the three paths. Everything is written aside and
+    moved into place only when complete; a name already used is refused (``files``)."""
+    paths = export_paths(store, user, name)
     found = rows(store, filters, limit=1_000_000)
     if not found:
         raise StoreError("no corrections match the filter; nothing to export")
@@ -211,15 +218,33 @@ def export(store: Store, name: str, filters: Filters | None = None) -> tuple[Pat
             label=r["corrected"].split(" "), scene={"source": "correction", **{
                 k: r[k] for k in ("annotator", "model_version", "predicted", "predicted_prob",
                                   "review", "note")}}), views))
-    write_dataset(out, items, overwrite=True,
-                  info={"made_by": "grasp_demo app export", "filters": (filters or Filters()).__dict__,
-                        "n": len(items)})
-    csv_path = out.with_suffix(".csv")
-    with open(csv_path, "w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS)
-        w.writeheader()
-        w.writerows({k: _cell(v) for k, v in r.items()} for r in found[::-1])
-    return out, csv_path
+    flt = (filters or Filters()).__dict__
+    staging = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=paths.owner_dir))
+    try:
+        write_dataset(staging / "data", items, info={"made_by": "grasp_demo app export",
+                                                     "filters": flt, "n": len(items)})
+        with open(staging / "data.csv", "w", newline="", encoding="utf-8") as fh:
+            w = csv.DictWriter(fh, fieldnames=COLUMNS)
+            w.writeheader()
+            w.writerows({k: _cell(v) for k, v in r.items()} for r in found[::-1])
+        shutil.make_archive(str(staging / "data"), "zip", root_dir=staging / "data")
+        with _EXPORTING, store.transaction() as con:
+            events.log(con, user, "export", None, name=name, n=len(items), filters=flt,
+                       records=[int(r["id"]) for r in found[::-1]])
+            done = []
+            try:  # the event commits only if all three are in place
+                for staged, dest in ((staging / "data.csv", paths.csv),
+                                     (staging / "data.zip", paths.zip),
+                                     (staging / "data", paths.folder)):
+                    place(staged, dest)
+                    done.append(dest)
+            except BaseException:
+                for dest in done:
+                    shutil.rmtree(dest) if dest.is_dir() else dest.unlink(missing_ok=True)
+                raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return paths.folder, paths.csv, paths.zip
 
 
 def _cell(value):

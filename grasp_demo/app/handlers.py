@@ -7,7 +7,6 @@ mistakes raise ``gr.Error`` with a message saying what was wrong and what to do.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import gradio as gr
 import numpy as np
@@ -16,6 +15,7 @@ from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_na
 from . import corrections as C
 from . import predictions as P
 from . import render
+from .checks import whole_number
 from .context import AppContext
 from .engine import Engine, Prediction
 from .images import UploadError, View, read_views
@@ -33,11 +33,11 @@ def fail(exc: Exception | str) -> gr.Error:
     return gr.Error(str(exc), print_exception=False)
 
 
-def parse_tokens(text: str | list | None) -> list[str]:
+def parse_tokens(text: str | list | None, what: str = "the corrected sequence") -> list[str]:
     """A sequence given as "tok tok" (or a list) -> checked tokens; raises gr.Error."""
-    toks = text if isinstance(text, list) else (text or "").split()
+    toks = text if isinstance(text, list) else str(text or "").split()
     try:
-        return C.check_tokens([str(t) for t in toks])
+        return C.check_tokens([str(t) for t in toks], what)
     except ValueError as exc:
         raise fail(exc) from exc
 
@@ -76,7 +76,8 @@ def preview(files) -> list[tuple[np.ndarray, str]]:
     if not files:
         return []
     views = load_views(files)
-    return [(render.gray_rgb(v.gray), f"view {k + 1}: {v.name} ({v.width}x{v.height} {v.mode})")
+    return [(render.gray_rgb(render.fit(v.gray)),
+             f"view {k + 1}: {v.name} ({v.width}x{v.height} {v.mode})")
             for k, v in enumerate(views)]
 
 
@@ -280,7 +281,7 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     """
     user = identify(ctx, request, annotator)
     pid = (prediction_id or "").strip() or None
-    pred = parse_tokens(predicted) if predicted and not pid else []
+    pred = parse_tokens(predicted, "the predicted sequence") if predicted and not pid else []
     if not pred and not pid:
         raise fail("there is no prediction to correct; press Predict first")
     corr = parse_tokens(corrected)
@@ -288,18 +289,20 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     note = (note or "").strip()
     if len(note) > 2000:
         raise fail("the note is longer than 2000 characters; shorten it")
-    version = int(model_version) if model_version not in (None, "") else None
     prob = None
     try:
-        if pid:
+        if pid:  # the server's record decides; the caller's version is ignored
             rec = P.check(ctx.store, pid, views)
             pred, prob, version = rec.sequence, rec.prob, rec.model_version
+        else:
+            version = (None if model_version in (None, "") else
+                       ctx.registry.get(whole_number(model_version, "model version")).id)
         if session_item is not None:
             P.check_item(ctx.store, int(session_item), views)
         cid = C.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user,
                      note=note, model_version=version, session_item=session_item,
                      predicted_prob=prob, prediction_id=pid)
-    except StoreError as exc:
+    except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     verb = "accepted the prediction" if pred == corr else "saved a correction"
     return {"id": cid, "message": f"{user} {verb} as record {cid}."}
@@ -307,9 +310,9 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
 
 def filters(annotator: str = "", version=None, strategy: str = "", review: str = "") -> C.Filters:
     try:
-        v = None if version in (None, "", "any") else int(version)
-    except (TypeError, ValueError) as exc:
-        raise fail(f"model version {version!r} must be a whole number") from exc
+        v = None if version in (None, "", "any") else whole_number(version, "model version")
+    except ValueError as exc:
+        raise fail(f"the filter's {exc}") from exc
     if strategy and strategy not in (*STRATEGIES, "other"):
         raise fail(f"strategy {strategy!r}: choose one of {', '.join(STRATEGIES)} or other")
     if review and review not in C.REVIEWS:
@@ -338,7 +341,7 @@ def delete(ctx: AppContext, request, annotator: str, cid) -> str:
     user = identify(ctx, request, annotator)
     try:
         _, admin = ctx.identify(request, annotator)
-        C.delete(ctx.store, int(cid or 0), user, admin=admin)
+        C.delete(ctx.store, whole_number(cid, "record id"), user, admin=admin)
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     return f"Deleted record {int(cid)}."
@@ -347,22 +350,22 @@ def delete(ctx: AppContext, request, annotator: str, cid) -> str:
 def review(ctx: AppContext, request, annotator: str, cid, decision: str) -> str:
     user = identify(ctx, request, annotator)
     try:
-        _, admin = ctx.identify(request, annotator)
-        C.review(ctx.store, int(cid or 0), user, decision, admin=admin and ctx.auth_on)
+        C.review(ctx.store, whole_number(cid, "record id"), user, decision)
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     return f"Record {int(cid)} marked {decision} by {user}."
 
 
 def export(ctx: AppContext, request, annotator: str, name: str, flt: C.Filters) -> dict:
-    """Export matching corrections as a dataset folder (+ zip) and a CSV inside the data dir."""
-    identify(ctx, request, annotator)
+    """Export matching corrections as a dataset folder, a CSV and a zip in the user's own
+    export folder; hands the user copies of the zip and the CSV."""
+    user = identify(ctx, request, annotator)
     try:
-        folder, csv_path = C.export(ctx.store, (name or "").strip(), flt)
+        folder, csv_path, zip_path = C.export(ctx.store, (name or "").strip(), flt, user=user)
+        files = ctx.outbox.hand([zip_path, csv_path])
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
-    import shutil
-    zip_path = Path(shutil.make_archive(str(folder), "zip", root_dir=folder))
     n = sum(1 for _ in open(folder / "manifest.jsonl", encoding="utf-8"))
-    return {"files": [str(zip_path), str(csv_path)], "folder": str(folder),
-            "message": f"Exported {n} correction(s) to {folder} (and {csv_path.name})."}
+    return {"files": files, "folder": str(folder),
+            "message": f"Exported {n} correction(s) to {folder} (and {csv_path.name}, "
+                       f"{zip_path.name})."}

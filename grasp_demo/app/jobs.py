@@ -26,6 +26,7 @@ from ..training.fine_tune import FineTuneOptions
 from ..training.regression import REGRESSION_N, Paired, cached_right
 from ..training.retrain import RetrainSpec, child_main, run
 from . import corrections as C
+from . import events
 from .images import common_size
 from .promotion import decide
 from .store import Store, StoreError
@@ -171,6 +172,9 @@ class Retrainer:
                                json.dumps({**asdict(params), "fingerprint": fp, "parent": parent},
                                           default=str), OWNER, time.time()))
             job_id = int(cur.lastrowid)
+            events.log(con, user, "retrain started", job=job_id, parent=parent,
+                       tune=asdict(params.tune), accepted_only=params.accepted_only,
+                       records=[i for *_, i in items])
         self._thread = threading.Thread(target=self._run, args=(job_id, parent, params, items),
                                         name=f"retrain-{job_id}", daemon=True)
         self._thread.start()
@@ -196,14 +200,26 @@ class Retrainer:
             _update(self.store, job_id, state="succeeded", finished=time.time(), result=result,
                     message=f"new model registered as version {result['version']}: "
                             f"{result['decision']['reason']}")
+            self._logged(job_id, "succeeded", version=result["version"])
         except Cancelled:
             _discard(out)  # before the final state: whoever sees it finished sees it clean
             _update(self.store, job_id, state="cancelled", finished=time.time(),
                     message="cancelled by an admin; the active model was not changed")
+            self._logged(job_id, "cancelled")
         except Exception as exc:  # report any failure in the UI; the active model is untouched
             _discard(out)
             _update(self.store, job_id, state="failed", finished=time.time(),
                     message=f"{type(exc).__name__}: {exc}; the active model was not changed")
+            self._logged(job_id, "failed", error=f"{type(exc).__name__}: {exc}")
+
+    def _logged(self, job_id: int, outcome: str, **detail) -> None:
+        """The event of a job's end; a log that cannot be written does not change the job."""
+        job = job_row(self.store, job_id) or {}
+        try:
+            events.add(self.store, job.get("started_by", "?"), "retrain finished", job=job_id,
+                       outcome=outcome, **detail)
+        except StoreError:
+            pass
 
     def _on_progress(self, job_id: int, params: RetrainParams):
         """Progress from the work (steps, then the evaluation) into the job row; raises

@@ -15,9 +15,10 @@ from dataclasses import dataclass
 
 from ..spec import seq_key
 from .images import View
-from .store import Store, StoreError, sha256_bytes
+from .store import DataFolderError, Store, StoreError, sha256_bytes
 
 TTL_S = 7 * 24 * 3600.0  # a week: long enough for any pause, short enough to keep the table small
+UNWRITTEN_MAX = 1000     # predictions kept in memory while the data folder cannot be written
 
 
 class BindingError(StoreError):
@@ -45,12 +46,18 @@ def record(store: Store, views: list[View], sequence: list[str], prob: float,
     """Remember one answer for these views; returns its id (and drops lapsed records)."""
     pid = secrets.token_hex(16)
     now = time.time()
-    with store.transaction() as con:
-        con.execute("DELETE FROM predictions WHERE created < ?", (now - TTL_S,))
-        con.execute("INSERT INTO predictions (id, created, views, predicted, prob, model_version)"
-                    " VALUES (?, ?, ?, ?, ?, ?)", (pid, now, json.dumps(view_hashes(views)),
-                                                   seq_key(sequence), float(prob),
-                                                   model_version))
+    row = {"id": pid, "created": now, "views": json.dumps(view_hashes(views)),
+           "predicted": seq_key(sequence), "prob": float(prob), "model_version": model_version}
+    try:
+        with store.transaction() as con:
+            con.execute("DELETE FROM predictions WHERE created < ?", (now - TTL_S,))
+            con.execute("INSERT INTO predictions (id, created, views, predicted, prob, "
+                        "model_version) VALUES (:id, :created, :views, :predicted, :prob, "
+                        ":model_version)", row)
+    except DataFolderError:  # a full or read-only folder: the answer still counts, in memory
+        while len(store.unwritten) >= UNWRITTEN_MAX:
+            store.unwritten.pop(next(iter(store.unwritten)))
+        store.unwritten[pid] = row
     return pid
 
 
@@ -58,6 +65,8 @@ def lookup(store: Store, pid: str) -> Recorded:
     """The prediction recorded under ``pid``; raises BindingError when there is none."""
     rows = store.query("SELECT * FROM predictions WHERE id = ? AND created >= ?",
                        (str(pid).strip(), time.time() - TTL_S))
+    if not rows and str(pid).strip() in store.unwritten:
+        rows = [store.unwritten[str(pid).strip()]]
     if not rows:
         raise BindingError(f"there is no prediction {str(pid)[:40]!r} (unknown, or older than "
                            f"{TTL_S / 86400:.0f} days); press Predict again, then save")

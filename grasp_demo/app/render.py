@@ -19,6 +19,15 @@ def upscale(img: np.ndarray, size: int = DISPLAY) -> np.ndarray:
     return np.repeat(np.repeat(img, k, axis=0), k, axis=1)
 
 
+def fit(gray: np.ndarray, side: int = 2 * DISPLAY) -> np.ndarray:
+    """A view shrunk (box filter) so its longest side is at most ``side``: a preview of a large
+    view costs the page a thumbnail, not the whole image."""
+    from PIL import Image
+
+    k = -(-max(gray.shape) // side)
+    return gray if k <= 1 else np.asarray(Image.fromarray(gray).reduce(k))
+
+
 def gray_rgb(gray: np.ndarray) -> np.ndarray:
     """(H, W) uint8 -> (H', W', 3) uint8, upscaled for display."""
     return upscale(np.repeat(gray[..., None], 3, axis=2))

@@ -6,10 +6,16 @@ changes as append-only numbered migrations recorded in ``migrations``, and a fre
 call because Gradio runs handlers in worker threads. View files are named by the sha256 of their
 bytes (``views/ab/abcdef....png``), written to a temp file and renamed into place, so the same
 image is stored once and a half-written file never carries a real name.
+
+A full or read-only data folder is reported as :class:`DataFolderFull` or
+:class:`DataFolderReadOnly` (a :class:`StoreError` whose message names the folder), never as
+SQLite's own words. One connection stays open for the store's lifetime, so the WAL and its index
+(``-wal``, ``-shm``) are never deleted and re-created: reading keeps working on a full disk.
 """
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
@@ -76,6 +82,16 @@ MIGRATIONS: list[tuple[str, str]] = [
         ALTER TABLE corrections ADD COLUMN prediction_id TEXT;
         CREATE UNIQUE INDEX corrections_prediction ON corrections(prediction_id);
         """),
+    ("event log", """
+        CREATE TABLE events (
+            id INTEGER PRIMARY KEY AUTOINCREMENT, at REAL NOT NULL, actor TEXT NOT NULL,
+            action TEXT NOT NULL, record INTEGER, detail TEXT NOT NULL DEFAULT '{}');
+        CREATE INDEX events_record ON events(record);
+        CREATE TRIGGER events_no_update BEFORE UPDATE ON events
+            BEGIN SELECT RAISE(ABORT, 'the event log is append-only'); END;
+        CREATE TRIGGER events_no_delete BEFORE DELETE ON events
+            BEGIN SELECT RAISE(ABORT, 'the event log is append-only'); END;
+        """),
 ]
 
 
@@ -83,9 +99,62 @@ class StoreError(Exception):
     """The store cannot do what was asked; the message says why."""
 
 
+class DataFolderError(StoreError):
+    """The data folder cannot be written (full, read-only, failing); nothing was changed."""
+
+
+class DataFolderFull(DataFolderError):
+    """The data folder's disk (or quota) is full."""
+
+
+class DataFolderReadOnly(DataFolderError):
+    """The data folder (or its database) cannot be written to."""
+
+
+FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
+READ_ONLY_ERRNOS = {errno.EROFS, errno.EACCES, errno.EPERM}
+
+
+def disk_error(exc: BaseException, data_dir: Path) -> DataFolderError | None:
+    """The DataFolderError an OSError or SQLite error stands for, or None when it is another
+    failure (a bug, a constraint) that must surface as itself."""
+    text = str(exc).lower()
+    code = getattr(exc, "errno", None)
+    if code in FULL_ERRNOS or "disk is full" in text or "no space" in text:
+        return DataFolderFull(f"the data folder {data_dir} is full: nothing was saved. Free "
+                              "some space there (or ask the admin to), then try again; "
+                              "predictions and reading still work")
+    if code in READ_ONLY_ERRNOS or "readonly" in text or "read-only" in text or \
+            "unable to open database" in text:
+        return DataFolderReadOnly(f"the data folder {data_dir} is read-only: nothing was saved. "
+                                  "Make it writable for the app (or ask the admin to), then try "
+                                  "again; predictions and reading still work")
+    if "disk i/o error" in text or code == errno.EIO:
+        return DataFolderError(f"the data folder {data_dir} cannot be written (disk I/O error): "
+                               "nothing was saved. Check the disk, then try again")
+    return None
+
+
+def _translated(exc: BaseException, data_dir: Path) -> BaseException:
+    if isinstance(exc, (sqlite3.OperationalError, OSError)):
+        return disk_error(exc, data_dir) or exc
+    return exc
+
+
 def sha256_bytes(data: bytes) -> str:
     """The hex sha256 of some bytes (a view file's content address)."""
     return hashlib.sha256(data).hexdigest()
+
+
+def _statements(sql: str) -> Iterator[str]:
+    """The statements of a migration, in order (a trigger's body keeps its own ';')."""
+    buf = ""
+    for part in sql.split(";"):
+        buf += part + ";"
+        if sqlite3.complete_statement(buf):
+            if buf.strip(" \n;"):
+                yield buf.strip()
+            buf = ""
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -108,34 +177,72 @@ class Store:
 
     def __init__(self, data_dir: str | os.PathLike) -> None:
         self.data_dir = Path(data_dir).resolve()
-        self.data_dir.mkdir(parents=True, exist_ok=True)
         self.db_path = self.data_dir / DB_NAME
         self.views_dir = self.data_dir / "views"
+        # predictions that could not be written (full or read-only folder), by id, so a save
+        # of one still gets the clear refusal rather than "no such prediction"
+        self.unwritten: dict[str, dict] = {}
+        try:
+            self.data_dir.mkdir(parents=True, exist_ok=True)
+            self._keeper = sqlite3.connect(self.db_path, check_same_thread=False)
+            self._keeper.execute("PRAGMA journal_mode=WAL").fetchone()
+        except (sqlite3.OperationalError, OSError) as exc:
+            raise _translated(exc, self.data_dir) from exc
         self.migrate()
+
+    @staticmethod
+    def check_writable(data_dir: str | os.PathLike) -> None:
+        """Raise DataFolderReadOnly or DataFolderFull unless a file can be written in
+        ``data_dir`` (made if missing). Effective permissions decide, so it holds for root too:
+        a read-only mount refuses everyone."""
+        folder = Path(data_dir).resolve()
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=folder)
+            try:
+                os.write(fd, b"ok")
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+                os.unlink(probe)
+        except OSError as exc:
+            raise disk_error(exc, folder) or DataFolderError(
+                f"the data folder {folder} cannot be used ({exc})") from exc
 
     # ------------------------------------------------------------------ connections
 
     def connect(self) -> sqlite3.Connection:
         """A new connection (WAL, foreign keys on, rows as sqlite3.Row, 30 s busy timeout)."""
-        con = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None)
-        con.row_factory = sqlite3.Row
-        con.execute("PRAGMA journal_mode=WAL")
-        con.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL survives a killed process
-        con.execute("PRAGMA foreign_keys=ON")
+        try:  # WAL is a property of the file, set once by __init__
+            con = sqlite3.connect(self.db_path, timeout=30.0, isolation_level=None)
+            con.row_factory = sqlite3.Row
+            con.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL survives a killed process
+            con.execute("PRAGMA foreign_keys=ON")
+        except sqlite3.OperationalError as exc:
+            raise _translated(exc, self.data_dir) from exc
         return con
 
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
-        """BEGIN IMMEDIATE ... COMMIT on a fresh connection; roll back and re-raise on error."""
+        """BEGIN IMMEDIATE ... COMMIT on a fresh connection; roll back and re-raise on error (a
+        full or read-only data folder as a DataFolderError)."""
         con = self.connect()
         try:
             con.execute("BEGIN IMMEDIATE")
             try:
                 yield con
             except BaseException:
-                con.execute("ROLLBACK")
+                try:
+                    con.execute("ROLLBACK")
+                except sqlite3.Error:  # closing the connection rolls back all the same
+                    pass
                 raise
             con.execute("COMMIT")
+        except (sqlite3.OperationalError, OSError) as exc:
+            new = _translated(exc, self.data_dir)
+            if new is exc:
+                raise
+            raise new from exc
         finally:
             con.close()
 
@@ -144,6 +251,11 @@ class Store:
         con = self.connect()
         try:
             return con.execute(sql, params).fetchall()
+        except sqlite3.OperationalError as exc:
+            new = _translated(exc, self.data_dir)
+            if new is exc:
+                raise
+            raise new from exc
         finally:
             con.close()
 
@@ -157,9 +269,8 @@ class Store:
             for number, (name, sql) in enumerate(MIGRATIONS, 1):
                 if number in done:
                     continue
-                for stmt in (s.strip() for s in sql.split(";")):
-                    if stmt:
-                        con.execute(stmt)
+                for stmt in _statements(sql):
+                    con.execute(stmt)
                 con.execute("INSERT INTO migrations (number, name, applied) VALUES (?, ?, ?)",
                             (number, name, time.time()))
                 applied.append(number)
@@ -193,6 +304,63 @@ class Store:
         if not rows:
             raise StoreError(f"view {sha[:12]} is not in the store")
         return self.data_dir / rows[0]["path"]
+
+    def view_in_use(self, con: sqlite3.Connection, sha: str) -> bool:
+        """Whether a correction or a work-queue item still references this view."""
+        return con.execute(
+            "SELECT 1 FROM correction_views WHERE sha256 = ? UNION ALL "
+            "SELECT 1 FROM session_items WHERE instr(views, ?) > 0 LIMIT 1",
+            (sha, sha)).fetchone() is not None
+
+    @contextmanager
+    def releasing_views(self) -> Iterator[tuple[sqlite3.Connection, Any]]:
+        """A transaction that may drop views: ``release(shas)`` inside it forgets the views no
+        record references any more and moves their files aside; they are deleted once the
+        transaction commits and put back if it fails (a save of the same image waits for the
+        transaction, so it never loses its file)."""
+        moved: list[tuple[Path, Path]] = []
+
+        def release(con: sqlite3.Connection, shas) -> None:
+            for sha in dict.fromkeys(shas):
+                if self.view_in_use(con, sha):
+                    continue
+                row = con.execute("SELECT path FROM view_files WHERE sha256 = ?",
+                                  (sha,)).fetchone()
+                con.execute("DELETE FROM view_files WHERE sha256 = ?", (sha,))
+                path = self.data_dir / row["path"] if row else None
+                if path is not None and path.is_file():
+                    aside = path.with_name(f".{path.name}.deleted")
+                    os.replace(path, aside)
+                    moved.append((aside, path))
+
+        try:
+            with self.transaction() as con:
+                yield con, lambda shas: release(con, shas)
+        except BaseException:
+            for aside, path in moved:
+                os.replace(aside, path)
+            raise
+        for aside, _ in moved:
+            aside.unlink(missing_ok=True)
+
+    def sweep_views(self) -> list[str]:
+        """Drop view files nothing references (a save cut short, a delete killed before its
+        files went); returns the sha256 of each. Run at start, inside one transaction."""
+        if not self.views_dir.is_dir():
+            return []
+        with self.releasing_views() as (con, release):
+            for stale in [*self.views_dir.glob("??/.*.deleted"), *self.views_dir.glob("??/.*.tmp")]:
+                stale.unlink(missing_ok=True)  # writers hold the lock we hold: these are dead
+            known = {r["sha256"] for r in con.execute("SELECT sha256 FROM view_files")}
+            on_disk = {p.name.split(".")[0]: p for p in self.views_dir.glob("??/*")
+                       if p.is_file() and not p.name.startswith(".")}
+            gone = [sha for sha in known if not self.view_in_use(con, sha)]
+            release(gone)
+            for sha, path in on_disk.items():
+                if sha not in known:
+                    path.unlink(missing_ok=True)
+                    gone.append(sha)
+        return gone
 
     # ------------------------------------------------------------------ settings
 

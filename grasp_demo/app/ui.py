@@ -15,6 +15,7 @@ from ..checkpoint import DEFAULT_WEIGHTS
 from ..spec import PRIMITIVES, STRATEGIES
 from . import admin as A
 from . import corrections as C
+from . import guard, records_ui
 from . import handlers as H
 from .context import EXAMPLES_DIR, AppContext, User
 from .images import MAX_FILE_BYTES
@@ -197,20 +198,27 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
         c = _correct_panel()
         with gr.Tab("Corrections"):
             t = _table_panel()
+            rec = records_ui.panel()
         with gr.Tab("Work queue"):
             q = _queue_panel(ctx)
         with gr.Tab("Retraining and versions"):
             r = _retrain_panel()
-        wire(ctx, demo, SimpleNamespace(**vars(d), **vars(c), **vars(t), **vars(q), **vars(r)))
+        w = SimpleNamespace(**vars(d), **vars(c), **vars(t), **vars(q), **vars(r))
+        wire(ctx, demo, w)
+        records_ui.wire(ctx, SimpleNamespace(**vars(w), **vars(rec)))
+    guard.install(demo)  # after every event exists
     demo.grasp_ctx = ctx
     return demo
 
 
 def launch_kwargs(demo: gr.Blocks) -> dict:
-    """What ``launch()`` needs for this app: limits, allowed paths, auth, head script, CSS."""
+    """What ``launch()`` needs for this app: limits, served and blocked paths, auth, head
+    script, CSS. Gradio's file route serves the examples and its own upload cache only, never
+    the data folder or the weights (``files``: stored files are handed out as checked copies)."""
     ctx: AppContext = demo.grasp_ctx
     kw = dict(max_file_size=MAX_FILE_BYTES, head=SHORTCUTS, css=CSS, footer_links=["api"],
-              allowed_paths=[str(ctx.store.data_dir), str(ctx.examples_dir)],
+              allowed_paths=[str(ctx.examples_dir)],
+              blocked_paths=[str(ctx.store.data_dir), str(ctx.registry.shipped)],
               enable_monitoring=False)
     if ctx.auth_on:
         kw["auth"] = ctx.check_login

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..checkpoint import CheckpointError
+from . import events
 from .engine import Engine
 from .store import Store, StoreError
 
@@ -127,9 +128,11 @@ class Registry:
                          json.dumps(metrics), note))
         return vid
 
-    def activate(self, vid: int) -> Version:
-        """Load version ``vid`` and make it the one answering (promotion and rollback)."""
+    def activate(self, vid: int, actor: str = "", action: str = "promote") -> Version:
+        """Load version ``vid`` and make it the one answering (promotion and rollback), and log
+        it as ``action`` by ``actor``."""
         v = self.get(vid)
+        before = self.active_id()
         with self._lock:
             try:
                 engine = Engine(v.path, v.id)  # load first: a bad file changes nothing
@@ -138,6 +141,7 @@ class Registry:
                                  f"is still version {self.active_id()}") from exc
             with self.store.transaction() as con:
                 self.store.set_setting(con, ACTIVE_KEY, v.id)
+                events.log(con, actor or "?", action, version=v.id, before=before)
             self._engine, self.load_error = engine, None
         return v
 

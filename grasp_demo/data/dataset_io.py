@@ -227,8 +227,11 @@ def to_gray(image: Image.Image) -> np.ndarray:
     """
     image = ImageOps.exif_transpose(image)
     if image.mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
-        a = np.asarray(image).astype(np.float64)
-        return np.clip(np.rint(a / 257.0), 0, 255).astype(np.uint8)
+        # (a + 128) // 257 is rint(a / 257) for every integer a (there are no ties)
+        a = np.asarray(image)
+        if a.dtype.kind == "u" and a.dtype.itemsize <= 2:  # 16-bit: lands in 0..255
+            return ((a.astype(np.uint32) + 128) // 257).astype(np.uint8)
+        return np.clip((a.astype(np.int64) + 128) // 257, 0, 255).astype(np.uint8)
     if image.mode in ("RGBA", "LA", "PA", "La", "RGBa") or "transparency" in image.info:
         la = np.asarray(image.convert("LA"), dtype=np.uint16)
         return ((la[..., 0] * la[..., 1] + 127) // 255).astype(np.uint8)

@@ -1,0 +1,51 @@
+"""The page's part for looking into stored data: a record's history and views, and the user's
+earlier exports (handlers in ``records``)."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import gradio as gr
+
+from . import records as R
+from .context import AppContext
+
+
+def panel() -> SimpleNamespace:
+    """Laid out under the corrections table (the record id box there picks the record)."""
+    w = SimpleNamespace()
+    with gr.Row():
+        w.history_btn = gr.Button("History of the record", elem_id="history-btn")
+        w.views_btn = gr.Button("Views of the record", elem_id="record-views-btn")
+    w.history = gr.Dataframe(headers=R.HISTORY_COLUMNS, label="Record history (every save, "
+                             "review, export, retraining and delete)", elem_id="history",
+                             interactive=False, wrap=True)
+    w.record_views = gr.Gallery(label="Record views", elem_id="record-views", columns=6,
+                                height="auto", interactive=False)
+    with gr.Row():
+        w.exports = gr.Dropdown([], value=None, label="Earlier exports (yours; an admin sees "
+                                "everyone's)", elem_id="exports", scale=2)
+        w.exports_btn = gr.Button("Refresh exports", elem_id="exports-btn")
+        w.download_btn = gr.Button("Download", elem_id="download-btn")
+    return w
+
+
+def wire(ctx: AppContext, w: SimpleNamespace) -> None:
+    """Events of ``panel`` (``w`` also holds the annotator, record id and export file boxes)."""
+    def history(annotator, record_id, request: gr.Request):
+        return R.record_history(ctx, request, annotator, record_id)
+
+    def views(annotator, record_id, request: gr.Request):
+        return R.record_views(ctx, request, annotator, record_id)
+
+    def exports(annotator, request: gr.Request):
+        return gr.update(choices=R.export_choices(ctx, request, annotator), value=None)
+
+    def download(annotator, export_id, request: gr.Request):
+        return R.download_export(ctx, request, annotator, export_id)
+
+    w.history_btn.click(history, [w.annotator, w.record], w.history, api_name="record_history")
+    w.views_btn.click(views, [w.annotator, w.record], w.record_views, api_name="record_views")
+    w.exports_btn.click(exports, w.annotator, w.exports, api_name="list_exports")
+    w.download_btn.click(download, [w.annotator, w.exports], w.export_files,
+                         api_name="download_export")
