@@ -99,12 +99,15 @@ def export_paths(store: Store, user: str, name: str) -> ExportPaths:
     owner = _real_dir(_real_dir(base / "exports", base) / owner_folder(user), base)
     paths = ExportPaths(owner, owner / name, owner / f"{name}.csv", owner / f"{name}.zip")
     for p in (paths.folder, paths.csv, paths.zip):
-        if p.parent.resolve() != owner.resolve() or p.resolve().parent != owner.resolve():
-            raise PermissionDenied(f"{p.name} would leave your export folder; it is not written")
+        if p.is_symlink():
+            raise PermissionDenied(f"{p.name} in your export folder is a symlink; exports are "
+                                   "never written through one (ask the admin to remove it)")
         if os.path.lexists(p):
-            kind = ("a symlink" if p.is_symlink() else "a folder" if p.is_dir() else "a file")
+            kind = "a folder" if p.is_dir() else "a file"
             raise StoreError(f"export name {name!r} is taken: {p.name} already exists in your "
                              f"exports ({kind}); choose another name (nothing is overwritten)")
+        if p.resolve().parent != owner.resolve():
+            raise PermissionDenied(f"{p.name} would leave your export folder; it is not written")
     return paths
 
 

@@ -33,24 +33,32 @@ def fail(message: str) -> gr.Error:
     return gr.Error(message, print_exception=False)
 
 
-def check_uploads(value) -> None:
+def _not_uploaded(path: str) -> gr.Error:
+    name = Path(path).name[:60] or "a file"
+    return fail(f"{name} is not a file uploaded to this server; send the file itself "
+                "(gradio_client: handle_file(path)), not a path on the server or a URL")
+
+
+def check_uploads(value, file_input: bool = False) -> None:
     """Refuse any file reference in ``value`` (an event input as sent) that is not a file in
-    Gradio's upload folder."""
+    Gradio's upload folder; for a file input, a bare path or URL too."""
     upload = Path(gr_utils.get_upload_folder()).resolve()
 
     def check(d: dict) -> dict:
         path = str(d.get("path") or "")
-        name = Path(path).name[:60] or "a file"
         try:
             inside = Path(path).resolve().is_relative_to(upload) and \
                 not client_utils.is_http_url_like(path)
         except (OSError, ValueError):
             inside = False
         if not inside:
-            raise fail(f"{name} is not a file uploaded to this server; send the file itself "
-                       "(gradio_client: handle_file(path)), not a path on the server or a URL")
+            raise _not_uploaded(path)
         return d
 
+    if file_input:
+        for item in value if isinstance(value, list) else [value]:
+            if isinstance(item, str):
+                raise _not_uploaded(item)
     client_utils.traverse(value, check, client_utils.is_file_obj)
 
 
@@ -106,7 +114,8 @@ def install(demo: gr.Blocks) -> None:
     original = demo.preprocess_data
 
     async def preprocess_data(block_fn, inputs, state, explicit_call: bool = False):
-        check_uploads(inputs)
+        for block, value in zip(block_fn.inputs, inputs):
+            check_uploads(value, isinstance(block, gr.File))
         try:
             return await original(block_fn, inputs, state, explicit_call)
         except gr.Error:

@@ -189,6 +189,7 @@ class Store:
         except (sqlite3.OperationalError, OSError) as exc:
             raise _translated(exc, self.data_dir) from exc
         self.migrate()
+        self._keeper.execute("SELECT COUNT(*) FROM migrations").fetchone()  # holds -wal, -shm
 
     @staticmethod
     def check_writable(data_dir: str | os.PathLike) -> None:
