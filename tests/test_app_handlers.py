@@ -67,9 +67,13 @@ def test_visualize_draws_pseudo_colour_saliency_and_shares(ctx) -> None:
     # one picture per panel: six 256-px cells (32-px inputs upscaled), three to a row
     assert out["saliency"].shape[2] == 3 and out["saliency"].shape[1] >= 3 * 256
     assert out["saliency"].shape[0] >= 2 * 256
-    assert out["pseudo"].dtype == np.uint8 and out["pseudo"].shape == out["saliency"].shape
+    assert out["pseudo"].dtype == np.uint8 and out["pseudo"].shape[1] == out["saliency"].shape[1]
+    assert out["saliency"].shape[0] > out["pseudo"].shape[0]  # the colour scale under the maps
     assert out["saliency_label"].endswith(H.WHOLE)
-    assert out["share"].ndim == 3  # the share plot, drawn by matplotlib
+    plot = out["share"]  # the bar plot's data: one row per view, in upload order
+    assert list(plot["view"]) == [f"view {k}" for k in range(1, 7)]
+    assert list(plot["drop in log p"]) == out["effects"]
+    assert "whole sequence" in out["effects_label"] and "left out" in out["effects_label"]
     with pytest.raises(gr.Error, match="press Predict first"):
         H.visualize(ctx, EXAMPLE_VIEWS, "")
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from . import sessions as S
 from .context import AppContext
 from .handlers import engine_of, fail, identify
-from .jobs import RetrainParams, job_row
+from .jobs import LIVE, RetrainParams, job_row
 from .promotion import COMPARISON_COLUMNS, comparison_rows  # noqa: F401 (the page's headers)
 from .store import StoreError
 
@@ -44,22 +44,101 @@ def session_choices(ctx: AppContext) -> list[tuple[str, int]]:
             for s in S.list_sessions(ctx.store)]
 
 
-def next_item(ctx: AppContext, request, annotator: str, session_id) -> dict:
-    """The least-confident undone item of a session, its views and the progress line."""
-    user = identify(ctx, request, annotator)
+def _trail(trail: dict | None) -> dict:
+    """A tab's queue history: the item shown, the items shown before it, the items skipped."""
+    t = dict(trail or {})
+    return {"shown": t.get("shown"), "history": list(t.get("history") or []),
+            "skipped": list(t.get("skipped") or [])}
+
+
+def _served(ctx: AppContext, sid: int, item, trail: dict, now: str) -> dict:
+    """What the page gets for a served item: its views, id, the progress line, the trail."""
+    done, total = S.progress(ctx.store, sid)
+    conf = "" if item.confidence is None else f"; model confidence {item.confidence:.0%}"
+    trail["shown"] = item.id
+    return {"item": item.id, "files": [str(p) for p in item.view_paths], "trail": trail,
+            "progress": f"{done} of {total} done. {now}: scene {item.scene_id}{conf}.",
+            "choices": session_choices(ctx)}
+
+
+def _session(session_id) -> int:
     if session_id in (None, ""):
         raise fail("choose a correction session first (an admin imports one)")
+    return int(session_id)
+
+
+def next_item(ctx: AppContext, request, annotator: str, session_id, trail=None,
+              now: str = "Now") -> dict:
+    """The least-confident undone item of a session (skipped ones last), its views and the
+    progress line; the item shown before goes on the tab's trail (for Back)."""
+    user = identify(ctx, request, annotator)
+    sid, t = _session(session_id), _trail(trail)
     try:
-        done, total = S.progress(ctx.store, int(session_id))
-        item = S.next_item(ctx.store, int(session_id), user)
+        S.progress(ctx.store, sid)
+        item = S.next_item(ctx.store, sid, user, skip=t["skipped"])
     except StoreError as exc:
         raise fail(exc) from exc
+    if t["shown"] is not None and (item is None or t["shown"] != item.id):
+        t["history"] = [*t["history"], t["shown"]][-50:]
     if item is None:
-        return {"item": None, "files": None,
+        done, total = S.progress(ctx.store, sid)
+        t["shown"] = None
+        return {"item": None, "files": None, "trail": t, "choices": session_choices(ctx),
                 "progress": f"{done} of {total} done: nothing left in this session."}
-    conf = "" if item.confidence is None else f"; model confidence {item.confidence:.0%}"
-    return {"item": item.id, "files": [str(p) for p in item.view_paths],
-            "progress": f"{done} of {total} done. Now: scene {item.scene_id}{conf}."}
+    if item.id in t["skipped"]:
+        now = "Only skipped items are left. Now"
+        t["skipped"] = [i for i in t["skipped"] if i != item.id]
+    return _served(ctx, sid, item, t, now)
+
+
+def skip_item(ctx: AppContext, request, annotator: str, session_id, item_id=None,
+              trail=None) -> dict:
+    """Skip: release the item shown (anyone may take it at once), serve the next one; the
+    skipped item comes back to this tab only once the rest is done."""
+    user = identify(ctx, request, annotator)
+    t = _trail(trail)
+    current = item_id if item_id is not None else t["shown"]
+    if current is not None:
+        S.release(ctx.store, int(current), user)
+        t["skipped"] = [*t["skipped"], int(current)][-200:]
+    return next_item(ctx, request, annotator, session_id, t, now="Skipped; now")
+
+
+def back_item(ctx: AppContext, request, annotator: str, session_id, item_id=None,
+              trail=None) -> dict:
+    """Back: release the item shown and serve the one shown before it again; one you saved
+    is replaced by your next save of it."""
+    user = identify(ctx, request, annotator)
+    sid, t = _session(session_id), _trail(trail)
+    if not t["history"]:
+        raise fail("there is no earlier item in this tab; press Next item")
+    if item_id is not None:
+        S.release(ctx.store, int(item_id), user)
+    previous = t["history"][-1]
+    try:
+        item, record = S.claim(ctx.store, previous, user)
+    except StoreError as exc:
+        raise fail(exc) from exc
+    t["history"] = t["history"][:-1]
+    t["skipped"] = [i for i in t["skipped"] if i != item.id]
+    now = "Back" if record is None else f"Back (your record {record}; saving replaces it)"
+    return _served(ctx, sid, item, t, now)
+
+
+def after_save(ctx: AppContext, session_id, trail=None) -> dict | None:
+    """The progress line once the item shown was saved (None when the save was no queue
+    item's)."""
+    t = _trail(trail)
+    if session_id in (None, "") or t["shown"] is None:
+        return None
+    record = S.done_record(ctx.store, int(t["shown"]))
+    if record is None:
+        return None
+    done, total = S.progress(ctx.store, int(session_id))
+    left = ("nothing is left in this session." if done == total else
+            "press Next item (Alt+N) for the next one.")
+    return {"progress": f"{done} of {total} done. Saved as record {record}; {left}",
+            "choices": session_choices(ctx)}
 
 
 # --------------------------------------------------------------------------- retraining
@@ -98,15 +177,35 @@ def retrain_status(ctx: AppContext, job_id=None) -> dict:
                 "comparison": [], "job": {}}
     p = job["progress"]
     line = f"Job {job['id']} ({job['started_by']}): {job['state']}"
-    if p.get("step") is not None:
+    bar = None
+    if p.get("step") is not None and job["state"] in LIVE and not p.get("total"):
+        line += " · starting the training process (loading the model and the data)"
+    elif p.get("step") is not None:
         loss = "-" if p.get("loss") is None else f"{p['loss']:.3f}"
         line += f" · epoch {p.get('epoch')}/{p.get('epochs')} · step {p['step']}/{p.get('total')}"\
                 f" · loss {loss}"
+        bar = {"fraction": min(1.0, p["step"] / p["total"]), "eta_s": _eta(p)
+               if job["state"] in LIVE else None}
     if job["message"]:
         line += f" · {job['message']}"
-    return {"state": job["state"], "running": job["state"] in ("queued", "running",
-                                                               "cancelling"),
-            "line": line, "comparison": comparison(job["result"]), "job": job}
+    version = (job["result"] or {}).get("version")
+    if job["state"] == "succeeded" and version is not None:
+        active = ctx.registry.active_id()
+        line += (f" · version {version} is answering now" if version == active else
+                 f" · version {version} is not answering (version {active} is): promote it to "
+                 "use it")
+    return {"state": job["state"], "running": job["state"] in LIVE,
+            "line": line, "comparison": comparison(job["result"]), "job": job, "bar": bar,
+            "losses": [h for h in p.get("history") or [] if h[1] is not None]}
+
+
+def _eta(p: dict) -> float | None:
+    """Seconds left at the rate since the first reported step, or None before a rate exists."""
+    since, at = p.get("since") or [], p.get("at")
+    if len(since) != 2 or at is None or p["step"] <= since[1] or at <= since[0]:
+        return None
+    rate = (at - since[0]) / (p["step"] - since[1])  # seconds a step
+    return max(0.0, rate * (p["total"] - p["step"]) - (time.time() - at))
 
 
 def cancel_retrain(ctx: AppContext, request, annotator: str) -> str:

@@ -12,8 +12,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..checkpoint import DEFAULT_WEIGHTS
-from .auth import (AuthFileError, LoginThrottle, LoginThrottled, User,  # noqa: F401
-                   login_client, read_auth_file, verify_password)
+from .auth import (  # noqa: F401
+    AuthFileError,
+    LoginThrottle,
+    LoginThrottled,
+    User,
+    login_client,
+    read_auth_file,
+    verify_password,
+)
 from .jobs import Retrainer
 from .store import Store
 from .versions import Registry

@@ -83,6 +83,8 @@ def save(store: Store, views: list[View], *, predicted: list[str], corrected: li
             if dup is not None:
                 raise StoreError(f"this answer was already saved as record {dup['id']}; press "
                                  "Predict (or Next item) for new views, or undo that record")
+        if session_item is not None:
+            _replace_item_record(con, int(session_item), annotator)
         shas = [store.put_view(con, v.data, ext=v.ext, width=v.width, height=v.height,
                                mode=v.mode) for v in views]
         cur = con.execute(
@@ -101,6 +103,20 @@ def save(store: Store, views: list[View], *, predicted: list[str], corrected: li
     return cid
 
 
+def _replace_item_record(con, item_id: int, annotator: str) -> None:
+    """A queue item saved again (after Back) by whoever did it replaces its record; one done
+    by someone else is refused."""
+    prev = con.execute("SELECT done_by, correction_id FROM session_items WHERE id = ? AND "
+                       "done IS NOT NULL", (item_id,)).fetchone()
+    if prev is None:
+        return
+    if prev["done_by"] != annotator:
+        raise PermissionDenied(f"this work-queue item was already done by {prev['done_by']}; "
+                               "press Next item")
+    if prev["correction_id"] is not None:
+        con.execute("DELETE FROM corrections WHERE id = ?", (prev["correction_id"],))
+
+
 def rows(store: Store, filters: Filters | None = None, limit: int = 500) -> list[dict]:
     """Corrections matching ``filters``, newest first, as plain dicts (see COLUMNS)."""
     where, params = (filters or Filters()).where()
@@ -111,7 +127,7 @@ def rows(store: Store, filters: Filters | None = None, limit: int = 500) -> list
     result = []
     for r in out:
         d = {k: r[k] for k in COLUMNS}
-        d["created"] = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(r["created"]))
+        d["created"] = time.strftime("%Y-%m-%d %H:%M:%S %Z", time.localtime(r["created"]))
         d["strategy"] = d["strategy"] or "other"
         d["accepted_prediction"] = bool(d["accepted_prediction"])
         if d["predicted_prob"] is not None:

@@ -112,3 +112,16 @@ class Engine:
             e = self.predictor.explain(self.inputs(grays), tokens=list(tokens),
                                        token_index=token_index)
         return list(e.heat), np.asarray(e.share, dtype=np.float64)
+
+    def view_effects(self, grays: list[np.ndarray], tokens: list[str],
+                     token_index: int | None = None) -> np.ndarray | None:
+        """(V,) drop in log p of one token (or, None, of the whole sequence) when each view is
+        left out (``model.leave_out``); None for a single view."""
+        from ..model.leave_out import token_logprobs, view_effects
+        from ..model.vocab import encode
+        with self._lock:
+            x, _ = self.predictor.prepare(grays)
+            ids = torch.tensor(encode(list(tokens), self.predictor.vocab))
+            lp = token_logprobs(self.predictor.model, x, ids, mirror=self.predictor.mirror)
+        eff = view_effects(lp, token_index)
+        return None if eff is None else eff.numpy().astype(np.float64)

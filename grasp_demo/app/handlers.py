@@ -16,6 +16,7 @@ from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_na
 from . import corrections as C
 from . import predictions as P
 from . import render
+from .answer import input_notes, not_a_strategy
 from .context import AppContext
 from .engine import Engine, Prediction
 from .images import UploadError, View, read_views
@@ -76,7 +77,7 @@ def preview(files) -> list[tuple[np.ndarray, str]]:
     if not files:
         return []
     views = load_views(files)
-    return [(render.gray_rgb(v.gray), f"view {k + 1}: {v.name} ({v.width}x{v.height} {v.mode})")
+    return [(render.gray_rgb(v.gray), f"view {k + 1} · {v.width}×{v.height}")
             for k, v in enumerate(views)]
 
 
@@ -97,7 +98,8 @@ def _alternatives(pred: Prediction) -> list[list]:
 def _saliency(grays: list[np.ndarray], heat: list[np.ndarray]) -> np.ndarray:
     """Every view with its heat map, side by side in upload order, as one picture."""
     return render.grid([render.overlay(g, h) for g, h in zip(grays, heat)],
-                       [f"view {k + 1}" for k in range(len(grays))])
+                       [f"view {k + 1}" for k in range(len(grays))],
+                       scale="Grad-CAM, on one scale for all views")
 
 
 def token_choices(tokens: list[str]) -> list[str]:
@@ -148,7 +150,7 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
         "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
         "model_version": pred.version,
         "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views),
-        "prediction_id": pid}
+        "prediction_id": pid, "input_notes": input_notes(views, engine.size)}
     base_txt = ("no baseline is stored with this model" if base is None else
                 f"**{' '.join(base.tokens)}** ({strategy_name(base.tokens) or 'other'}, "
                 f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
@@ -189,9 +191,13 @@ def _explained(ctx: AppContext, files, sequence: str, choice: str | None,
     heat, share = engine.explain(grays, tokens, index)
     label = WHOLE if index is None else f"token {choice}"
     inputs = engine.inputs(grays)
+    effects = engine.view_effects(grays, tokens, index)
+    what = "the whole sequence" if index is None else choice.split(". ", 1)[1].split(" ")[0]
     out = {"saliency": _saliency(inputs, heat), "saliency_label": f"{SALIENCY}: {label}",
-           "share": render.share_plot(share, f"Each view's share of the pooled features\n"
-                                             f"({label})"),
+           "share": render.effects_frame(effects),
+           "effects": None if effects is None else [float(e) for e in effects],
+           "effects_label": (f"Drop in log p({what}) when each view is left out" if effects
+                             is not None else "One view: there is no other view to leave out"),
            "shares": [float(s) for s in share]}
     if pseudo:
         colored = engine.colorize(grays)
@@ -302,7 +308,8 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     except StoreError as exc:
         raise fail(exc) from exc
     verb = "accepted the prediction" if pred == corr else "saved a correction"
-    return {"id": cid, "message": f"{user} {verb} as record {cid}."}
+    warn = not_a_strategy(corr)
+    return {"id": cid, "message": f"{user} {verb} as record {cid}." + (f" {warn}" if warn else "")}
 
 
 def filters(annotator: str = "", version=None, strategy: str = "", review: str = "") -> C.Filters:
@@ -323,6 +330,12 @@ def list_corrections(ctx: AppContext, annotator: str = "", version=None, strateg
     """The corrections table (newest first) as rows of C.COLUMNS."""
     found = C.rows(ctx.store, filters(annotator, version, strategy, review))
     return [[r[k] for k in C.COLUMNS] for r in found]
+
+
+def record_views(ctx: AppContext, cid: int) -> list[tuple[str, str]]:
+    """A saved record's views as (file, caption), for the corrections table's thumbnails."""
+    shas = C.view_shas(ctx.store, int(cid))
+    return [(str(ctx.store.view_path(s)), f"view {k + 1}") for k, s in enumerate(shas)]
 
 
 def undo(ctx: AppContext, request, annotator: str) -> str:

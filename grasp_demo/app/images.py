@@ -117,7 +117,7 @@ def _paths_of(files) -> list[str]:
         elif isinstance(f, (tuple, list)) and f:  # gallery items: (path, caption)
             out.append(str(f[0]))
         else:
-            out.append(str(getattr(f, "path", None) or getattr(f, "name")))
+            out.append(str(getattr(f, "path", None) or f.name))
     return out
 
 

@@ -208,18 +208,20 @@ class Retrainer:
     def _on_progress(self, job_id: int, params: RetrainParams):
         """Progress from the work (steps, then the evaluation) into the job row; raises
         Cancelled once an admin asked to stop."""
-        last = [0.0]
+        last, history, first = [0.0], [], []  # first: (time, step) of the first report
 
         def callback(info: dict) -> None:
             if info.get("phase") == "evaluating":
                 state = _update(self.store, job_id, message="scoring old and new model")
             elif time.time() - last[0] >= 0.5 or info["step"] == info["total"]:
-                last[0] = time.time()
+                last[0] = now = time.time()
+                first[:] = first or [now, int(info["step"])]
+                history.append([int(info["step"]), info["loss"]])  # for the page's loss plot
                 state = _update(self.store, job_id, message="training", progress={
                     "step": int(info["step"]), "total": info["total"], "loss": info["loss"],
                     "epochs": params.tune.epochs,
                     "epoch": min(params.tune.epochs, int(info["progress"] * params.tune.epochs)
-                                 + 1)})
+                                 + 1), "history": history[-400:], "since": first, "at": now})
             else:
                 return
             if state == "cancelling":

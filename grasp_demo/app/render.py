@@ -7,8 +7,6 @@ import matplotlib
 matplotlib.use("Agg")  # no display; must precede pyplot
 
 import numpy as np  # noqa: E402
-from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
 
 HEAT_CMAP = "inferno"
 DISPLAY = 256  # px: views are upscaled to at least this (nearest-neighbour, no smoothing)
@@ -24,61 +22,97 @@ def gray_rgb(gray: np.ndarray) -> np.ndarray:
     return upscale(np.repeat(gray[..., None], 3, axis=2))
 
 
-def overlay(gray: np.ndarray, heat: np.ndarray, alpha: float = 0.55) -> np.ndarray:
+def overlay(gray: np.ndarray, heat: np.ndarray, alpha: float = 0.8,
+            gamma: float = 0.6) -> np.ndarray:
     """A view with its heat map on top: (H, W) uint8 + (H, W) [0, 1] -> (H', W', 3) uint8.
 
-    The colour's opacity follows the heat, so cold regions show the view itself.
+    The colour's opacity follows the heat (``alpha * heat ** gamma``: weak heat still shows),
+    so cold regions show the view itself.
     """
     cmap = matplotlib.colormaps[HEAT_CMAP]
     h = np.clip(heat, 0.0, 1.0)
     colour = cmap(h)[..., :3]  # (H, W, 3) float
     base = np.repeat(gray[..., None].astype(np.float64) / 255.0, 3, axis=2)
-    a = (alpha * h)[..., None]
+    a = (alpha * h ** gamma)[..., None]
     out = base * (1 - a) + colour * a
     return upscale((out * 255).round().astype(np.uint8))
 
 
-def grid(images: list[np.ndarray], captions: list[str], cols: int = 3) -> np.ndarray:
-    """Tile (H, W, 3) uint8 images into one picture, each above its caption, in order.
+CAPTION_PX = 20  # caption height on the full-size picture; still legible when shown smaller
+
+
+def _font(px: int):
+    from PIL import ImageFont
+    try:
+        return ImageFont.load_default(size=px)
+    except (TypeError, OSError):  # a Pillow without FreeType: the small bitmap font
+        return ImageFont.load_default()
+
+
+def columns(n: int) -> int:
+    """Tiles a row for n views: one row up to 3, two rows up to 6, then rows of 4."""
+    return n if n <= 3 else 2 if n == 4 else 3 if n <= 6 else 4
+
+
+def _scale_bar(width: int, label: str):
+    """The heat colour scale as a strip with its ends and meaning written under it."""
+    from PIL import Image, ImageDraw
+
+    cmap = matplotlib.colormaps[HEAT_CMAP]
+    strip = (cmap(np.linspace(0, 1, width))[:, :3] * 255).astype(np.uint8)
+    bar = Image.new("RGB", (width, 18 + CAPTION_PX + 10), "white")
+    bar.paste(Image.fromarray(np.repeat(strip[None], 18, axis=0)), (0, 0))
+    draw, font = ImageDraw.Draw(bar), _font(CAPTION_PX - 4)
+    y = 22
+    draw.text((0, y), "0: no effect", fill=(20, 20, 20), font=font)
+    right = "1: strongest"
+    draw.text((width - draw.textlength(right, font=font), y), right, fill=(20, 20, 20), font=font)
+    draw.text(((width - draw.textlength(label, font=font)) / 2, y), label, fill=(20, 20, 20),
+              font=font)
+    return bar
+
+
+def grid(images: list[np.ndarray], captions: list[str], cols: int | None = None,
+         scale: str | None = None) -> np.ndarray:
+    """Tile (H, W, 3) uint8 images into one picture, each above its caption, in order; with
+    ``scale`` the heat colour scale (so labelled) goes under the tiles.
 
     One picture per panel (instead of a gallery of files) keeps a predict request to a few
     downloads, which is most of its round-trip time through gradio_client.
     """
-    from PIL import Image, ImageDraw, ImageFont
+    from PIL import Image, ImageDraw
 
-    font = ImageFont.load_default()
+    font = _font(CAPTION_PX)
     h, w = max(i.shape[0] for i in images), max(i.shape[1] for i in images)
-    bar, pad = 16, 4
-    cols = max(1, min(cols, len(images)))
+    bar, pad = CAPTION_PX + 8, 6
+    cols = max(1, min(cols or columns(len(images)), len(images)))
     rows = -(-len(images) // cols)
-    canvas = Image.new("RGB", (cols * (w + pad) + pad, rows * (h + bar + pad) + pad), "white")
+    width = cols * (w + pad) + pad
+    strip = _scale_bar(width - 2 * pad, scale) if scale else None
+    height = rows * (h + bar + pad) + pad + (strip.height + pad if strip else 0)
+    canvas = Image.new("RGB", (width, height), "white")
     draw = ImageDraw.Draw(canvas)
     for k, (img, cap) in enumerate(zip(images, captions)):
         x, y = pad + (k % cols) * (w + pad), pad + (k // cols) * (h + bar + pad)
         canvas.paste(Image.fromarray(img), (x, y))  # caption below: the page's label sits on top
-        draw.text((x + 2, y + h + 2), cap[: max(8, w // 6)], fill=(20, 20, 20), font=font)
+        draw.text((x + 2, y + h + 3), cap, fill=(20, 20, 20), font=font)
+    if strip:
+        canvas.paste(strip, (pad, rows * (h + bar + pad) + pad))
     return np.asarray(canvas)
 
 
-def share_plot(share: np.ndarray, title: str = "Each view's share of the pooled features"
-               ) -> np.ndarray:
-    """Bar plot as an RGB image: one bar per view (in upload order), heights sum to 100 %.
+EFFECT_COLOURS = {"supported it": "#4c72b0", "argued against it": "#dd8452"}
 
-    Drawn straight onto an Agg canvas (no pyplot state), which is much cheaper per request than
-    handing a Figure to gr.Plot.
-    """
-    V = len(share)
-    fig = Figure(figsize=(max(4.2, 0.55 * V + 1.6), 2.6), dpi=100)
-    canvas = FigureCanvasAgg(fig)
-    ax = fig.add_subplot()
-    bars = ax.bar([f"view {k + 1}" for k in range(V)], 100 * np.asarray(share), color="#4c72b0")
-    ax.bar_label(bars, fmt="%.0f%%", fontsize=8)
-    ax.set_ylabel("share (%)")
-    ax.set_ylim(0, max(10.0, 100 * float(np.max(share)) * 1.25))
-    ax.set_title(title, fontsize=9)
-    ax.tick_params(axis="x", labelrotation=45 if V > 6 else 0, labelsize=8)
-    width = fig.get_figwidth()  # fixed margins in inches: tight_layout would double the cost
-    fig.subplots_adjust(left=0.62 / width, right=1 - 0.12 / width, top=0.78,
-                        bottom=0.30 if V > 6 else 0.16)
-    canvas.draw()
-    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+def effects_frame(effects: np.ndarray | None):
+    """The leave-one-out effects as the page's bar plot reads them: one row per view (in upload
+    order) with the drop in log p and whether the view supported or argued against the token."""
+    import pandas as pd
+
+    if effects is None:
+        return pd.DataFrame({"view": [], "drop in log p": [], "effect": []})
+    vals = [float(e) for e in effects]
+    return pd.DataFrame({"view": [f"view {k + 1}" for k in range(len(vals))],
+                         "drop in log p": vals,
+                         "effect": [("supported it" if v >= 0 else "argued against it")
+                                    for v in vals]})

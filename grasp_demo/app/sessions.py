@@ -99,17 +99,58 @@ def _item(store: Store, row) -> Item:
                 confidence=row["confidence"])
 
 
-def next_item(store: Store, session_id: int, user: str) -> Item | None:
-    """Claim and return the least-confident item not done and not held by someone else."""
+def next_item(store: Store, session_id: int, user: str, skip: tuple[int, ...] | list[int] = ()
+              ) -> Item | None:
+    """Claim and return the least-confident item not done and not held by someone else.
+
+    Items in ``skip`` (what this annotator skipped) come only once nothing else is left."""
     now = time.time()
+    skipped = [int(i) for i in skip]
+    marks = ", ".join("?" for _ in skipped) or "NULL"
     with store.transaction() as con:
         row = con.execute(
             "SELECT * FROM session_items WHERE session_id = ? AND done IS NULL AND "
             "(claimed_by IS NULL OR claimed_by = ? OR claimed < ?) "
-            "ORDER BY (claimed_by = ?) ASC, COALESCE(confidence, 0) ASC, id ASC LIMIT 1",
-            (int(session_id), user, now - CLAIM_S, user)).fetchone()
+            f"ORDER BY (id IN ({marks})) ASC, (claimed_by = ?) ASC, "
+            "COALESCE(confidence, 0) ASC, id ASC LIMIT 1",
+            (int(session_id), user, now - CLAIM_S, *skipped, user)).fetchone()
         if row is None:
             return None
         con.execute("UPDATE session_items SET claimed_by = ?, claimed = ? WHERE id = ?",
                     (user, now, row["id"]))
     return _item(store, row)
+
+
+def release(store: Store, item_id: int, user: str) -> None:
+    """Give up ``user``'s claim on an undone item (Skip, Back): anyone may take it at once."""
+    with store.transaction() as con:
+        con.execute("UPDATE session_items SET claimed_by = NULL, claimed = NULL "
+                    "WHERE id = ? AND claimed_by = ? AND done IS NULL", (int(item_id), user))
+
+
+def claim(store: Store, item_id: int, user: str) -> tuple[Item, int | None]:
+    """Take a given item again (Back): (the item, the record ``user`` saved for it or None).
+
+    Refused when someone else holds it or has done it."""
+    now = time.time()
+    with store.transaction() as con:
+        row = con.execute("SELECT * FROM session_items WHERE id = ?", (int(item_id),)).fetchone()
+        if row is None:
+            raise StoreError(f"there is no work-queue item {item_id}")
+        if row["done"] is not None and row["done_by"] != user:
+            raise StoreError(f"scene {row['scene_id']} was done by {row['done_by']}; only they "
+                             "can change it (in the corrections table)")
+        if (row["done"] is None and row["claimed_by"] not in (None, user)
+                and (row["claimed"] or 0) >= now - CLAIM_S):
+            raise StoreError(f"{row['claimed_by']} is working on scene {row['scene_id']} now; "
+                             "press Next item instead")
+        con.execute("UPDATE session_items SET claimed_by = ?, claimed = ? WHERE id = ?",
+                    (user, now, row["id"]))
+    return _item(store, row), row["correction_id"]
+
+
+def done_record(store: Store, item_id: int) -> int | None:
+    """The record an item was saved as, or None while it is not done."""
+    rows = store.query("SELECT correction_id FROM session_items WHERE id = ? AND done IS NOT NULL",
+                       (int(item_id),))
+    return rows[0]["correction_id"] if rows else None

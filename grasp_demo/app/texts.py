@@ -8,10 +8,19 @@ from ..spec import MEANINGS, STRATEGIES
 
 INTRO = """
 # GraspWorld: which grasp would a soft hand use?
-Upload 1 to 12 views of **one object on a table** (or load an example), press **Predict**, and read
-what the model proposes and why. Annotators correct the answer and save it; the corrections can
-retrain the model from inside the app.
+Views of **one object on a table** in, a grasp strategy out, with why. Annotators correct the
+answers, and the corrections retrain the model here.
 """
+
+TABS = ("predict", "queue", "corrections", "retrain")  # tab ids, as ?tab= in the address
+TAB_LABELS = ("Predict", "Work queue", "Corrections", "Retraining and versions")
+STRATEGY_KEYS = {name: str(k) for k, name in enumerate(STRATEGIES, start=1)}  # Alt+1 .. Alt+7
+# the corrections table's headers, in the words of the page (corrections.COLUMNS' keys)
+TABLE_HEADERS = {"id": "id", "created": "saved", "annotator": "annotator",
+                 "model_version": "model", "predicted": "predicted", "corrected": "corrected",
+                 "strategy": "strategy", "accepted_prediction": "accepted as is",
+                 "review": "review", "reviewer": "reviewer", "note": "note", "views": "views",
+                 "predicted_prob": "p (predicted)"}
 
 
 def _strategies() -> str:
@@ -33,13 +42,16 @@ statistics alone: where the model beats it, it is using the images.
 layer before its image network; these images show that layer's output as RGB (scaled together over
 all views, so colours compare across views).
 
-**Saliency.** Each view with a heat map (Grad-CAM through the view pooling): bright regions moved
-the model's answer most. Choose a single step under *Explain* (or click its row in the sequence table) to see what
-mattered for that token.
-Views are combined by taking, for every feature, the strongest view; the bar plot shows each
-view's share of the pooled features. A view with no heat and a small share barely counted.
+**Saliency.** Each view with a heat map (Grad-CAM through the view pooling), on one colour scale
+for all views (the strip under the maps): bright regions moved the model's answer most. Choose a
+single step under *Explain* (or click its row in the sequence table) to see what mattered for it.
 The model also reads the mirror image of every view (a mirrored scene has the same grasp) and
-averages the two readings, so the maps and shares cover both.
+averages the two readings, so the maps cover both.
+
+**View effects.** How much the log-probability of the chosen step (or of the whole sequence)
+drops when one view is left out and the model reads the others. Positive: the view supported it;
+negative: it argued against it; near zero: the other views say the same, which is common, since
+views are combined by taking, for every feature, the strongest view.
 
 **Model version** says which model answered (version 1 is the shipped model) and how long it took.
 
@@ -51,17 +63,24 @@ averages the two readings, so the maps and shares cover both.
 | --- | --- |
 {_tokens()}
 
-**Keyboard:** Alt+A accept the prediction · Alt+S save · Alt+N next item of the work queue ·
-Alt+P predict.
+**Keyboard:** Alt+P predict · Alt+A accept the prediction · Alt+1 to Alt+7 set a whole
+strategy ({', '.join(f"{k} {n}" for n, k in zip(STRATEGIES, range(1, 8)))}) · Alt+S save ·
+Alt+N next item of the work queue · Alt+K skip it · Alt+B back to the previous one.
 """
 
 SHORTCUTS = """
 <script>
 (() => {
-  const keys = {"a": "accept-btn", "s": "save-btn", "n": "next-btn", "p": "predict-btn"};
+  const keys = {"a": "accept-btn", "s": "save-btn", "n": "next-btn", "p": "predict-btn",
+                "k": "skip-btn", "b": "back-btn"};
+  const strategies = %s;
+  strategies.forEach((name, k) => { keys[String(k + 1)] = "strategy-" + name; });
   document.addEventListener("keydown", (ev) => {
     if (!ev.altKey || ev.ctrlKey || ev.metaKey) return;
-    const id = keys[ev.key.toLowerCase()];
+    // ev.code, not ev.key: Alt+digit types other characters on some keyboard layouts
+    const key = ev.code.startsWith("Digit") ? ev.code.slice(5) :
+                ev.code.startsWith("Key") ? ev.code.slice(3).toLowerCase() : ev.key.toLowerCase();
+    const id = keys[key];
     if (!id) return;
     const root = document.querySelector("gradio-app")?.shadowRoot || document;
     const btn = root.getElementById(id) || document.getElementById(id);
@@ -72,28 +91,73 @@ SHORTCUTS = """
     if (btn.disabled) return;
     btn.click();
   });
+  // the open tab is kept in the address (?tab=queue), so a link or a reload opens it again
+  document.addEventListener("click", (ev) => {
+    const tab = ev.target.closest?.("#tabs [role=tab]");
+    if (!tab) return;
+    const ids = %s, labels = %s;
+    const i = labels.indexOf(tab.textContent.trim());
+    if (i < 0) return;
+    const url = new URL(window.location.href);
+    url.searchParams.set("tab", ids[i]);
+    window.history.replaceState(null, "", url);
+  });
 })();
 </script>
-"""
+""" % (json.dumps(list(STRATEGIES)), json.dumps(list(TABS)), json.dumps(list(TAB_LABELS)))
 
 CSS = """
-#steps, #alternatives { font-size: 0.95em; }
 .gradio-container { max-width: 1400px !important; }
-#saliency img, #pseudo img, #input-gallery img { image-rendering: pixelated; }
+#steps, #alternatives { font-size: 0.95em; }
+#saliency img, #pseudo img, #input-gallery img, #record-views img { image-rendering: pixelated; }
+#intro h1 { margin-bottom: 0.2em; }
+#intro p, .small-note p { margin: 0; }
+.small-note { font-size: 0.92em; opacity: 0.85; }
+/* an error is written inline where the action was; never a pill over the controls */
+[data-testid="status-tracker"]:has(> .error) { display: none !important; }
+#headline .answer { padding: 10px 14px; border-radius: 8px; border: 1px solid
+  var(--border-color-primary); background: var(--block-background-fill); }
+#headline .answer-line { font-size: 1.35em; line-height: 1.35; }
+#headline .answer-name { font-weight: 700; }
+#headline .answer-prob { font-weight: 700; margin-left: 0.4em; }
+#headline .answer-meta { margin-top: 2px; opacity: 0.85; overflow-wrap: anywhere; }
+#headline .badge { display: inline-block; font-size: 0.7em; padding: 1px 8px; border-radius: 99px;
+  vertical-align: middle; margin-left: 0.4em; font-weight: 600; }
+#headline .badge-low { background: #fde68a; color: #713f12; }
+#headline .answer-warn, #headline .answer-error { margin-top: 6px; padding: 6px 10px;
+  border-radius: 6px; background: #fee2e2; color: #7f1d1d; }
+#headline .answer-error { border-color: #f87171; }
+#headline .answer-notes { margin-top: 6px; padding: 6px 10px; border-radius: 6px;
+  background: #fef3c7; color: #713f12; }
+#headline .answer-notes ul { margin: 2px 0 0 1.2em; }
+#corrected-hint .hint { font-size: 0.92em; padding: 2px 12px; }
+#corrected-hint .hint-warn { color: #9a3412; font-weight: 600; }
+#strategy-btns button { font-size: 0.85em; padding: 2px 6px; }
+#corrections table th { white-space: nowrap; }
+#retrain-bar .bar { height: 14px; border-radius: 7px; background: var(--neutral-200);
+  overflow: hidden; }
+#retrain-bar .bar > div { height: 100%; background: var(--color-accent); }
+/* narrow screens: once there is an answer it comes first, the inputs after it */
+@media (max-width: 720px) {
+  #page > #header { order: -3; }
+  #page:has(#headline .has-answer) > #workspace { order: -2; }
+  #workspace-row > #answer-col { order: -1; }
+  #steps table, #alternatives table { font-size: 0.85em; }
+}
 """
 
 VIEWS_CHANGED = ("The views changed: press **Predict** for their answer (Accept and Save wait "
                  "for it).")
 
 
-def clear_answer_js(step_headers: list[str], alt_headers: list[str]) -> str:
+def clear_answer_js(step_headers: list[str], alt_headers: list[str], empty_headline: str) -> str:
     """A browser-only event (no server round trip, so it runs the moment the views change):
     clears the answer and disables Accept and Save. Its outputs, in order: predicted, corrected,
     prediction id, model version, info, raw result, steps, alternatives, baseline, pseudo-colour,
-    saliency, share, Accept, Save (``wiring.answer_outputs``)."""
+    saliency, share, headline, Accept, Save (``wiring.answer_outputs``)."""
     table = "h => ({__type__: 'update', value: {headers: h, data: []}})"
     return ("() => { const off = {__type__: 'update', interactive: false}; "
             f"const table = {table}; "
             f"return ['', '', '', null, {json.dumps(VIEWS_CHANGED)}, null, "
             f"table({json.dumps(step_headers)}), table({json.dumps(alt_headers)}), '', "
-            "null, null, null, off, off]; }")
+            f"null, null, null, {json.dumps(empty_headline)}, off, off]; }}")

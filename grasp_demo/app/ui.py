@@ -2,6 +2,11 @@
 
 Handlers live in ``handlers.py`` and ``admin.py``; here they are only mapped onto components.
 Per-user state (the queue item being worked on) is a ``gr.State``; nothing per-user is global.
+
+Layout: who is working (top right), then tabs for the ways in (Predict: upload or an example;
+Work queue; Corrections; Retraining), then the workspace that Predict and the queue share: the
+views on the left, on the right the answer's headline, the editor with Accept / Save, the steps
+and the explanations, so that item, answer and editor fit one laptop screen.
 """
 
 from __future__ import annotations
@@ -16,153 +21,223 @@ from ..spec import PRIMITIVES, STRATEGIES
 from . import admin as A
 from . import corrections as C
 from . import handlers as H
+from .answer import headline
 from .context import EXAMPLES_DIR, AppContext, User
 from .images import MAX_FILE_BYTES
-from .texts import CSS, HOW_TO_READ, INTRO, SHORTCUTS
+from .texts import CSS, HOW_TO_READ, INTRO, SHORTCUTS, STRATEGY_KEYS, TABLE_HEADERS, TABS
 
 
-def _demo_panel(ctx: AppContext) -> SimpleNamespace:
-    """Inputs and the model's outputs."""
-    w = SimpleNamespace()
-    with gr.Row(equal_height=False):
-        with gr.Column(scale=1, min_width=300):
+def _header(w: SimpleNamespace) -> None:
+    with gr.Row(equal_height=False, elem_id="header"):
+        with gr.Column(scale=4, min_width=300):
+            gr.Markdown(INTRO, elem_id="intro")
+            with gr.Accordion("How to read this", open=False, elem_id="how-to-read"):
+                gr.Markdown(HOW_TO_READ)
+        with gr.Column(scale=1, min_width=220, elem_id="who-col"):
             w.annotator = gr.Textbox(label="Annotator (your name)", elem_id="annotator",
                                      placeholder="fill in before saving", max_lines=1)
+            w.who = gr.Markdown(elem_id="who", visible=False)
+            w.logout = gr.Button("Log out", link="/logout", size="sm", elem_id="logout-btn",
+                                 visible=False)
+
+
+def _inputs_panel(ctx: AppContext, w: SimpleNamespace) -> None:
+    """The Predict tab: views from a file or an example, decoding options, Predict."""
+    with gr.Row(equal_height=False):
+        with gr.Column(scale=3, min_width=260):
             w.views = gr.File(label="Views (1 to 12 images, in ring order)", elem_id="views",
-                              file_count="multiple", type="filepath")
-            gr.Markdown("Or one click on an example set (one scene per strategy):")
-            with gr.Row():
+                              file_count="multiple", type="filepath", height=150)
+        with gr.Column(scale=2, min_width=260):
+            gr.Markdown("Or one click on an example set (one scene per strategy):",
+                        elem_classes=["small-note"])
+            with gr.Row(elem_id="examples"):
                 w.example_btns = {name: gr.Button(name, elem_id=f"example-{name}", size="sm",
                                                   min_width=60)
                                   for name in H.examples(ctx)}
             w.example = gr.Textbox(visible=False, elem_id="example-name")  # the API's set name
-            with gr.Row():
-                w.beam = gr.Slider(1, 8, value=3, step=1, label="Beam width", elem_id="beam")
-                w.n_best = gr.Slider(1, 5, value=3, step=1, label="Alternatives shown",
-                                     elem_id="n-best")
-            w.predict_btn = gr.Button("Predict", variant="primary", elem_id="predict-btn")
-            w.gallery = gr.Gallery(label="Uploaded views (upload order)", elem_id="input-gallery",
-                                   columns=4, height="auto", format="png", interactive=False)
-        with gr.Column(scale=2, min_width=320):
-            w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info", label="Answered by")
+            with gr.Accordion("Decoding options", open=False, elem_id="decoding"):
+                with gr.Row():
+                    w.beam = gr.Slider(1, 8, value=3, step=1, label="Beam width",
+                                       elem_id="beam")
+                    w.n_best = gr.Slider(1, 5, value=3, step=1, label="Alternatives shown",
+                                         elem_id="n-best")
+            w.predict_btn = gr.Button("Predict (Alt+P)", variant="primary",
+                                      elem_id="predict-btn")
+
+
+def _queue_panel(ctx: AppContext, w: SimpleNamespace) -> None:
+    """The Work queue tab: a session, Next / Skip / Back, the progress line, the admin import."""
+    with gr.Row(equal_height=True, elem_id="queue-bar"):
+        w.session = gr.Dropdown(A.session_choices(ctx), label="Correction session",
+                                elem_id="session", value=None, scale=3, min_width=220,
+                                show_label=False, container=False)
+        w.next_btn = gr.Button("Next item (Alt+N)", elem_id="next-btn", variant="primary",
+                               scale=1, min_width=120, size="md")
+        w.skip_btn = gr.Button("Skip (Alt+K)", elem_id="skip-btn", scale=1, min_width=100,
+                               size="md")
+        w.back_btn = gr.Button("Back (Alt+B)", elem_id="back-btn", scale=1, min_width=100,
+                               size="md")
+    w.progress = gr.Textbox(label="Progress", elem_id="progress", interactive=False,
+                            max_lines=2, show_label=False, container=False,
+                            placeholder="Choose a session, then press Next item")
+    w.queue_api = gr.Button(visible=False)  # the API's next_item / skip_item / back_item
+    w.item = gr.State(None)     # the claimed item whose views are shown, until it is saved
+    w.trail = gr.State(None)    # this tab's queue history: items shown, skipped (admin.Trail)
+    with gr.Accordion("Admin: import a dataset folder as a session", open=False,
+                      elem_id="import-panel") as w.import_panel:
+        with gr.Row():
+            w.folder = gr.Textbox(label="Folder on the server", elem_id="import-folder")
+            w.session_name = gr.Textbox(label="Session name", elem_id="import-name")
+            w.import_btn = gr.Button("Import", elem_id="import-btn")
+
+
+def _editor(w: SimpleNamespace) -> None:
+    """Correct the answer: the sequence, whole strategies (Alt+1..7), one-step edits, Save."""
+    with gr.Column(elem_id="editor", variant="panel"):
+        with gr.Row(equal_height=True):
+            w.predicted = gr.Textbox(label="Predicted", elem_id="predicted", interactive=False,
+                                     scale=2, max_lines=1)
+            w.corrected = gr.Textbox(label="Corrected sequence", elem_id="corrected",
+                                     interactive=False, scale=3, max_lines=1)
+        w.hint = gr.HTML(elem_id="corrected-hint")
+        with gr.Row(elem_id="strategy-btns"):
+            w.strategy_btns = {name: gr.Button(f"{name} (Alt+{key})", size="sm", min_width=70,
+                                               elem_id=f"strategy-{name}")
+                               for name, key in STRATEGY_KEYS.items()}
+        with gr.Row(equal_height=True):
+            # Accept and Save are armed only while the answer shown is for the views shown
+            w.accept_btn = gr.Button("Accept prediction (Alt+A)", elem_id="accept-btn",
+                                     interactive=False, min_width=120, size="md")
+            w.save_btn = gr.Button("Save (Alt+S)", variant="primary", elem_id="save-btn",
+                                   interactive=False, min_width=100, size="md")
+            w.undo_btn = gr.Button("Undo my last save", elem_id="undo-btn", min_width=100,
+                                   size="md")
+        with gr.Row(equal_height=True):
+            w.op = gr.Dropdown(list(H.EDIT_OPS), value="replace", label="Edit",
+                               elem_id="edit-op", min_width=110)
+            w.step = gr.Number(value=1, precision=0, label="Step", elem_id="edit-step",
+                               minimum=1, min_width=70)
+            w.token = gr.Dropdown(list(PRIMITIVES), value=PRIMITIVES[0], label="Token",
+                                  elem_id="edit-token", min_width=130)
+            w.edit_btn = gr.Button("Apply edit", elem_id="edit-btn", min_width=90, size="md")
+        w.note = gr.Textbox(label="Note (optional)", elem_id="note", max_lines=3, lines=1)
+    w.status = gr.Textbox(label="Status", elem_id="status", interactive=False, max_lines=3)
+    # kept for the events, out of sight: the headline shows the version, the status the record
+    w.version = gr.Number(label="Model version", elem_id="model-version", interactive=False,
+                          precision=0, visible=False)
+    w.last_id = gr.Number(label="Last saved record", elem_id="last-id", interactive=False,
+                          precision=0, visible=False)
+    # the server's id of the answer shown: a save names it, so it is bound to the views predicted on
+    w.prediction_id = gr.Textbox(label="Prediction id", elem_id="prediction-id", visible=False)
+    w.strategy = gr.Dropdown(list(STRATEGIES), value=None, label="Whole strategy",
+                             elem_id="strategy", visible=False)  # the API's /use_strategy
+
+
+def _explanations(w: SimpleNamespace) -> None:
+    w.explain_token = gr.Dropdown([H.WHOLE], value=H.WHOLE, elem_id="explain-token",
+                                  label="Explain (or click a step)", interactive=True)
+    with gr.Tabs(elem_id="explain-tabs"):
+        with gr.Tab("Saliency", id="saliency"):
+            w.saliency = gr.Image(label=f"{H.SALIENCY} (for the step chosen under Explain)",
+                                  elem_id="saliency", format="png", interactive=False,
+                                  buttons=["download", "fullscreen"],
+                                  alt_text="Each view with a heat map of what moved the answer")
+        with gr.Tab("View effects", id="effects"):
+            w.share = gr.BarPlot(x="view", y="drop in log p", color="effect",
+                                 color_map={"supported it": "#4c72b0",
+                                            "argued against it": "#dd8452"},
+                                 title="Drop in log p when each view is left out",
+                                 y_title="drop in log p (nats)", x_title="view left out",
+                                 elem_id="share", label="View effects", height=260,
+                                 caption="Positive: the view supported the step; near zero: "
+                                         "the other views say the same.")
+        with gr.Tab("Pseudo-colored views", id="pseudo"):
+            w.pseudo = gr.Image(label="Learned gray → RGB layer output", elem_id="pseudo",
+                                format="png", interactive=False,
+                                buttons=["download", "fullscreen"],
+                                alt_text="Each view as the model's learned colouring sees it")
+
+
+def _workspace(w: SimpleNamespace) -> None:
+    """What Predict and the queue share: the views, the answer, the editor, the explanations."""
+    with gr.Row(equal_height=False, elem_id="workspace-row"):
+        with gr.Column(scale=2, min_width=260, elem_id="item-col"):
+            w.gallery = gr.Gallery(label="Views (upload order)", elem_id="input-gallery",
+                                   columns=3, height="auto", format="png", interactive=False,
+                                   object_fit="contain")
+        with gr.Column(scale=3, min_width=320, elem_id="answer-col"):
+            w.headline = gr.HTML(headline(None, H.LOW_CONFIDENCE), elem_id="headline")
+            _editor(w)
+            w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info",
+                                 elem_classes=["small-note"])
             w.steps = gr.Dataframe(headers=H.STEP_COLUMNS, label="Generated sequence",
                                    elem_id="steps", interactive=False, wrap=True,
                                    column_widths=["9%", "21%", "52%", "18%"])
             w.alternatives = gr.Dataframe(headers=H.ALT_COLUMNS, label="Top alternatives",
-                                          elem_id="alternatives", interactive=False,
+                                          elem_id="alternatives", interactive=False, wrap=True,
                                           column_widths=["9%", "16%", "57%", "18%"])
             w.markov = gr.Markdown(elem_id="markov", label="Baseline")
-            with gr.Tab("Saliency"):
-                w.explain_token = gr.Dropdown([H.WHOLE], value=H.WHOLE, elem_id="explain-token",
-                                              label="Explain", interactive=True)
-                w.saliency = gr.Image(label=f"{H.SALIENCY} (for the step chosen under Explain)",
-                                      elem_id="saliency", format="png", height=300,
-                                      interactive=False, buttons=["download", "fullscreen"])
-                w.share = gr.Image(label="View shares", elem_id="share", format="png",
-                                   interactive=False, buttons=["download"])
-            with gr.Tab("Pseudo-colored views"):
-                w.pseudo = gr.Image(label="Learned gray → RGB layer output", elem_id="pseudo",
-                                    format="png", interactive=False, height=300,
-                                    buttons=["download", "fullscreen"])
+            _explanations(w)
             with gr.Accordion("Raw result (JSON)", open=False):
                 w.result = gr.JSON(elem_id="result", label="Result")
-    return w
 
 
-def _correct_panel() -> SimpleNamespace:
-    w = SimpleNamespace()
-    gr.Markdown("## Correct the answer")
-    with gr.Row():
-        w.predicted = gr.Textbox(label="Predicted", elem_id="predicted", interactive=False)
-        w.version = gr.Number(label="Model version", elem_id="model-version", interactive=False,
-                              precision=0)
-        w.corrected = gr.Textbox(label="Corrected sequence", elem_id="corrected",
-                                 interactive=False, scale=2)
-    # the server's id of the answer shown: a save names it, so it is bound to the views predicted on
-    w.prediction_id = gr.Textbox(label="Prediction id", elem_id="prediction-id", visible=False)
-    with gr.Row():
-        w.op = gr.Dropdown(list(H.EDIT_OPS), value="replace", label="Edit", elem_id="edit-op")
-        w.step = gr.Number(value=1, precision=0, label="Step", elem_id="edit-step", minimum=1)
-        w.token = gr.Dropdown(list(PRIMITIVES), value=PRIMITIVES[0], label="Token",
-                              elem_id="edit-token")
-        w.edit_btn = gr.Button("Apply edit", elem_id="edit-btn")
-    with gr.Row():
-        w.strategy = gr.Dropdown(list(STRATEGIES), value=None, label="Whole strategy",
-                                 elem_id="strategy")
-        w.strategy_btn = gr.Button("Use strategy", elem_id="strategy-btn")
-        # Accept and Save are armed only while the answer shown is for the views shown
-        w.accept_btn = gr.Button("Accept prediction (Alt+A)", elem_id="accept-btn",
-                                 interactive=False)
-    w.note = gr.Textbox(label="Note (optional)", elem_id="note", max_lines=3)
-    with gr.Row():
-        w.save_btn = gr.Button("Save (Alt+S)", variant="primary", elem_id="save-btn",
-                               interactive=False)
-        w.undo_btn = gr.Button("Undo my last save", elem_id="undo-btn")
-    w.status = gr.Textbox(label="Status", elem_id="status", interactive=False)
-    w.last_id = gr.Number(label="Last saved record", elem_id="last-id", interactive=False,
-                          precision=0)
-    return w
-
-
-def _table_panel() -> SimpleNamespace:
-    w = SimpleNamespace()
-    with gr.Row():
+def _table_panel(w: SimpleNamespace) -> None:
+    with gr.Row(equal_height=True):
         w.f_annotator = gr.Textbox(label="Annotator", elem_id="f-annotator", max_lines=1)
         w.f_version = gr.Textbox(label="Model version", elem_id="f-version", max_lines=1)
         w.f_strategy = gr.Dropdown(["", *STRATEGIES, "other"], value="", label="Strategy",
                                    elem_id="f-strategy")
         w.f_review = gr.Dropdown(["", *C.REVIEWS], value="", label="Review", elem_id="f-review")
         w.list_btn = gr.Button("Refresh", elem_id="list-btn")
-    w.table = gr.Dataframe(headers=C.COLUMNS, label="Saved corrections", elem_id="corrections",
-                           interactive=False, wrap=True)
-    with gr.Row():
-        w.record = gr.Number(label="Record id", precision=0, elem_id="record-id")
-        w.delete_btn = gr.Button("Delete record", elem_id="delete-btn", variant="stop")
-        w.accept_rec = gr.Button("Review: accept", elem_id="review-accept-btn")
-        w.reject_rec = gr.Button("Review: reject", elem_id="review-reject-btn")
-    with gr.Row():
+    w.table = gr.Dataframe(headers=[TABLE_HEADERS[c] for c in C.COLUMNS],
+                           label="Saved corrections (click a row to pick it)",
+                           elem_id="corrections", interactive=False, wrap=True,
+                           max_height=420, pinned_columns=1)
+    with gr.Row(equal_height=False):
+        with gr.Column(scale=2, min_width=260):
+            with gr.Row(equal_height=True):
+                w.record = gr.Number(label="Record id", precision=0, elem_id="record-id",
+                                     min_width=90)
+                w.delete_btn = gr.Button("Delete record", elem_id="delete-btn", variant="stop")
+                w.accept_rec = gr.Button("Review: accept", elem_id="review-accept-btn")
+                w.reject_rec = gr.Button("Review: reject", elem_id="review-reject-btn")
+            w.table_msg = gr.Textbox(label="Corrections", elem_id="table-status",
+                                     interactive=False, max_lines=3)
+        with gr.Column(scale=1, min_width=200):
+            w.record_views = gr.Gallery(label="The record's views", elem_id="record-views",
+                                        columns=4, height=160, format="png",
+                                        interactive=False, object_fit="contain")
+    with gr.Row(equal_height=True):
         w.export_name = gr.Textbox(label="Export name", value="corrections",
                                    elem_id="export-name", max_lines=1)
         w.export_btn = gr.Button("Export filtered (dataset + CSV)", elem_id="export-btn")
     w.export_files = gr.File(label="Export", elem_id="export-files", file_count="multiple",
-                             interactive=False)
-    return w
+                             interactive=False, height=120)
 
 
-def _queue_panel(ctx: AppContext) -> SimpleNamespace:
-    w = SimpleNamespace()
-    with gr.Row():
-        w.session = gr.Dropdown(A.session_choices(ctx), label="Correction session",
-                                elem_id="session", value=None, scale=2)
-        w.next_btn = gr.Button("Next item (Alt+N)", elem_id="next-btn", variant="primary")
-    w.progress = gr.Textbox(label="Progress", elem_id="progress", interactive=False)
-    w.item = gr.State(None)
-    with gr.Accordion("Admin: import a dataset folder as a session", open=False):
-        with gr.Row():
-            w.folder = gr.Textbox(label="Folder on the server", elem_id="import-folder")
-            w.session_name = gr.Textbox(label="Session name", elem_id="import-name")
-            w.import_btn = gr.Button("Import", elem_id="import-btn")
-    return w
-
-
-def _retrain_panel() -> SimpleNamespace:
+def _retrain_panel(w: SimpleNamespace) -> None:
     from ..training.fine_tune import FineTuneOptions
-    tune, w = FineTuneOptions(), SimpleNamespace()  # the form starts at the recipe's defaults
-    with gr.Row():
-        w.epochs = gr.Number(value=tune.epochs, precision=0, minimum=1, label="Epochs",
-                             elem_id="rt-epochs")
-        w.n_generated = gr.Number(value=tune.n_replay, precision=0, minimum=0,
-                                  label="Generated scenes mixed in", elem_id="rt-generated")
-        w.lr = gr.Number(value=tune.lr, label="Learning rate", elem_id="rt-lr")
-        w.accepted_only = gr.Checkbox(label="Only reviewer-accepted corrections",
-                                      elem_id="rt-accepted")
-        w.again = gr.Checkbox(label="Run again anyway (same as a finished job)",
-                              elem_id="rt-again")
-    with gr.Row():
-        w.retrain_btn = gr.Button("Start retraining (admin)", elem_id="retrain-btn",
-                                  variant="primary")
-        w.cancel_btn = gr.Button("Cancel", elem_id="cancel-btn")
+    tune = FineTuneOptions()  # the form starts at the recipe's defaults
+    with gr.Group(elem_id="retrain-form") as w.retrain_form:
+        with gr.Row():
+            w.epochs = gr.Number(value=tune.epochs, precision=0, minimum=1, label="Epochs",
+                                 elem_id="rt-epochs")
+            w.n_generated = gr.Number(value=tune.n_replay, precision=0, minimum=0,
+                                      label="Generated scenes mixed in", elem_id="rt-generated")
+            w.lr = gr.Number(value=tune.lr, label="Learning rate", elem_id="rt-lr")
+            w.accepted_only = gr.Checkbox(label="Only reviewer-accepted corrections",
+                                          elem_id="rt-accepted")
+            w.again = gr.Checkbox(label="Run again anyway (same as a finished job)",
+                                  elem_id="rt-again")
+        with gr.Row():
+            w.retrain_btn = gr.Button("Start retraining (admin)", elem_id="retrain-btn",
+                                      variant="primary")
+            w.cancel_btn = gr.Button("Cancel", elem_id="cancel-btn")
+    w.retrain_bar = gr.HTML(elem_id="retrain-bar")
     w.retrain_line = gr.Textbox(label="Retraining", elem_id="retrain-status", interactive=False)
+    w.loss_plot = gr.LinePlot(x="step", y="loss", title="Training loss", elem_id="loss-plot",
+                              height=220, label="Training loss", visible=False)
     w.comparison = gr.Dataframe(headers=A.COMPARISON_COLUMNS, label="Old vs new model, scene by "
                                 "scene (exact sign test)", elem_id="comparison",
                                 interactive=False)
@@ -170,8 +245,8 @@ def _retrain_panel() -> SimpleNamespace:
         w.job = gr.JSON(elem_id="job-json", label="Job")
     w.timer = gr.Timer(1.0, active=False)  # polls retrain_status while a job runs
     w.versions = gr.Dataframe(headers=A.VERSION_COLUMNS, label="Model versions",
-                              elem_id="versions", interactive=False)
-    with gr.Row():
+                              elem_id="versions", interactive=False, wrap=True)
+    with gr.Row(equal_height=True) as w.version_form:
         w.version_no = gr.Number(label="Version", precision=0, elem_id="version-number")
         w.promote_btn = gr.Button("Promote (admin)", elem_id="promote-btn")
         w.promote_anyway = gr.Checkbox(label="Promote anyway (significantly worse)",
@@ -179,7 +254,6 @@ def _retrain_panel() -> SimpleNamespace:
         w.rollback_btn = gr.Button("Roll back (admin)", elem_id="rollback-btn")
         w.versions_btn = gr.Button("Refresh versions", elem_id="versions-btn")
     w.version_msg = gr.Textbox(label="Versions", elem_id="version-status", interactive=False)
-    return w
 
 
 def build_demo(data_dir: str | os.PathLike = "data", *,
@@ -189,19 +263,24 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
     """The whole app. ``demo.grasp_ctx`` holds its context, ``launch_kwargs(demo)`` its options."""
     from .wiring import wire
     ctx = AppContext.create(data_dir, weights, users, examples_dir)
+    w = SimpleNamespace()
     with gr.Blocks(title="GraspWorld: grasp strategies") as demo:
-        gr.Markdown(INTRO, elem_id="intro")
-        with gr.Accordion("How to read this", open=False, elem_id="how-to-read"):
-            gr.Markdown(HOW_TO_READ)
-        d = _demo_panel(ctx)
-        c = _correct_panel()
-        with gr.Tab("Corrections"):
-            t = _table_panel()
-        with gr.Tab("Work queue"):
-            q = _queue_panel(ctx)
-        with gr.Tab("Retraining and versions"):
-            r = _retrain_panel()
-        wire(ctx, demo, SimpleNamespace(**vars(d), **vars(c), **vars(t), **vars(q), **vars(r)))
+        with gr.Column(elem_id="page"):
+            _header(w)
+            with gr.Tabs(elem_id="tabs", selected=TABS[0]) as w.tabs:
+                # the first two keep their contents in the page while hidden: the views and
+                # the session travel with the work in the workspace below
+                with gr.Tab("Predict", id=TABS[0], render_children=True) as w.tab_predict:
+                    _inputs_panel(ctx, w)
+                with gr.Tab("Work queue", id=TABS[1], render_children=True) as w.tab_queue:
+                    _queue_panel(ctx, w)
+                with gr.Tab("Corrections", id=TABS[2]) as w.tab_table:
+                    _table_panel(w)
+                with gr.Tab("Retraining and versions", id=TABS[3]) as w.tab_retrain:
+                    _retrain_panel(w)
+            with gr.Column(elem_id="workspace") as w.workspace:
+                _workspace(w)
+        wire(ctx, demo, w)
     demo.grasp_ctx = ctx
     return demo
 

@@ -1,21 +1,33 @@
-"""Events of the page: each handler mapped onto components, each event with an ``api_name``."""
+"""Events of the page: each handler mapped onto components, each event with an ``api_name``.
+
+Every action that can fail writes its message inline (``inline.catching`` + ``.failure``): the
+headline for Predict, Status for saves, Progress for the queue, the tab's own line elsewhere.
+"""
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import gradio as gr
 
 from . import admin as A
 from . import handlers as H
+from .answer import failed, headline, sequence_hint, waiting
 from .context import AppContext
-from .texts import VIEWS_CHANGED, clear_answer_js
+from .inline import Errors, catching
+from .texts import TABS, VIEWS_CHANGED, clear_answer_js
+
+PRIVATE = dict(api_visibility="private")
+UNDOC = dict(api_visibility="undocumented")
+EMPTY = headline(None, H.LOW_CONFIDENCE)
 
 
 def answer_outputs(w: SimpleNamespace) -> list:
     """What a change of views clears, in ``texts.clear_answer_js``'s order."""
     return [w.predicted, w.corrected, w.prediction_id, w.version, w.info, w.result, w.steps,
-            w.alternatives, w.markov, w.pseudo, w.saliency, w.share, w.accept_btn, w.save_btn]
+            w.alternatives, w.markov, w.pseudo, w.saliency, w.share, w.headline, w.accept_btn,
+            w.save_btn]
 
 
 def cleared_answer() -> tuple:
@@ -24,93 +36,142 @@ def cleared_answer() -> tuple:
     return ("", "", "", None, VIEWS_CHANGED, None,
             gr.update(value={"headers": H.STEP_COLUMNS, "data": []}),
             gr.update(value={"headers": H.ALT_COLUMNS, "data": []}), "", None, None, None,
-            off, off)
+            waiting(), off, off)
+
+
+def _says(prefix: str):
+    return lambda message: f"{prefix}: {message}"
+
+
+class Page:
+    """One page's wiring: the context, its components, and the inline-error store."""
+
+    def __init__(self, ctx: AppContext, w: SimpleNamespace) -> None:
+        self.ctx, self.w, self.errors = ctx, w, Errors()
+
+    def on(self, listener, fn, inputs, outputs, *, event: str, shown_in, fmt, **kw):
+        """``listener(fn, ...)`` with its errors written into ``shown_in`` (formatted by
+        ``fmt``) until the next action; returns the event for chaining."""
+        ev = listener(catching(self.errors, event, fn), inputs, outputs, **kw)
+        ev.failure(self.errors.shown(event, fmt), None, shown_in, queue=False, **PRIVATE)
+        return ev
 
 
 def _guard(ctx: AppContext, w: SimpleNamespace):
     """Accept and Save are disabled the moment the views change (in the browser, no round
     trip) and armed again only once an answer made on the views now shown is in."""
-    clear_js = clear_answer_js(H.STEP_COLUMNS, H.ALT_COLUMNS)
+    clear_js = clear_answer_js(H.STEP_COLUMNS, H.ALT_COLUMNS, waiting())
     cleared = answer_outputs(w)
 
     def clear_on(event_listener) -> None:
         event_listener(None, None, cleared, js=clear_js, queue=False)
 
     def arm(files, prediction_id):
+        if not prediction_id:  # no answer came (an empty queue, no deep link): nothing to arm
+            return tuple(gr.skip() for _ in cleared)
         if H.bound(ctx, files, prediction_id):
             on = gr.update(interactive=True)
             return (*(gr.skip() for _ in cleared[:-2]), on, on)
         return cleared_answer()  # the views changed while the model answered
 
     def arm_after(event):
-        return event.success(arm, [w.views, w.prediction_id], cleared, queue=False,
-                             api_visibility="private")
+        return event.success(arm, [w.views, w.prediction_id], cleared, queue=False, **PRIVATE)
     return clear_on, arm_after
 
 
-def _wire_demo(ctx: AppContext, w: SimpleNamespace):
+def _effects_plot(o: dict):
+    """The view-effects bar plot, titled for the step it explains, views in upload order."""
+    order = list(o["share"]["view"])
+    return gr.BarPlot(value=o["share"], title=o["effects_label"], sort=order or None)
+
+
+def with_ood(o: dict) -> dict:
+    """The JSON result, with the unusual-input verdict wherever ``predict`` put it."""
+    result = dict(o["result"])
+    for key in ("unusual", "ood"):
+        if key in o and key not in result:
+            result[key] = o[key]
+    return result
+
+
+def _wire_demo(page: Page):
+    ctx, w = page.ctx, page.w
     clear_on, arm_after = _guard(ctx, w)
 
     def predict(files, beam, n_best):
         o = H.predict(ctx, files, beam, n_best)
-        return (o["result"], o["info"], o["steps"], o["alternatives"], o["markov"],
+        return (with_ood(o), o["info"], o["steps"], o["alternatives"], o["markov"],
                 o["predicted"], o["predicted"], o["version"],
                 gr.update(choices=o["choices"], value=H.WHOLE), o["prediction_id"])
 
     def visualize(files, predicted):
         o = H.visualize(ctx, files, predicted)
-        return o["pseudo"], o["saliency"], o["share"]
+        return o["pseudo"], o["saliency"], _effects_plot(o)
 
     def explain(files, predicted, choice):
         o = H.explain(ctx, files, predicted, choice)
-        return o["saliency"], o["share"]
+        return o["saliency"], _effects_plot(o)
 
     # prediction_id last: callers that read the first nine outputs keep working
     outs = [w.result, w.info, w.steps, w.alternatives, w.markov, w.predicted, w.corrected,
             w.version, w.explain_token, w.prediction_id]
     pictures = [w.pseudo, w.saliency, w.share]
+    to_headline = lambda message: failed("Predict", message)
 
     def queue_pictures(files, predicted, item):
-        if item is None:  # the queue is empty: nothing new to draw
+        if item in (None, "") or not predicted:  # the queue is empty: nothing new to draw
             return tuple(gr.skip() for _ in pictures)
         return visualize(files, predicted)
 
-    def answer_then_pictures(event, queue_item=None):
-        """Once an answer is in, its pictures are drawn (a second event: the answer shows first)
-        and Accept and Save are armed if it is for the views shown."""
-        arm_after(event)
+    def answer_then_pictures(event, queue_item=None, name: str = "prefill_pictures",
+                             arm: bool = True):
+        """Once an answer is in: its headline, Accept and Save armed if it is for the views
+        shown (``arm``: unless the event did both), and its pictures (a second event: the answer
+        shows first)."""
+        if arm:
+            event.success(lambda result: headline(result, H.LOW_CONFIDENCE), w.result,
+                          w.headline, queue=False, **PRIVATE)
+            arm_after(event)
         if queue_item is None:
-            return event.success(visualize, [w.views, w.predicted], pictures,
-                                 api_name="visualize", concurrency_limit=2)
+            return page.on(event.success, visualize, [w.views, w.predicted], pictures,
+                           event="visualize", shown_in=w.info,
+                           fmt=_says("Drawing the explanations failed"), api_name="visualize",
+                           concurrency_limit=2)
         return event.success(queue_pictures, [w.views, w.predicted, queue_item], pictures,
-                             api_name="prefill_pictures", api_visibility="undocumented",
-                             concurrency_limit=2)
+                             api_name=name, concurrency_limit=2, **UNDOC)
 
     w.views.change(H.preview, w.views, w.gallery, api_name="preview")
-    clear_on(w.views.change)  # upload, example, Next, or the views removed
-    clear_on(w.next_btn.click)  # at the press already, before the next item's views arrive
-    def load_example(name):
-        return H.example_files(ctx, name)
+    # what the user does to the views; views the server sets (an example, a queue item) come
+    # after a press that cleared already, or with their own answer
+    for listener in (w.views.upload, w.views.clear, w.views.delete):
+        clear_on(listener)
+    for btn in (w.next_btn, w.skip_btn, w.back_btn):
+        clear_on(btn.click)  # at the press already, before the next item's views arrive
 
-    w.example.change(load_example, w.example, w.views, api_name="load_example")
+    page.on(w.example.change, lambda name: H.example_files(ctx, name), w.example, w.views,
+            event="example", shown_in=w.headline, fmt=to_headline, api_name="load_example")
     for name, btn in w.example_btns.items():
         clear_on(btn.click)
         btn.click(lambda n=name: H.example_files(ctx, n), None, w.views,
-                  api_name=f"example_{name}", api_visibility="undocumented")
+                  api_name=f"example_{name}", **UNDOC)
     cleared = w.predict_btn.click(lambda: (None, None, None), None, pictures, queue=False,
-                                  api_visibility="private")
-    answer_then_pictures(cleared.then(predict, [w.views, w.beam, w.n_best], outs,
-                                      api_name="predict", concurrency_limit=2))
-    w.explain_token.input(explain, [w.views, w.predicted, w.explain_token],
-                          [w.saliency, w.share], api_name="explain", concurrency_limit=2)
+                                  **PRIVATE)
+    answer_then_pictures(page.on(cleared.then, predict, [w.views, w.beam, w.n_best], outs,
+                                 event="predict", shown_in=w.headline, fmt=to_headline,
+                                 api_name="predict", concurrency_limit=2))
+    page.on(w.explain_token.input, explain, [w.views, w.predicted, w.explain_token],
+            [w.saliency, w.share], event="explain", shown_in=w.info,
+            fmt=_says("Explaining failed"), api_name="explain", concurrency_limit=2)
 
     def explain_row(files, predicted, evt: gr.SelectData):
         choices = H.token_choices(H.parse_tokens(predicted))
         choice = choices[min(int(evt.index[0]) + 1, len(choices) - 1)]
         return (choice, *explain(files, predicted, choice))
 
-    w.steps.select(explain_row, [w.views, w.predicted], [w.explain_token, w.saliency, w.share],
-                   api_name="explain_row", api_visibility="undocumented", concurrency_limit=2)
+    page.on(w.steps.select, explain_row, [w.views, w.predicted],
+            [w.explain_token, w.saliency, w.share], event="explain", shown_in=w.info,
+            fmt=_says("Explaining failed"), api_name="explain_row", concurrency_limit=2,
+            **UNDOC)
     return predict, outs, answer_then_pictures
 
 
@@ -118,7 +179,17 @@ def _filters(w: SimpleNamespace) -> list:
     return [w.f_annotator, w.f_version, w.f_strategy, w.f_review]
 
 
-def _wire_correct(ctx: AppContext, w: SimpleNamespace) -> None:
+def _queue_line(ctx: AppContext, session_id, trail):
+    """Progress and the session list once a save is in (both unchanged for a non-queue save)."""
+    o = A.after_save(ctx, session_id, trail)
+    if o is None:
+        return gr.skip(), gr.skip()
+    return o["progress"], gr.update(choices=o["choices"], value=session_id)
+
+
+def _wire_correct(page: Page) -> None:
+    ctx, w = page.ctx, page.w
+
     def save(files, predicted, corrected, annotator, note, model_version, item,
              prediction_id=None, request: gr.Request = None):
         o = H.save_correction(ctx, request, files, predicted, corrected, annotator, note,
@@ -128,28 +199,43 @@ def _wire_correct(ctx: AppContext, w: SimpleNamespace) -> None:
     def listing(annotator, version, strategy, review):
         return H.list_corrections(ctx, annotator, version, strategy, review)
 
-    w.edit_btn.click(H.edit_sequence, [w.corrected, w.op, w.step, w.token], w.corrected,
-                     api_name="edit_step")
-    w.strategy_btn.click(H.set_strategy, w.strategy, w.corrected, api_name="use_strategy")
+    to_status = _says("Not done")
+    page.on(w.edit_btn.click, H.edit_sequence, [w.corrected, w.op, w.step, w.token],
+            w.corrected, event="edit", shown_in=w.status, fmt=to_status, api_name="edit_step")
+    page.on(w.strategy.input, H.set_strategy, w.strategy, w.corrected, event="strategy",
+            shown_in=w.status, fmt=to_status, api_name="use_strategy")
+    for name, btn in w.strategy_btns.items():  # in the browser: no round trip for a key press
+        btn.click(None, None, w.corrected, js=f"() => {json.dumps(H.set_strategy(name))}",
+                  queue=False)
+    w.corrected.change(sequence_hint, w.corrected, w.hint, queue=False, **PRIVATE)
+
     def accept(predicted):
         return " ".join(H.parse_tokens(predicted))
 
-    w.accept_btn.click(accept, w.predicted, w.corrected, api_name="accept")
-    w.save_btn.click(save, [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version,
-                            w.item, w.prediction_id], [w.status, w.last_id, w.item],
-                     api_name="save_correction",
-                     concurrency_limit=8).success(listing, _filters(w), w.table,
-                                                  api_name="refresh_after_save", api_visibility="undocumented")
+    page.on(w.accept_btn.click, accept, w.predicted, w.corrected, event="accept",
+            shown_in=w.status, fmt=to_status, api_name="accept")
+    saved = page.on(w.save_btn.click, save,
+                    [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version, w.item,
+                     w.prediction_id], [w.status, w.last_id, w.item], event="save",
+                    shown_in=w.status, fmt=_says("Not saved"), api_name="save_correction",
+                    concurrency_limit=8)
+    saved.success(listing, _filters(w), w.table, api_name="refresh_after_save", **UNDOC)
+    saved.success(lambda sid, trail: _queue_line(ctx, sid, trail), [w.session, w.trail],
+                  [w.progress, w.session], **PRIVATE)
+
     def undo(annotator, request: gr.Request):
         return H.undo(ctx, request, annotator)
 
-    w.undo_btn.click(undo, w.annotator, w.status,
-                     api_name="undo").success(listing, _filters(w), w.table,
-                                              api_name="refresh_after_undo", api_visibility="undocumented")
-    w.list_btn.click(listing, _filters(w), w.table, api_name="list_corrections")
+    page.on(w.undo_btn.click, undo, w.annotator, w.status, event="undo", shown_in=w.status,
+            fmt=_says("Nothing undone"), api_name="undo").success(
+        listing, _filters(w), w.table, api_name="refresh_after_undo", **UNDOC)
+    page.on(w.list_btn.click, listing, _filters(w), w.table, event="list",
+            shown_in=w.table_msg, fmt=_says("Not listed"), api_name="list_corrections")
 
 
-def _wire_table(ctx: AppContext, w: SimpleNamespace) -> None:
+def _wire_table(page: Page) -> None:
+    ctx, w = page.ctx, page.w
+
     def listing(annotator, version, strategy, review):
         return H.list_corrections(ctx, annotator, version, strategy, review)
 
@@ -167,44 +253,82 @@ def _wire_table(ctx: AppContext, w: SimpleNamespace) -> None:
     def delete(annotator, record_id, request: gr.Request):
         return H.delete(ctx, request, annotator, record_id)
 
-    w.delete_btn.click(delete, [w.annotator, w.record], w.status, api_name="delete_correction"
-                       ).success(listing, _filters(w), w.table, api_name="refresh_after_delete", api_visibility="undocumented")
-    w.accept_rec.click(review("accepted"), [w.annotator, w.record], w.status,
-                       api_name="review_accept").success(listing, _filters(w), w.table,
-                                                         api_name="refresh_after_accept", api_visibility="undocumented")
-    w.reject_rec.click(review("rejected"), [w.annotator, w.record], w.status,
-                       api_name="review_reject").success(listing, _filters(w), w.table,
-                                                         api_name="refresh_after_reject", api_visibility="undocumented")
-    w.export_btn.click(export, [w.annotator, w.export_name, *_filters(w)],
-                       [w.export_files, w.status], api_name="export")
+    def pick(evt: gr.SelectData):
+        """A click on a row picks its record (its id in Record id, its views beside)."""
+        row = evt.row_value or []
+        if not row:
+            return gr.skip(), gr.skip()
+        return int(row[0]), H.record_views(ctx, int(row[0]))
+
+    w.table.select(pick, None, [w.record, w.record_views], queue=False, **PRIVATE)
+    to_msg = _says("Not done")
+    actions = [(w.delete_btn, delete, "delete_correction", "refresh_after_delete"),
+               (w.accept_rec, review("accepted"), "review_accept", "refresh_after_accept"),
+               (w.reject_rec, review("rejected"), "review_reject", "refresh_after_reject")]
+    for btn, fn, api, refresh in actions:
+        page.on(btn.click, fn, [w.annotator, w.record], w.table_msg, event=api,
+                shown_in=w.table_msg, fmt=to_msg, api_name=api).success(
+            listing, _filters(w), w.table, api_name=refresh, **UNDOC)
+    page.on(w.export_btn.click, export, [w.annotator, w.export_name, *_filters(w)],
+            [w.export_files, w.table_msg], event="export", shown_in=w.table_msg,
+            fmt=_says("Not exported"), api_name="export")
 
 
-def _wire_queue(ctx: AppContext, w: SimpleNamespace, predict, outs: list,
-                answer_then_pictures) -> None:
-    def next_item(annotator, session_id, request: gr.Request):
-        o = A.next_item(ctx, request, annotator, session_id)
-        return o["files"], o["item"], o["progress"]
+def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
+    """Next / Skip / Back. On the page one event serves the item and its answer together, with
+    Accept and Save armed, so views and answer come from one server call (one round trip, and
+    bound by construction); the API's next_item / skip_item / back_item return the item only."""
+    ctx, w = page.ctx, page.w
+    moves = {"next_item": lambda ann, sid, item, trail, req: A.next_item(ctx, req, ann, sid,
+                                                                         trail),
+             "skip_item": lambda ann, sid, item, trail, req: A.skip_item(ctx, req, ann, sid,
+                                                                         item, trail),
+             "back_item": lambda ann, sid, item, trail, req: A.back_item(ctx, req, ann, sid,
+                                                                         item, trail)}
+
+    def served(o: dict, session_id) -> tuple:
+        return (o["files"], o["item"], o["progress"], o["trail"],
+                gr.update(choices=o["choices"], value=session_id))
+
+    def api(kind: str):
+        def fn(annotator, session_id, item, trail, request: gr.Request):
+            o = moves[kind](annotator, session_id, item, trail, request)
+            return served(o, session_id)
+        return fn
+
+    def page_move(kind: str):
+        def fn(annotator, session_id, item, trail, beam, n_best, request: gr.Request):
+            o = moves[kind](annotator, session_id, item, trail, request)
+            if o["item"] is None:  # the queue is empty: the page stays cleared
+                off = gr.update(interactive=False)
+                return (*served(o, session_id), *(gr.skip() for _ in outs), EMPTY, off, off)
+            answer = predict(o["files"], beam, n_best)
+            on = gr.update(interactive=True)
+            return (*served(o, session_id), *answer, headline(answer[0], H.LOW_CONFIDENCE),
+                    on, on)
+        return fn
 
     def import_session(annotator, folder, name, request: gr.Request,
                        progress=gr.Progress()):
         o = A.import_session(ctx, request, annotator, folder, name, progress)
         return gr.update(choices=o["choices"], value=o["id"]), o["message"]
 
-    def prefill(files, beam, n_best, item):
-        if item is None:  # the queue is empty: leave the page as it is
-            return tuple(gr.skip() for _ in outs)
-        return predict(files, beam, n_best)
-
     # views uploaded by hand are not the queue item any more: saving must not mark it done
-    w.views.upload(lambda: None, None, w.item, api_name="leave_item",
-                   api_visibility="undocumented")
-    answer_then_pictures(
-        w.next_btn.click(next_item, [w.annotator, w.session], [w.views, w.item, w.progress],
-                         api_name="next_item").success(
-            prefill, [w.views, w.beam, w.n_best, w.item], outs, api_name="prefill",
-            api_visibility="undocumented"), w.item)
-    w.import_btn.click(import_session, [w.annotator, w.folder, w.session_name],
-                       [w.session, w.progress], api_name="import_session")
+    w.views.upload(lambda: None, None, w.item, api_name="leave_item", **UNDOC)
+    moved = [w.views, w.item, w.progress, w.trail, w.session]
+    inputs = [w.annotator, w.session, w.item, w.trail]
+    for btn, kind in ((w.next_btn, "next_item"), (w.skip_btn, "skip_item"),
+                      (w.back_btn, "back_item")):
+        ev = page.on(btn.click, page_move(kind), [*inputs, w.beam, w.n_best],
+                     [*moved, *outs, w.headline, w.accept_btn, w.save_btn], event=kind,
+                     shown_in=w.progress, fmt=_says("Not moved"), concurrency_limit=4,
+                     **PRIVATE)
+        answer_then_pictures(ev, w.item, name=f"pictures_{kind}", arm=False)
+        page.on(w.queue_api.click, api(kind), inputs, moved, event=f"api_{kind}",
+                shown_in=w.progress, fmt=_says("Not moved"), api_name=kind)
+    page.on(w.import_btn.click, import_session, [w.annotator, w.folder, w.session_name],
+            [w.session, w.progress], event="import", shown_in=w.progress,
+            fmt=_says("Not imported"), api_name="import_session", show_progress="minimal")
 
 
 def _status(ctx: AppContext):
@@ -213,7 +337,31 @@ def _status(ctx: AppContext):
             gr.Timer(active=o["running"]))
 
 
-def _wire_retrain(ctx: AppContext, w: SimpleNamespace) -> None:
+def _progress(ctx: AppContext):
+    """The progress bar (with the time left) and the loss plot of the latest job."""
+    import pandas as pd
+
+    o = A.retrain_status(ctx)
+    bar = o["bar"]
+    if bar is None:
+        html = ""
+    else:
+        eta = bar["eta_s"]
+        left = "" if eta is None else f" · about {eta:.0f} s left" if eta < 120 else \
+            f" · about {eta / 60:.0f} min left"
+        pct = 100 * bar["fraction"]
+        html = (f'<div class="bar" role="progressbar" aria-valuenow="{pct:.0f}" '
+                f'aria-valuemin="0" aria-valuemax="100"><div style="width:{pct:.1f}%"></div>'
+                f"</div><div>{pct:.0f} % of the training steps{left}</div>")
+    losses = o["losses"]
+    plot = gr.update(visible=bool(losses), value=pd.DataFrame(losses, columns=["step", "loss"])
+                     if losses else None)
+    return html, plot
+
+
+def _wire_retrain(page: Page) -> None:
+    ctx, w = page.ctx, page.w
+
     def retrain(annotator, epochs, n_generated, accepted_only, lr, again=False,
                 request: gr.Request = None):
         A.retrain(ctx, request, annotator, epochs, n_generated, accepted_only, lr, again)
@@ -229,37 +377,94 @@ def _wire_retrain(ctx: AppContext, w: SimpleNamespace) -> None:
         return A.cancel_retrain(ctx, request, annotator)
 
     status_outs = [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
-    w.retrain_btn.click(retrain, [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr,
-                                  w.again], status_outs, api_name="retrain")
+    bars = [w.retrain_bar, w.loss_plot]
+    page.on(w.retrain_btn.click, retrain, [w.annotator, w.epochs, w.n_generated,
+                                           w.lr, w.again], status_outs, event="retrain",
+            shown_in=w.retrain_line, fmt=_says("Not started"), api_name="retrain").success(
+        lambda: _progress(ctx), None, bars, **PRIVATE)
     w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
-                 show_progress="hidden")
-    w.cancel_btn.click(cancel, w.annotator, w.retrain_line, api_name="cancel_retrain")
-    w.promote_btn.click(promote, [w.annotator, w.version_no, w.promote_anyway],
-                        [w.version_msg, w.versions], api_name="promote")
-    w.rollback_btn.click(rollback, [w.annotator, w.version_no],
-                         [w.version_msg, w.versions], api_name="rollback")
+                 show_progress="hidden").then(lambda: _progress(ctx), None, bars,
+                                              show_progress="hidden", **PRIVATE)
+    page.on(w.cancel_btn.click, cancel, w.annotator, w.retrain_line, event="cancel",
+            shown_in=w.retrain_line, fmt=_says("Not cancelled"), api_name="cancel_retrain")
+    for btn, fn, inputs, api in ((w.promote_btn, promote, [w.annotator, w.version_no,
+                                                           w.promote_anyway], "promote"),
+                                 (w.rollback_btn, rollback, [w.annotator, w.version_no],
+                                  "rollback")):
+        page.on(btn.click, fn, inputs, [w.version_msg, w.versions], event=api,
+                shown_in=w.version_msg, fmt=_says("Not done"), api_name=api).success(
+            lambda: _status(ctx), None, status_outs, **PRIVATE)
     w.versions_btn.click(lambda: A.versions_table(ctx), None, w.versions,
                          api_name="list_versions")
 
 
-def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
-    """Connect every event of the page."""
-    predict, outs, answer_then_pictures = _wire_demo(ctx, w)
-    _wire_correct(ctx, w)
-    _wire_table(ctx, w)
-    _wire_queue(ctx, w, predict, outs, answer_then_pictures)
-    _wire_retrain(ctx, w)
+def _wire_tabs(w: SimpleNamespace) -> None:
+    """The workspace (views, answer, editor) belongs to Predict and the queue; it steps aside
+    for the corrections table and retraining."""
+    for tab, show in ((w.tab_predict, True), (w.tab_queue, True), (w.tab_table, False),
+                      (w.tab_retrain, False)):
+        js = f"() => ({{__type__: 'update', visible: {'true' if show else 'false'}}})"
+        tab.select(None, None, w.workspace, js=js, queue=False)
+
+
+def _admin_only(w: SimpleNamespace) -> list:
+    """Controls only an admin can use: hidden from everyone else when there are logins."""
+    return [w.import_panel, w.retrain_form, w.delete_btn, w.promote_btn, w.promote_anyway,
+            w.rollback_btn]
+
+
+def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures) -> None:
+    ctx, w = page.ctx, page.w
 
     def on_load(request: gr.Request):
-        name = getattr(request, "username", None) if ctx.auth_on else None
-        annot = gr.update(value=name, interactive=False) if name else gr.update()
+        user = getattr(request, "username", None) if ctx.auth_on else None
+        account = (ctx.users or {}).get(user) if user else None
+        if account is not None:
+            role = "admin" if account.admin else "annotator"
+            who = (gr.update(value=user, visible=False),
+                   gr.update(value=f"Logged in as **{user}** ({role})", visible=True),
+                   gr.update(visible=True))
+        else:
+            who = (gr.update(), gr.update(), gr.update())
+        show_admin = not ctx.auth_on or (account is not None and account.admin)
         ctx.registry.refresh()
         info = (f"**No model is loaded**: {ctx.registry.load_error}. Install the weights (see "
                 "the README) or ask an admin to roll back." if ctx.registry.load_error else
                 gr.update())
-        return (annot, info, H.list_corrections(ctx), gr.update(choices=A.session_choices(ctx)),
-                *_status(ctx))
+        query = dict(getattr(request, "query_params", {}) or {})
+        tab = query.get("tab") if query.get("tab") in TABS else None
+        example = query.get("example")
+        files = (H.example_files(ctx, example) if example in H.examples(ctx) else gr.skip())
+        return (*who, info, H.list_corrections(ctx), gr.update(choices=A.session_choices(ctx)),
+                *_status(ctx), *(gr.update(visible=show_admin) for _ in _admin_only(w)),
+                gr.Tabs(selected=tab) if tab else gr.skip(),
+                gr.update(visible=tab in (None, *TABS[:2])), files)
 
-    demo.load(on_load, None, [w.annotator, w.info, w.table, w.session, w.retrain_line,
-                              w.comparison, w.versions, w.job, w.timer], api_name="page_load",
-              api_visibility="undocumented")
+    loaded = demo.load(on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
+                                       w.retrain_line, w.comparison, w.versions, w.job,
+                                       w.timer, *_admin_only(w), w.tabs, w.workspace, w.views],
+                       api_name="page_load", **UNDOC)
+
+    def linked(request: gr.Request, files, beam, n_best):
+        """A deep link to an example (?example=edge) opens with its answer."""
+        query = dict(getattr(request, "query_params", {}) or {})
+        if query.get("example") not in H.examples(ctx) or not files:
+            return tuple(gr.skip() for _ in outs)
+        return predict(files, beam, n_best)
+
+    answer_then_pictures(page.on(loaded.success, linked, [w.views, w.beam, w.n_best], outs,
+                                 event="linked", shown_in=w.headline,
+                                 fmt=lambda m: failed("Predict", m), **PRIVATE),
+                         w.prediction_id, name="pictures_linked")
+
+
+def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
+    """Connect every event of the page."""
+    page = Page(ctx, w)
+    predict, outs, answer_then_pictures = _wire_demo(page)
+    _wire_correct(page)
+    _wire_table(page)
+    _wire_queue(page, predict, outs, answer_then_pictures)
+    _wire_retrain(page)
+    _wire_tabs(w)
+    _wire_load(page, demo, predict, outs, answer_then_pictures)

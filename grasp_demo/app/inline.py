@@ -1,0 +1,76 @@
+"""Errors written on the page, where the action was, instead of a pill over the controls.
+
+Handlers raise ``gr.Error`` (API callers get it as an exception, and the page shows a toast).
+:func:`catching` wraps an event's function so that the message is also kept, per browser tab and
+event, until that event's ``.failure`` listener (:meth:`Errors.shown`) writes it inline.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
+
+import gradio as gr
+
+UNKNOWN = ("the server refused the request before it ran (the toast in the corner says why); "
+           "check the input and try again")
+
+
+class Errors:
+    """The last error of each (browser tab, event), read once."""
+
+    def __init__(self, cap: int = 2000) -> None:
+        self._last: OrderedDict[tuple[str, str], str] = OrderedDict()
+        self._lock = threading.Lock()
+        self.cap = cap
+
+    @staticmethod
+    def _key(request, event: str) -> tuple[str, str]:
+        return (str(getattr(request, "session_hash", None)), event)
+
+    def put(self, request, event: str, message: str) -> None:
+        with self._lock:
+            self._last[self._key(request, event)] = message
+            while len(self._last) > self.cap:  # tabs that never read theirs
+                self._last.popitem(last=False)
+
+    def pop(self, request, event: str) -> str:
+        with self._lock:
+            return self._last.pop(self._key(request, event), None) or UNKNOWN
+
+    def shown(self, event: str, fmt: Callable[[str], object]) -> Callable:
+        """A failure listener: the message of ``event``'s last error, formatted for its place."""
+        def show(request: gr.Request):
+            return fmt(self.pop(request, event))
+        return show
+
+
+def catching(errors: Errors, event: str, fn: Callable) -> Callable:
+    """``fn`` with its ``gr.Error`` messages kept in ``errors`` under ``event`` (and re-raised).
+
+    The wrapper takes the request first (Gradio fills it in) and passes it on if ``fn`` wants it;
+    every other parameter, Progress and EventData included, keeps its name and place.
+    """
+    sig = inspect.signature(fn)
+    wants = "request" in sig.parameters
+    rest = [p for n, p in sig.parameters.items() if n != "request"]
+    first = inspect.Parameter("request", inspect.Parameter.POSITIONAL_OR_KEYWORD,
+                              annotation=gr.Request)
+    names = ["request", *(p.name for p in rest)]
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        call = {**dict(zip(names, args)), **kwargs}
+        request = call["request"] if wants else call.pop("request", None)
+        try:
+            return fn(**call)
+        except gr.Error as exc:
+            errors.put(request, event, str(exc.message))
+            raise
+
+    wrapper.__signature__ = sig.replace(parameters=[first, *rest])
+    wrapper.__annotations__ = {**getattr(fn, "__annotations__", {}), "request": gr.Request}
+    return wrapper
