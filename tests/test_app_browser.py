@@ -46,21 +46,37 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
             page.goto(url)
+            # a refused Predict: the message is written where the answer goes, and stays;
+            # no "Error" pill covers the controls
+            page.locator("#predict-btn").click()
+            expect(page.locator("#headline")).to_contain_text("Predict failed: no views",
+                                                              timeout=15_000)
+            time.sleep(0.5)
+            assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
+            expect(page.locator("#headline")).to_contain_text("Predict failed")
+
             page.locator("#annotator textarea, #annotator input").first.fill("alice")
             page.locator("#views input[type=file]").set_input_files(EXAMPLE_VIEWS[:2])
             expect(page.locator("#views tr")).to_have_count(2, timeout=15_000)
             expect(page.locator("#input-gallery img")).to_have_count(2, timeout=15_000)
+            expect(page.locator("#input-gallery")).to_contain_text("view 1 · 128×128")
             page.locator("#predict-btn").click()
             expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
-            expect(page.locator("#share img, #share svg").first).to_be_visible(timeout=10_000)
+            assert page.locator("#saliency img").get_attribute("alt")  # not empty
             expect(page.locator("#info")).to_contain_text("model version 1")
             expect(page.locator("#steps")).to_contain_text("<eos>")
             predicted = _value(page, "predicted")
             assert predicted and _value(page, "corrected") == predicted
+            prob = page.locator("#alternatives").get_by_role("gridcell").nth(3).inner_text()
+            expect(page.locator("#headline .answer-prob")).to_have_text(prob)  # the headline
             first = predicted.split()[0]
             page.locator("#steps").get_by_role("gridcell", name=first, exact=True).first.click()
             expect(page.locator("#explain-token input")).to_have_value(f"1. {first}",
                                                                       timeout=15_000)
+            page.locator("#explain-tabs").get_by_role("tab", name="View effects").click()
+            expect(page.locator("#share")).to_contain_text(f"Drop in log p({first})",
+                                                           timeout=15_000)
+            expect(page.locator("#share canvas, #share svg").first).to_be_visible()
 
             new_first = "flip" if not predicted.startswith("flip") else "fail"
             _pick(page, "edit-token", new_first)
@@ -74,15 +90,29 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
             corrected = " ".join([new_first, *predicted.split()[1:]])
             expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
                 corrected, timeout=10_000)
+            expect(page.locator("#corrected-hint")).to_contain_text(
+                "none of the seven strategies")  # flip or fail first is no strategy
             page.locator("#note textarea").fill("<b>not bold</b>")
             page.keyboard.press("Alt+s")  # shortcut: save
             expect(page.locator("#status textarea, #status input").first).to_have_value(
-                "alice saved a correction as record 1.", timeout=15_000)
+                re.compile(r"^alice saved a correction as record 1\. .*none of the seven"),
+                timeout=15_000)
+            page.keyboard.press("Alt+4")  # a whole strategy from the keyboard
+            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+                "reach:top slide:edge edge-grasp", timeout=10_000)
+            expect(page.locator("#corrected-hint")).to_contain_text("EDGE")
+            page.get_by_role("tab", name="Corrections").click()
+            assert "tab=corrections" in page.url  # the open tab is kept in the address
             table = page.locator("#corrections")
             expect(table.get_by_role("gridcell", name="alice")).to_have_count(1, timeout=10_000)
             expect(table).to_contain_text(corrected)
             expect(table).to_contain_text("<b>not bold</b>")  # the note is text, not HTML
+            expect(table).to_contain_text("accepted as is")  # headers in words
             assert table.locator("b").count() == 0
+            table.get_by_role("gridcell", name="alice").click()  # a row picks its record
+            expect(page.locator("#record-id input")).to_have_value("1", timeout=10_000)
+            expect(page.locator("#record-views img")).to_have_count(2, timeout=10_000)
+            page.get_by_role("tab", name="Predict").click()
             time.sleep(0.5)  # let the plot finish drawing before the screenshot
             page.screenshot(path=shot, full_page=True)
             page.locator("#example-top").click()  # one click loads an example set
@@ -93,14 +123,17 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
 
 
 def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
-    """An imported session: Alt+N loads the least-confident item pre-filled, Alt+A, Alt+S, Alt+N."""
+    """An imported session: Alt+N loads the least-confident item pre-filled, Alt+A, Alt+S, Alt+N;
+    Alt+K skips (the claim is released), Alt+B goes back; the counts follow every save."""
     from playwright.sync_api import expect, sync_playwright
 
     from grasp_demo.app import admin as A
 
     url, demo = launch("queue", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))
-    sid = A.import_session(demo.grasp_ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    ctx = demo.grasp_ctx
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     progress = "#progress textarea, #progress input"
+    claimed = "SELECT claimed_by FROM session_items WHERE id = ?"
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         try:
@@ -116,17 +149,42 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
             expect(page.locator("#predicted textarea, #predicted input").first).not_to_have_value(
                 "", timeout=20_000)
             expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)  # armed: answer in
+            for btn, key in (("next-btn", "N"), ("skip-btn", "K"), ("back-btn", "B"),
+                             ("accept-btn", "A"), ("save-btn", "S"), ("predict-btn", "P"),
+                             ("strategy-EDGE", "4")):
+                expect(page.locator(f"#{btn}")).to_contain_text(f"(Alt+{key})")
             page.keyboard.press("Alt+a")
             page.keyboard.press("Alt+s")
             expect(page.locator("#status textarea, #status input").first).to_have_value(
-                "quinn accepted the prediction as record 1.", timeout=15_000)
+                re.compile(r"^quinn accepted the prediction as record 1\."), timeout=15_000)
+            expect(page.locator(progress).first).to_have_value(  # counted at once
+                re.compile(r"^1 of 8 done\. Saved as record 1"), timeout=15_000)
+            expect(page.locator("#session input")).to_have_value(f"{sid}: tiny (1 of 8 done)")
             page.keyboard.press("Alt+n")
-            expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done"),
+            expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done\. Now"),
                                                                timeout=15_000)
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
+            second = _scene(page)
+            page.keyboard.press("Alt+k")  # skip: another item, and the claim is released
+            expect(page.locator(progress).first).to_have_value(
+                re.compile(r"^1 of 8 done\. Skipped; now: scene"), timeout=15_000)
+            assert _scene(page) != second
+            skipped = ctx.store.query("SELECT id FROM session_items WHERE scene_id = ?",
+                                      (second,))[0][0]
+            assert ctx.store.query(claimed, (skipped,))[0][0] is None
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
+            page.keyboard.press("Alt+b")  # back to the skipped one
+            expect(page.locator(progress).first).to_have_value(
+                re.compile(rf"^1 of 8 done\. Back: scene {second}"), timeout=15_000)
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
         finally:
             browser.close()
-    done = demo.grasp_ctx.store.query("SELECT done_by FROM session_items WHERE done IS NOT NULL")
+    done = ctx.store.query("SELECT done_by FROM session_items WHERE done IS NOT NULL")
     assert [r["done_by"] for r in done] == ["quinn"]
+
+
+def _scene(page) -> str:
+    return re.search(r"scene (\S+?)[;.]", _field(page, "progress").input_value()).group(1)
 
 
 SHIPPED = REPO / "weights" / "grasp_net.pt"

@@ -335,3 +335,85 @@ def test_bound_tells_the_page_when_to_arm_accept_and_save(ctx) -> None:
     assert not H.bound(ctx, EXAMPLE_VIEWS[1:3], out["prediction_id"])
     assert not H.bound(ctx, EXAMPLE_VIEWS[:2], "")
     assert not H.bound(ctx, None, out["prediction_id"])
+
+
+def test_skip_releases_the_item_and_back_returns_to_it(ctx, tiny_dataset) -> None:
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    first = A.next_item(ctx, None, "ann", sid)
+    claimed = "SELECT claimed_by FROM session_items WHERE id = ?"
+    assert ctx.store.query(claimed, (first["item"],))[0][0] == "ann"
+    second = A.skip_item(ctx, None, "ann", sid, first["item"], first["trail"])
+    assert second["item"] != first["item"] and second["progress"].startswith("0 of 8 done. Skip")
+    assert ctx.store.query(claimed, (first["item"],))[0][0] is None  # bob may take it at once
+    assert A.next_item(ctx, None, "bob", sid)["item"] == first["item"]
+    # ann's skipped item is not served to her again while others are left
+    third = A.next_item(ctx, None, "ann", sid, second["trail"])
+    assert third["item"] not in (first["item"], second["item"])
+    back = A.back_item(ctx, None, "ann", sid, third["item"], third["trail"])
+    assert back["item"] == second["item"] and back["progress"].startswith("0 of 8 done. Back")
+    assert ctx.store.query(claimed, (third["item"],))[0][0] is None
+    with pytest.raises(gr.Error, match="bob is working on scene"):  # bob holds the first one
+        A.back_item(ctx, None, "ann", sid, back["item"], back["trail"])
+    with pytest.raises(gr.Error, match="no earlier item"):
+        A.back_item(ctx, None, "ann", sid, None, None)
+
+
+def test_progress_counts_a_save_and_back_replaces_the_record(ctx, tiny_dataset) -> None:
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    first = A.next_item(ctx, None, "ann", sid)
+    assert A.after_save(ctx, sid, first["trail"]) is None  # not saved yet
+    H.save_correction(ctx, None, first["files"], TOP, TOP, "ann", "", 1, first["item"])
+    line = A.after_save(ctx, sid, first["trail"])
+    assert line["progress"] == "1 of 8 done. Saved as record 1; press Next item (Alt+N) for " \
+                               "the next one."
+    assert line["choices"] == [(f"{sid}: tiny (1 of 8 done)", sid)]  # the list is not stale
+    second = A.next_item(ctx, None, "ann", sid, first["trail"])
+    back = A.back_item(ctx, None, "ann", sid, second["item"], second["trail"])
+    assert back["item"] == first["item"] and "your record 1; saving replaces it" in \
+        back["progress"]
+    H.save_correction(ctx, None, back["files"], TOP, "reach:top close:pinch", "ann", "", 1,
+                      back["item"])
+    rows = ctx.store.query("SELECT id, corrected FROM corrections")
+    assert [tuple(r) for r in rows] == [(2, "reach:top close:pinch")]  # replaced, not doubled
+    assert A.after_save(ctx, sid, back["trail"])["progress"].startswith("1 of 8 done. Saved "
+                                                                        "as record 2")
+    with pytest.raises(gr.Error, match="already done by ann"):
+        H.save_correction(ctx, None, back["files"], TOP, TOP, "bob", "", 1, back["item"])
+
+
+def test_corrections_show_their_zone_and_a_picked_record_its_views(ctx) -> None:
+    H.save_correction(ctx, None, EXAMPLE_VIEWS[:3], TOP, TOP, "ann")
+    row = H.list_corrections(ctx)[0]
+    assert row[1].endswith(__import__("time").strftime("%Z"))
+    views = H.record_views(ctx, row[0])
+    assert [c for _, c in views] == ["view 1", "view 2", "view 3"]
+    assert all(ctx.store.data_dir in __import__("pathlib").Path(p).parents for p, _ in views)
+
+
+def test_one_view_has_no_view_effects(ctx) -> None:
+    seq = H.predict(ctx, EXAMPLE_VIEWS[:1])["predicted"]
+    out = H.visualize(ctx, EXAMPLE_VIEWS[:1], seq)
+    assert out["effects"] is None and out["effects_label"].startswith("One view")
+    assert len(out["share"]) == 0
+
+
+def test_retraining_progress_gives_a_fraction_and_the_time_left(ctx, monkeypatch) -> None:
+    import time
+
+    now = time.time()
+    assert A._eta({"step": 10, "total": 110, "since": [now - 10, 0], "at": now}) == \
+        pytest.approx(100.0, abs=0.5)  # 1 s a step so far, 100 steps left
+    assert A._eta({"step": 0, "total": 110, "since": [now, 0], "at": now}) is None
+    job = {"id": 3, "started_by": "boss", "state": "running", "message": "training",
+           "result": {}, "progress": {"step": 0, "total": None, "epoch": 1, "epochs": 2}}
+    monkeypatch.setattr(A, "job_row", lambda store, job_id=None: job)
+    assert "starting the training process" in A.retrain_status(ctx)["line"]
+    job["progress"] = {"step": 5, "total": 20, "loss": 0.5, "epoch": 1, "epochs": 2,
+                       "since": [now - 4, 1], "at": now, "history": [[1, 0.9], [5, 0.5]]}
+    o = A.retrain_status(ctx)
+    assert o["bar"]["fraction"] == 0.25 and o["bar"]["eta_s"] == pytest.approx(15, abs=0.5)
+    assert o["losses"] == [[1, 0.9], [5, 0.5]]
+    job.update(state="succeeded", result={"version": 1})  # the version answering now
+    assert "version 1 is answering now" in A.retrain_status(ctx)["line"]
+    job.update(result={"version": 2})
+    assert "promote it to use it" in A.retrain_status(ctx)["line"]

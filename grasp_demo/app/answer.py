@@ -25,7 +25,7 @@ def _views(ks: list[int]) -> str:
 
 
 def input_notes(views: list[View], size: int) -> list[str]:
-    """What preprocessing did to views that are not square or smaller than the model's input
+    """What preprocessing did to views that are not square or under half the model's input side
     (``size`` px): centre-cropped (how much was left out) or upscaled (by how much). Views with
     the same note are named together; ordinary views get no note."""
     groups: dict[str, list[int]] = {}
@@ -37,7 +37,7 @@ def input_notes(views: list[View], size: int) -> list[str]:
             note = (f"({w}×{h}) is not square: only its centre {side}×{side} square was read, "
                     f"{lost:.0%} of the image was left out")
             groups.setdefault(note, []).append(k)
-        if side < size:
+        if size >= 2 * side:  # tiny: most of what the model reads was made up by resizing
             note = (f"({w}×{h}) is smaller than the model's {size}×{size} input: it was "
                     f"upscaled {size / side:.1f}×, so it carries little detail")
             groups.setdefault(note, []).append(k)
@@ -50,8 +50,8 @@ def _unusual(result: dict) -> str:
     ood = result.get("ood") or {}
     parts = []
     if isinstance(ood.get("percentile"), (int, float)):
-        parts.append(f"more unusual than {float(ood['percentile']):.0f} % of the scenes the "
-                     "model was checked on")
+        parts.append(f"more unusual than {round(float(ood['percentile']), 1):g} % of the "
+                     "scenes the model was checked on")
     if isinstance(ood.get("score"), (int, float)) and isinstance(ood.get("threshold"),
                                                                  (int, float)):
         parts.append(f"score {float(ood['score']):.2f} above the threshold "
