@@ -318,3 +318,126 @@ def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> Non
     assert len(records) >= 2, "the guard let (almost) no save through"
     items = [r["session_item"] for r in records]
     assert len(set(items)) == len(items)  # no item saved twice
+
+
+def _login(page, url: str, name: str, password: str) -> None:
+    page.goto(url)
+    page.get_by_label("username").fill(name)
+    page.get_by_label("password").fill(password)
+    page.get_by_role("button", name="Login").click()
+
+
+def test_with_logins_an_annotator_sees_no_admin_controls(tmp_path) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    from grasp_demo.app.auth import User
+
+    users = {"boss": User("boss", "boss-pw", "admin"), "ann": User("ann", "ann-pw", "annotator")}
+    url, _ = launch("roles", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"), users)
+    admin_only = ("#retrain-btn", "#promote-btn", "#rollback-btn", "#delete-btn",
+                  "#import-panel", "#cancel-btn")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            _login(page, url, "ann", "ann-pw")
+            expect(page.locator("#who")).to_contain_text("Logged in as ann (annotator)",
+                                                         timeout=20_000)
+            expect(page.locator("#logout-btn")).to_be_visible()
+            expect(page.locator("#annotator")).to_be_hidden()
+            for tab in ("Work queue", "Corrections", "Retraining and versions"):
+                page.get_by_role("tab", name=tab).click()
+                for sel in admin_only:
+                    expect(page.locator(sel)).to_have_count(0)
+            expect(page.locator("#versions")).to_be_visible()  # reading is for everyone
+            page.locator("#logout-btn").click()
+            expect(page.get_by_role("button", name="Login")).to_be_visible(timeout=15_000)
+
+            _login(page, url, "boss", "boss-pw")
+            expect(page.locator("#who")).to_contain_text("Logged in as boss (admin)",
+                                                         timeout=20_000)
+            page.get_by_role("tab", name="Retraining and versions").click()
+            expect(page.locator("#retrain-btn")).to_be_visible()
+            expect(page.locator("#promote-btn")).to_be_visible()
+        finally:
+            browser.close()
+
+
+def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path) -> None:
+    """?example=edge opens that example with its answer; at 390 px the answer comes before
+    the inputs; ?tab= opens a tab."""
+    from playwright.sync_api import expect, sync_playwright
+
+    weights = os.environ.get("APP_WEIGHTS") or make_checkpoint(tmp_path / "w.pt")
+    url, _ = launch("phone", tmp_path / "data", weights)
+    shot = os.environ.get("APP_SCREENSHOT_PHONE") or str(tmp_path / "app_phone.png")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 390, "height": 844})
+            page.goto(f"{url}?example=edge")
+            expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
+            expect(page.locator("#views tr")).to_have_count(6)
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)
+            answer = page.locator("#headline").bounding_box()
+            inputs = page.locator("#views").bounding_box()
+            assert answer["y"] < inputs["y"] and answer["y"] < 844  # on the first screen
+            page_width = page.evaluate("document.documentElement.scrollWidth")
+            assert page_width <= 390  # nothing wider than the phone
+            page.locator("#saliency").scroll_into_view_if_needed()  # a lazy image: loads in view
+            expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
+            _scroll_through(page)
+            page.screenshot(path=shot, full_page=True)
+            page.goto(f"{url}?tab=corrections")
+            expect(page.locator("#corrections")).to_be_visible(timeout=20_000)
+            expect(page.locator("#workspace")).to_be_hidden()
+        finally:
+            browser.close()
+    assert os.path.getsize(shot) > 10_000
+
+
+def _scroll_through(page) -> None:
+    """Scroll down the page and back, so lazily loaded images are in a full-page screenshot."""
+    height = page.evaluate("document.body.scrollHeight")
+    for y in range(0, height, 600):
+        page.evaluate(f"window.scrollTo(0, {y})")
+        time.sleep(0.15)
+    page.evaluate("window.scrollTo(0, 0)")
+    time.sleep(0.5)
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="the shipped weights are not installed")
+def test_a_keyboard_annotator_corrects_every_item_without_a_mismatch(tmp_path,
+                                                                     tiny_dataset) -> None:
+    """benchmarks/bench_queue_keys.py's scripted annotator: Alt+N, Alt+<strategy>, Alt+S for
+    each item at 1280x800; every record bound to its own views and its item's label (the
+    seconds per item are the benchmark's to report, not a test's)."""
+    import sys
+
+    from playwright.sync_api import sync_playwright
+
+    from grasp_demo.app import admin as A
+    from grasp_demo.data.dataset_io import read_manifest
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from bench_queue_keys import annotate, mismatches
+
+    labels = {r.id: list(r.label) for r in read_manifest(tiny_dataset)}
+    url, demo = launch("keys", tmp_path / "data", SHIPPED)
+    ctx = demo.grasp_ctx
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(f"{url}?tab=queue")
+            _field(page, "annotator").fill("kim")
+            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+            for btn in ("#next-btn", "#save-btn", "#accept-btn", "#strategy-FAIL"):
+                box = page.locator(btn).bounding_box()  # all on the first screen
+                assert box and box["y"] + box["height"] <= 800, btn
+            times = annotate(page, labels, 8)
+        finally:
+            browser.close()
+    assert len(times) == 8 and mismatches(ctx, labels) == []
+    assert ctx.store.query("SELECT COUNT(*) FROM corrections")[0][0] == 8
