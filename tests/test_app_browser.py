@@ -46,21 +46,37 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
             page.goto(url)
+            # a refused Predict: the message is written where the answer goes, and stays;
+            # no "Error" pill covers the controls
+            page.locator("#predict-btn").click()
+            expect(page.locator("#headline")).to_contain_text("Predict failed: no views",
+                                                              timeout=15_000)
+            time.sleep(0.5)
+            assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
+            expect(page.locator("#headline")).to_contain_text("Predict failed")
+
             page.locator("#annotator textarea, #annotator input").first.fill("alice")
             page.locator("#views input[type=file]").set_input_files(EXAMPLE_VIEWS[:2])
             expect(page.locator("#views tr")).to_have_count(2, timeout=15_000)
             expect(page.locator("#input-gallery img")).to_have_count(2, timeout=15_000)
+            expect(page.locator("#input-gallery")).to_contain_text("view 1 · 128×128")
             page.locator("#predict-btn").click()
             expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
-            expect(page.locator("#share img, #share svg").first).to_be_visible(timeout=10_000)
+            assert page.locator("#saliency img").get_attribute("alt")  # not empty
             expect(page.locator("#info")).to_contain_text("model version 1")
             expect(page.locator("#steps")).to_contain_text("<eos>")
             predicted = _value(page, "predicted")
             assert predicted and _value(page, "corrected") == predicted
+            prob = page.locator("#alternatives").get_by_role("gridcell").nth(3).inner_text()
+            expect(page.locator("#headline .answer-prob")).to_have_text(prob)  # the headline
             first = predicted.split()[0]
             page.locator("#steps").get_by_role("gridcell", name=first, exact=True).first.click()
             expect(page.locator("#explain-token input")).to_have_value(f"1. {first}",
                                                                       timeout=15_000)
+            page.locator("#explain-tabs").get_by_role("tab", name="View effects").click()
+            expect(page.locator("#share")).to_contain_text(f"Drop in log p({first})",
+                                                           timeout=15_000)
+            expect(page.locator("#share canvas, #share svg").first).to_be_visible()
 
             new_first = "flip" if not predicted.startswith("flip") else "fail"
             _pick(page, "edit-token", new_first)
@@ -74,15 +90,29 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
             corrected = " ".join([new_first, *predicted.split()[1:]])
             expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
                 corrected, timeout=10_000)
+            expect(page.locator("#corrected-hint")).to_contain_text(
+                "none of the seven strategies")  # flip or fail first is no strategy
             page.locator("#note textarea").fill("<b>not bold</b>")
             page.keyboard.press("Alt+s")  # shortcut: save
             expect(page.locator("#status textarea, #status input").first).to_have_value(
-                "alice saved a correction as record 1.", timeout=15_000)
+                re.compile(r"^alice saved a correction as record 1\. .*none of the seven"),
+                timeout=15_000)
+            page.keyboard.press("Alt+4")  # a whole strategy from the keyboard
+            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+                "reach:top slide:edge edge-grasp", timeout=10_000)
+            expect(page.locator("#corrected-hint")).to_contain_text("EDGE")
+            page.get_by_role("tab", name="Corrections").click()
+            assert "tab=corrections" in page.url  # the open tab is kept in the address
             table = page.locator("#corrections")
             expect(table.get_by_role("gridcell", name="alice")).to_have_count(1, timeout=10_000)
             expect(table).to_contain_text(corrected)
             expect(table).to_contain_text("<b>not bold</b>")  # the note is text, not HTML
+            expect(table).to_contain_text("accepted as is")  # headers in words
             assert table.locator("b").count() == 0
+            table.get_by_role("gridcell", name="alice").click()  # a row picks its record
+            expect(page.locator("#record-id input")).to_have_value("1", timeout=10_000)
+            expect(page.locator("#record-views img")).to_have_count(2, timeout=10_000)
+            page.get_by_role("tab", name="Predict").click()
             time.sleep(0.5)  # let the plot finish drawing before the screenshot
             page.screenshot(path=shot, full_page=True)
             page.locator("#example-top").click()  # one click loads an example set
@@ -93,14 +123,17 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
 
 
 def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
-    """An imported session: Alt+N loads the least-confident item pre-filled, Alt+A, Alt+S, Alt+N."""
+    """An imported session: Alt+N loads the least-confident item pre-filled, Alt+A, Alt+S, Alt+N;
+    Alt+K skips (the claim is released), Alt+B goes back; the counts follow every save."""
     from playwright.sync_api import expect, sync_playwright
 
     from grasp_demo.app import admin as A
 
     url, demo = launch("queue", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))
-    sid = A.import_session(demo.grasp_ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    ctx = demo.grasp_ctx
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     progress = "#progress textarea, #progress input"
+    claimed = "SELECT claimed_by FROM session_items WHERE id = ?"
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         try:
@@ -116,17 +149,42 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
             expect(page.locator("#predicted textarea, #predicted input").first).not_to_have_value(
                 "", timeout=20_000)
             expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)  # armed: answer in
+            for btn, key in (("next-btn", "N"), ("skip-btn", "K"), ("back-btn", "B"),
+                             ("accept-btn", "A"), ("save-btn", "S"), ("predict-btn", "P"),
+                             ("strategy-EDGE", "4")):
+                expect(page.locator(f"#{btn}")).to_contain_text(f"(Alt+{key})")
             page.keyboard.press("Alt+a")
             page.keyboard.press("Alt+s")
             expect(page.locator("#status textarea, #status input").first).to_have_value(
-                "quinn accepted the prediction as record 1.", timeout=15_000)
+                re.compile(r"^quinn accepted the prediction as record 1\."), timeout=15_000)
+            expect(page.locator(progress).first).to_have_value(  # counted at once
+                re.compile(r"^1 of 8 done\. Saved as record 1"), timeout=15_000)
+            expect(page.locator("#session input")).to_have_value(f"{sid}: tiny (1 of 8 done)")
             page.keyboard.press("Alt+n")
-            expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done"),
+            expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done\. Now"),
                                                                timeout=15_000)
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
+            second = _scene(page)
+            page.keyboard.press("Alt+k")  # skip: another item, and the claim is released
+            expect(page.locator(progress).first).to_have_value(
+                re.compile(r"^1 of 8 done\. Skipped; now: scene"), timeout=15_000)
+            assert _scene(page) != second
+            skipped = ctx.store.query("SELECT id FROM session_items WHERE scene_id = ?",
+                                      (second,))[0][0]
+            assert ctx.store.query(claimed, (skipped,))[0][0] is None
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
+            page.keyboard.press("Alt+b")  # back to the skipped one
+            expect(page.locator(progress).first).to_have_value(
+                re.compile(rf"^1 of 8 done\. Back: scene {second}"), timeout=15_000)
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
         finally:
             browser.close()
-    done = demo.grasp_ctx.store.query("SELECT done_by FROM session_items WHERE done IS NOT NULL")
+    done = ctx.store.query("SELECT done_by FROM session_items WHERE done IS NOT NULL")
     assert [r["done_by"] for r in done] == ["quinn"]
+
+
+def _scene(page) -> str:
+    return re.search(r"scene (\S+?)[;.]", _field(page, "progress").input_value()).group(1)
 
 
 SHIPPED = REPO / "weights" / "grasp_net.pt"
@@ -260,3 +318,126 @@ def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> Non
     assert len(records) >= 2, "the guard let (almost) no save through"
     items = [r["session_item"] for r in records]
     assert len(set(items)) == len(items)  # no item saved twice
+
+
+def _login(page, url: str, name: str, password: str) -> None:
+    page.goto(url)
+    page.get_by_label("username").fill(name)
+    page.get_by_label("password").fill(password)
+    page.get_by_role("button", name="Login").click()
+
+
+def test_with_logins_an_annotator_sees_no_admin_controls(tmp_path) -> None:
+    from playwright.sync_api import expect, sync_playwright
+
+    from grasp_demo.app.auth import User
+
+    users = {"boss": User("boss", "boss-pw", "admin"), "ann": User("ann", "ann-pw", "annotator")}
+    url, _ = launch("roles", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"), users)
+    admin_only = ("#retrain-btn", "#promote-btn", "#rollback-btn", "#delete-btn",
+                  "#import-panel", "#cancel-btn")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            _login(page, url, "ann", "ann-pw")
+            expect(page.locator("#who")).to_contain_text("Logged in as ann (annotator)",
+                                                         timeout=20_000)
+            expect(page.locator("#logout-btn")).to_be_visible()
+            expect(page.locator("#annotator")).to_be_hidden()
+            for tab in ("Work queue", "Corrections", "Retraining and versions"):
+                page.get_by_role("tab", name=tab).click()
+                for sel in admin_only:
+                    expect(page.locator(sel)).to_have_count(0)
+            expect(page.locator("#versions")).to_be_visible()  # reading is for everyone
+            page.locator("#logout-btn").click()
+            expect(page.get_by_role("button", name="Login")).to_be_visible(timeout=15_000)
+
+            _login(page, url, "boss", "boss-pw")
+            expect(page.locator("#who")).to_contain_text("Logged in as boss (admin)",
+                                                         timeout=20_000)
+            page.get_by_role("tab", name="Retraining and versions").click()
+            expect(page.locator("#retrain-btn")).to_be_visible()
+            expect(page.locator("#promote-btn")).to_be_visible()
+        finally:
+            browser.close()
+
+
+def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path) -> None:
+    """?example=edge opens that example with its answer; at 390 px the answer comes before
+    the inputs; ?tab= opens a tab."""
+    from playwright.sync_api import expect, sync_playwright
+
+    weights = os.environ.get("APP_WEIGHTS") or make_checkpoint(tmp_path / "w.pt")
+    url, _ = launch("phone", tmp_path / "data", weights)
+    shot = os.environ.get("APP_SCREENSHOT_PHONE") or str(tmp_path / "app_phone.png")
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 390, "height": 844})
+            page.goto(f"{url}?example=edge")
+            expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
+            expect(page.locator("#views tr")).to_have_count(6)
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)
+            answer = page.locator("#headline").bounding_box()
+            inputs = page.locator("#views").bounding_box()
+            assert answer["y"] < inputs["y"] and answer["y"] < 844  # on the first screen
+            page_width = page.evaluate("document.documentElement.scrollWidth")
+            assert page_width <= 390  # nothing wider than the phone
+            page.locator("#saliency").scroll_into_view_if_needed()  # a lazy image: loads in view
+            expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
+            _scroll_through(page)
+            page.screenshot(path=shot, full_page=True)
+            page.goto(f"{url}?tab=corrections")
+            expect(page.locator("#corrections")).to_be_visible(timeout=20_000)
+            expect(page.locator("#workspace")).to_be_hidden()
+        finally:
+            browser.close()
+    assert os.path.getsize(shot) > 10_000
+
+
+def _scroll_through(page) -> None:
+    """Scroll down the page and back, so lazily loaded images are in a full-page screenshot."""
+    height = page.evaluate("document.body.scrollHeight")
+    for y in range(0, height, 600):
+        page.evaluate(f"window.scrollTo(0, {y})")
+        time.sleep(0.15)
+    page.evaluate("window.scrollTo(0, 0)")
+    time.sleep(0.5)
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="the shipped weights are not installed")
+def test_a_keyboard_annotator_corrects_every_item_without_a_mismatch(tmp_path,
+                                                                     tiny_dataset) -> None:
+    """benchmarks/bench_queue_keys.py's scripted annotator: Alt+N, Alt+<strategy>, Alt+S for
+    each item at 1280x800; every record bound to its own views and its item's label (the
+    seconds per item are the benchmark's to report, not a test's)."""
+    import sys
+
+    from playwright.sync_api import sync_playwright
+
+    from grasp_demo.app import admin as A
+    from grasp_demo.data.dataset_io import read_manifest
+
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    from bench_queue_keys import annotate, mismatches
+
+    labels = {r.id: list(r.label) for r in read_manifest(tiny_dataset)}
+    url, demo = launch("keys", tmp_path / "data", SHIPPED)
+    ctx = demo.grasp_ctx
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(f"{url}?tab=queue")
+            _field(page, "annotator").fill("kim")
+            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+            for btn in ("#next-btn", "#save-btn", "#accept-btn", "#strategy-FAIL"):
+                box = page.locator(btn).bounding_box()  # all on the first screen
+                assert box and box["y"] + box["height"] <= 800, btn
+            times = annotate(page, labels, 8)
+        finally:
+            browser.close()
+    assert len(times) == 8 and mismatches(ctx, labels) == []
+    assert ctx.store.query("SELECT COUNT(*) FROM corrections")[0][0] == 8
