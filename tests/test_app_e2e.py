@@ -64,8 +64,9 @@ def test_predict_through_the_client(client) -> None:
     for path in (pseudo, saliency):  # one picture of all six views per panel
         with Image.open(path) as img:
             assert img.mode == "RGB" and img.size[0] >= 3 * 256 and img.size[1] >= 2 * 256
-    with Image.open(share) as img:
-        assert img.size[0] > 100
+    rows = share["value"]["data"]  # the leave-one-out bar plot: one bar per view
+    assert [r[0] for r in rows] == [f"view {k}" for k in range(1, 7)]
+    assert all(isinstance(r[1], float) for r in rows) and "left out" in share["title"]
     expl = client.predict(files(EXAMPLE_VIEWS), predicted, f"1. {result['sequence'][0]}",
                           api_name="/explain")
     with Image.open(expl[0]) as img:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import math
+from pathlib import Path
 
 import gradio as gr
 import numpy as np
@@ -11,6 +12,7 @@ import pytest
 from app_support import EXAMPLE_VIEWS, image_bytes, make_checkpoint, write
 
 from grasp_demo.app import admin as A
+from grasp_demo.app import corrections as C
 from grasp_demo.app import handlers as H
 from grasp_demo.app.context import AppContext, User
 from grasp_demo.data.dataset_io import read_manifest
@@ -387,7 +389,10 @@ def test_corrections_show_their_zone_and_a_picked_record_its_views(ctx) -> None:
     assert row[1].endswith(__import__("time").strftime("%Z"))
     views = H.record_views(ctx, row[0])
     assert [c for _, c in views] == ["view 1", "view 2", "view 3"]
-    assert all(ctx.store.data_dir in __import__("pathlib").Path(p).parents for p, _ in views)
+    stored = [ctx.store.view_path(s) for s in C.view_shas(ctx.store, row[0])]
+    for (copy, _), original in zip(views, stored):  # checked copies, never the stored files
+        assert ctx.store.data_dir not in Path(copy).parents
+        assert Path(copy).read_bytes() == original.read_bytes()
 
 
 def test_one_view_has_no_view_effects(ctx) -> None:

@@ -339,8 +339,8 @@ def list_corrections(ctx: AppContext, annotator: str = "", version=None, strateg
 
 def record_views(ctx: AppContext, cid: int) -> list[tuple[str, str]]:
     """A saved record's views as (file, caption), for the corrections table's thumbnails."""
-    shas = C.view_shas(ctx.store, int(cid))
-    return [(str(ctx.store.view_path(s)), f"view {k + 1}") for k, s in enumerate(shas)]
+    files = ctx.outbox.hand([ctx.store.view_path(s) for s in C.view_shas(ctx.store, int(cid))])
+    return [(f, f"view {k + 1}") for k, f in enumerate(files)]
 
 
 def undo(ctx: AppContext, request, annotator: str) -> str:

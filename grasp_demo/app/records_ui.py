@@ -20,8 +20,6 @@ def panel() -> SimpleNamespace:
     w.history = gr.Dataframe(headers=R.HISTORY_COLUMNS, label="Record history (every save, "
                              "review, export, retraining and delete)", elem_id="history",
                              interactive=False, wrap=True)
-    w.record_views = gr.Gallery(label="Record views", elem_id="record-views", columns=6,
-                                height="auto", interactive=False)
     with gr.Row():
         w.exports = gr.Dropdown([], value=None, label="Earlier exports (yours; an admin sees "
                                 "everyone's)", elem_id="exports", scale=2)
@@ -31,7 +29,8 @@ def panel() -> SimpleNamespace:
 
 
 def wire(ctx: AppContext, w: SimpleNamespace) -> None:
-    """Events of ``panel`` (``w`` also holds the annotator, record id and export file boxes)."""
+    """Events of ``panel`` (``w`` also holds the annotator, record id, record views and export
+    file boxes)."""
     def history(annotator, record_id, request: gr.Request):
         return R.record_history(ctx, request, annotator, record_id)
 
