@@ -49,3 +49,20 @@ def test_focus_repeats_only_the_examples_the_parent_answers_otherwise(tmp_path) 
     assert metrics["missed_before"] == 3
     assert metrics["steps"] == 6 + 3 * 2  # every example once, the missed ones twice more
     assert load_checkpoint(path).data_recipe["options"]["blend"] == 0.5
+
+
+def test_train_top_keeps_the_lower_stages_and_moves_the_rest(tmp_path) -> None:
+    parent = make_checkpoint(tmp_path / "p.pt")
+    scenes = synthetic_scenes(4)
+    examples = [(scenes.views[i].numpy(), ["reach:top", "close:power"]) for i in range(4)]
+    opts = FineTuneOptions(n_replay=0, n_val=2, epochs=1, batch_size=2, repeat=1, blend=1.0,
+                           train="top", freeze_bn=True, lr=1e-2)
+    path, _ = fine_tune(parent, examples, out=tmp_path / "top.pt", options=opts)
+    old, new = (load_checkpoint(p).model.state_dict() for p in (parent, path))
+    convs = sorted({int(k.split(".")[1]) for k in old if k.startswith("backbone.")
+                    and k.endswith(".weight") and old[k].dim() == 4})
+    lower = [k for k in old if k.startswith("color.") or any(
+        k.startswith(f"backbone.{i}.") for i in range(convs[-1]))]
+    assert lower and all(torch.equal(old[k], new[k]) for k in lower)
+    assert not torch.equal(old["decoder.out.weight"], new["decoder.out.weight"])
+    assert not torch.equal(old[f"backbone.{convs[-1]}.weight"], new[f"backbone.{convs[-1]}.weight"])

@@ -19,6 +19,7 @@ from .evaluate import evaluate, predict_scenes
 from .loop import KEEPS, FitOptions, fit, fit_markov
 
 REPLAYS = ("parent", "plain")  # replay drawn like the parent's training data, or any family plain
+TRAINS = ("all", "top")  # every weight, or only the last convolution stage and the head
 # The most a correction's views may be perturbed while its label stays exact (spec §3): noise of
 # sigma 0.03, blur of 1 px, and a zoom within what the camera distance jitter (R 0.60 +- 0.05)
 # gives. Mirroring is exact (a mirrored scene has the same w, l, h, e, g: ``augment.geometric``).
@@ -55,6 +56,7 @@ class FineTuneOptions:
     replay: str = "parent"         # how they are drawn: REPLAYS
     n_val: int = 48                # generated scenes (margins applied) scored before and after
     freeze_bn: bool = True         # BatchNorm running statistics stay the parent's
+    train: str = "all"             # the weights trained: TRAINS
     pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
     ema: float = 0.0               # decay of a moving average of the weights (0: off)
     keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
@@ -72,8 +74,9 @@ class FineTuneOptions:
         if min(self.repeat, self.n_val, self.workers) < 1 or min(self.focus, self.n_replay) < 0:
             raise ValueError("fine-tuning needs repeat >= 1, focus >= 0, n_replay >= 0, "
                              "n_val >= 1 and workers >= 1")
-        if self.replay not in REPLAYS or self.keep not in KEEPS:
-            raise ValueError(f"replay must be one of {REPLAYS} and keep one of {KEEPS}")
+        if self.replay not in REPLAYS or self.keep not in KEEPS or self.train not in TRAINS:
+            raise ValueError(f"replay must be one of {REPLAYS}, keep one of {KEEPS} and train "
+                             f"one of {TRAINS}")
         if self.pull < 0 or self.weight_decay < 0 or not 0 <= self.ema < 1:
             raise ValueError("pull and weight_decay must be >= 0, and ema from 0 to below 1")
         if not 0 < self.blend <= 1:
@@ -161,6 +164,8 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
                           patience=10_000, keep=o.keep, budget_s=o.budget_s, augment=o.augment,
                           ema=o.ema, freeze_bn=o.freeze_bn, pull=o.pull, progress_bar=False,
                           callback=progress)
+    if o.train == "top":
+        freeze_lower(new.model)
     result = fit(new.model, train, val, fit_opts)
     if o.blend < 1:
         blend_into(new.model, base.model, o.blend)
@@ -179,6 +184,18 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
         extra["augment"] = o.augment.to_dict()
     path = save_checkpoint(out, new.model, metrics=metrics, data_recipe=data_recipe, extra=extra)
     return path, metrics
+
+
+def freeze_lower(model: torch.nn.Module) -> None:
+    """Train only the top: the pseudo-colouring and every convolution stage below the last one
+    (of the backbone and the fovea) keep the parent's weights."""
+    model.color.requires_grad_(False)
+    for stack in (model.backbone, getattr(model, "fovea", None)):
+        if stack is None:
+            continue
+        convs = [i for i, m in enumerate(stack) if isinstance(m, torch.nn.Conv2d)]
+        for m in list(stack)[:convs[-1]]:
+            m.requires_grad_(False)
 
 
 @torch.no_grad()
