@@ -1,4 +1,6 @@
-"""GraspWorld app: ``python app.py [--host 127.0.0.1] [--port 7860] [--data-dir data] [--auth FILE]``.
+"""GraspWorld app.
+
+    python app.py [--host 127.0.0.1] [--port 7860] [--data-dir data] [--auth FILE]
 
 Thin by design: it parses the arguments, refuses to listen beyond this machine without auth or
 on a data folder it cannot write (one line, exit status 2), and launches

@@ -39,7 +39,7 @@ def main() -> None:
                   progress=False))  # warm the worker start-up path once
     rows = []
     for workers in (1, 2):
-        r = rate(lambda: list(generate(args.n, 0, args.views, args.size, opts, workers, False)),
+        r = rate(lambda w=workers: list(generate(args.n, 0, args.views, args.size, opts, w, False)),
                  args.n)
         rows.append((f"in memory, {workers} worker(s)", r))
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,15 +1,16 @@
 """Training throughput on two cores: one process with two threads against two one-thread processes
 (``torchrun --nproc_per_node=2``) that all-reduce gradients every step (DistributedDataParallel)
-or step alone and average their parameters every K steps (``--local-sgd K``), side by side in one run.
+or step alone and average their parameters every K steps (``--local-sgd K``), side by side in one
+run.
 
     python benchmarks/bench_parallel.py [--steps 40] [--repeats 2] [--local-sgd 8 32]
 
-Each mode times the project's one optimizer-step path (``training.loop.train_one_epoch``) of the shipped
-model (``--fovea 24 --context-size 32 --resize-first``) with the shipped command's augmentation
-(its random view counts make the processes' steps uneven, as in training) on random 6-view scenes
-at 128 px, a batch of 32 a process, after a warm-up; a process's figure is the scenes all processes
-trained on per second. Prints scenes/s and the ratio to the one-process row. Validation and data
-generation are not timed.
+Each mode times the project's one optimizer-step path (``training.loop.train_one_epoch``) of the
+shipped model (``--fovea 24 --context-size 32 --resize-first``) with the shipped command's
+augmentation (its random view counts make the processes' steps uneven, as in training) on random
+6-view scenes at 128 px, a batch of 32 a process, after a warm-up; a process's figure is the scenes
+all processes trained on per second. Prints scenes/s and the ratio to the one-process row.
+Validation and data generation are not timed.
 """
 
 from __future__ import annotations
@@ -28,9 +29,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 def worker(steps: int, repeats: int, local_sgd: int, threads: int) -> None:
     import torch
+    from bench_train import SHIPPED_AUG, random_scenes
     from torch.nn.parallel import DistributedDataParallel as DDP
 
-    from bench_train import SHIPPED_AUG, random_scenes
     from grasp_demo.model import GraspNet, GraspNetConfig
     from grasp_demo.training.loop import TrainState, init_distributed, train_one_epoch
 

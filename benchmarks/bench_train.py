@@ -4,9 +4,9 @@
                                      [--fovea 24 --context-size 32 [--middle 64] [--patch]
                                       [--fovea-only]]
 
-Times the project's one optimizer-step path (``training.loop.train_one_epoch``: augmentation, forward,
-backward, AdamW) on random 6-view scenes at 128 px, the default GraspNet, after a warm-up, for
-each precision, with the weights in channels-last layout as ``fit`` keeps them (and, for the
+Times the project's one optimizer-step path (``training.loop.train_one_epoch``: augmentation,
+forward, backward, AdamW) on random 6-view scenes at 128 px, the default GraspNet, after a warm-up,
+for each precision, with the weights in channels-last layout as ``fit`` keeps them (and, for the
 ratio, fp32 in the default layout). Prints scenes/s and the speed-up over plain fp32. bf16 is fast
 where the CPU has AMX or AVX-512 BF16 (``lscpu | grep -o amx_bf16``); elsewhere it is emulated and
 slower, which this benchmark shows too. With ``--fovea F --context-size C`` it also times, fp32
@@ -33,7 +33,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from grasp_demo.model import AugmentConfig, GraspNet, GraspNetConfig  # noqa: E402
 from grasp_demo.model.batch import SceneSet  # noqa: E402
 from grasp_demo.training.loop import TrainState, train_one_epoch  # noqa: E402
-
 
 # The shipped command's --aug flags (README): no blur, so the augmentation can be made by stream.
 SHIPPED_AUG = AugmentConfig(blur=0.0, noise=0.01, scale=0.02, hflip=0.5, gamma=0.1, contrast=0.1)

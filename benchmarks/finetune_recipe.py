@@ -81,7 +81,7 @@ def parse_set(pairs: list[str]) -> FineTuneOptions:
     try:
         return FineTuneOptions(**kw).check()
     except ValueError as exc:
-        raise SystemExit(f"--set: {exc}")
+        raise SystemExit(f"--set: {exc}") from None
 
 
 def scene_set(n: int, seed: int, options: SamplerOptions, cache: Path, size: int

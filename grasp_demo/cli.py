@@ -65,7 +65,8 @@ def _facets(text: str) -> int:
 def _add_generate(sub: argparse._SubParsersAction) -> None:
     from .data import generate as gen
     from .spec import STRATEGY_ORDER
-    from .world.sampler import family_names, parse_strategies
+    from .world.sampler import parse_strategies
+    from .world.shapes import FAMILIES, OPT_IN
 
     p = sub.add_parser(
         "generate", help="generate a labelled dataset of rendered scenes (spec §6 format)",
@@ -84,8 +85,9 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--margins", action="store_true",
                    help="leave out scenes in the evaluation margins of §4")
     p.add_argument("--families", metavar="a,b,...",
-                   help="shape families to use, comma-separated (default all): "
-                        + ", ".join(family_names()))
+                   help="shape families to use, comma-separated (default: "
+                        + ", ".join(FAMILIES) + "; opt-in, drawn only when named: "
+                        + ", ".join(OPT_IN) + ")")
     p.add_argument("--jitter", action="store_true", help="jitter the cameras as §3 allows")
     p.add_argument("--near", type=float, default=0.0, metavar="P",
                    help="draw this share of the scenes (0..1) again until they lie within "

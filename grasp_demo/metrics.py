@@ -48,7 +48,7 @@ def paired_counts(right_a: Sequence[bool], right_b: Sequence[bool]) -> dict:
 
 
 def canonical_key(valid: dict[str, float]) -> str:
-    """The canonical sequence: greatest p; ties go to the first listed (the manifest keeps §1 order)."""
+    """The canonical sequence: greatest p; ties go to the first listed (manifests keep §1 order)."""
     return max(valid, key=lambda k: (valid[k], -list(valid).index(k)))
 
 

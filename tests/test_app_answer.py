@@ -7,8 +7,14 @@ import pytest
 from app_support import EXAMPLE_VIEWS, image_bytes, make_checkpoint, write
 
 from grasp_demo.app import handlers as H
-from grasp_demo.app.answer import (STRATEGY_WORDS, failed, headline, input_notes,
-                                   not_a_strategy, sequence_hint)
+from grasp_demo.app.answer import (
+    STRATEGY_WORDS,
+    failed,
+    headline,
+    input_notes,
+    not_a_strategy,
+    sequence_hint,
+)
 from grasp_demo.app.context import AppContext
 from grasp_demo.app.images import read_view
 from grasp_demo.app.inline import UNKNOWN, Errors, catching

@@ -11,8 +11,16 @@ import pytest
 from app_support import launch, make_checkpoint
 
 from grasp_demo import cli
-from grasp_demo.app.auth import (AuthFileError, LoginThrottle, LoginThrottled, User,
-                                 hash_password, login_client, read_auth_file, verify_password)
+from grasp_demo.app.auth import (
+    AuthFileError,
+    LoginThrottle,
+    LoginThrottled,
+    User,
+    hash_password,
+    login_client,
+    read_auth_file,
+    verify_password,
+)
 from grasp_demo.app.context import AppContext
 
 

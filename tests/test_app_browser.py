@@ -8,8 +8,8 @@ instead of the tiny random one).
 
 from __future__ import annotations
 
-import json
 import itertools
+import json
 import os
 import re
 import shutil
@@ -284,7 +284,7 @@ def test_race_example_edge_then_side_then_save(tmp_path) -> None:
 def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> None:
     """Alt+N, Alt+A, Alt+S 250 ms apart, item after item: no record pairs the previous item's
     answer with the next item's views."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import sync_playwright
 
     from grasp_demo.app import admin as A
 

@@ -47,8 +47,8 @@ def save(client, who, corrected=TOP, paths=EXAMPLE_VIEWS, predicted="reach:top f
 def test_every_required_endpoint_exists(client) -> None:
     api = client.view_api(print_info=False, return_format="dict")["named_endpoints"]
     for name in ("predict", "save_correction", "list_corrections", "export", "retrain",
-                 "retrain_status", "promote", "rollback", "explain", "visualize", "next_item", "undo",
-                 "delete_correction", "review_accept", "review_reject", "import_session"):
+                 "retrain_status", "promote", "rollback", "explain", "visualize", "next_item",
+                 "undo", "delete_correction", "review_accept", "review_reject", "import_session"):
         assert f"/{name}" in api
 
 
@@ -171,7 +171,8 @@ def auth_url(tmp_path_factory):
 
 
 def test_auth_decides_who_saves_and_only_admins_administer(auth_url) -> None:
-    with pytest.raises(Exception):
+    # gradio answers a wrong password with 400, which the client raises as this ValueError
+    with pytest.raises(ValueError, match="Could not login"):
         Client(auth_url, auth=("ann", "wrong"), verbose=False)
     ann = Client(auth_url, auth=("ann", "ann-pw"), verbose=False)
     msg, cid = save(ann, "someone-else")

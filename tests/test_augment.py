@@ -127,8 +127,12 @@ def test_augment_streams_geometry_is_grid_sample_then_the_streams_crops_and_resi
 def test_augment_streams_photometry_matches_the_whole_view_path_within_a_gray_level():
     """On the crop the per-pixel maps are exact; on the resized whole view the gamma after the
     resize and the mean taken there differ by far less than a gray level at the shipped ranges."""
-    from grasp_demo.model.augment import (_kept_views, apply_photometric, augment_streams,
-                                          draw_photometric)
+    from grasp_demo.model.augment import (
+        _kept_views,
+        apply_photometric,
+        augment_streams,
+        draw_photometric,
+    )
     net, (views, mask) = _stream_net(), _rendered()
     cfg = AugmentConfig(blur=0.0, noise=0.0, scale=0.02, hflip=0.5, gamma=0.1, contrast=0.1)
     g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
@@ -146,6 +150,7 @@ def test_augment_streams_photometry_matches_the_whole_view_path_within_a_gray_le
 
 def test_resize_noise_gain_is_the_std_white_noise_keeps_through_the_resize():
     import torch.nn.functional as F
+
     from grasp_demo.model.augment import resize_matrix, resize_noise_gain
     noise = torch.randn(64, 1, 128, 128, generator=torch.Generator().manual_seed(0))
     for side, dst in [(128, 32), (64, 32)]:

@@ -22,7 +22,8 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 
 def _tree_bytes(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(root)): p.read_bytes()
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_help_lists_the_commands() -> None:
@@ -119,7 +120,8 @@ def test_missing_required_arguments(capsys: pytest.CaptureFixture) -> None:
     assert "COMMAND" in capsys.readouterr().err
 
 
-def test_existing_folder_is_refused_with_exit_1(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+def test_existing_folder_is_refused_with_exit_1(tmp_path: Path,
+                                                capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "ds"
     out.mkdir()
     (out / "notes.txt").write_text("keep me")

@@ -20,7 +20,8 @@ def _dims(scene: dict) -> Dims:
 
 
 def _tree_bytes(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {str(p.relative_to(root)): p.read_bytes()
+            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def test_same_arguments_same_bytes_for_any_worker_count(tmp_path: Path) -> None:
@@ -101,7 +102,8 @@ def test_families_restrict_shapes_and_unknown_ones_are_refused() -> None:
     ({"size": 0}, "view size"), ({"seed": -1}, "non-negative"), ({"workers": 0}, "workers"),
     ({"options": SamplerOptions(near=1.5)}, "near-threshold share"),
     ({"options": SamplerOptions(near=0.5, near_band=0)}, "near-threshold band"),
-    ({"options": SamplerOptions(facets=10)}, "facets must be 0 .exact surfaces. or a multiple of 4"),
+    ({"options": SamplerOptions(facets=10)},
+     "facets must be 0 .exact surfaces. or a multiple of 4"),
 ])
 def test_bad_arguments_are_refused_before_work(kwargs: dict, message: str) -> None:
     args = {"n": 2, **kwargs}

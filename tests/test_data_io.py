@@ -9,14 +9,24 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from grasp_demo.data.dataset_io import (MANIFEST, DatasetError, Record, load_dataset, load_views,
-                                        read_manifest, record_from_dict, to_gray, write_dataset)
+from grasp_demo.data.dataset_io import (
+    MANIFEST,
+    DatasetError,
+    Record,
+    load_dataset,
+    load_views,
+    read_manifest,
+    record_from_dict,
+    to_gray,
+    write_dataset,
+)
 
 EDGE, FLIP = "reach:top slide:edge edge-grasp", "reach:top flip close:pinch"
 
 
 def _record(i: int, n_views: int = 3) -> Record:
-    return Record(id=f"s{i:06d}", views=[], azimuth_deg=[360.0 * k / n_views for k in range(n_views)],
+    return Record(id=f"s{i:06d}", views=[],
+                  azimuth_deg=[360.0 * k / n_views for k in range(n_views)],
                   label=EDGE.split(), valid={EDGE: 0.75, FLIP: 0.25},
                   scene={"shape": "box", "w": 0.07, "l": 0.16, "h": 0.012, "yaw_deg": 33.0,
                          "e": 0.1167, "g": None, "seed": i})

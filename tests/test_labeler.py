@@ -77,7 +77,7 @@ def test_paired_counts_split_the_disagreements_and_test_them_exactly():
 
 def test_strategy_breakdown_counts_by_canonical_strategy_and_names_the_wrong_answers():
     from grasp_demo.metrics import strategy_breakdown
-    top, pinch = " ".join(STRATEGIES["TOP"]), " ".join(STRATEGIES["PINCH"])
+    top = " ".join(STRATEGIES["TOP"])
     edge, flip = " ".join(STRATEGIES["EDGE"]), " ".join(STRATEGIES["FLIP"])
     valids = [{top: 1.0}] * 3 + [{edge: 0.75, flip: 0.25}] * 2
     preds = [STRATEGIES["TOP"], STRATEGIES["PINCH"], ("reach:side", "fail"),
@@ -95,7 +95,7 @@ def test_strategy_breakdown_counts_by_canonical_strategy_and_names_the_wrong_ans
 
 def test_calibration_bins_the_answers_by_probability_and_scores_them():
     from grasp_demo.metrics import calibration
-    top, pinch = " ".join(STRATEGIES["TOP"]), " ".join(STRATEGIES["PINCH"])
+    top = " ".join(STRATEGIES["TOP"])
     valids = [{top: 1.0}] * 5
     preds = [STRATEGIES["TOP"], STRATEGIES["TOP"], STRATEGIES["PINCH"], STRATEGIES["TOP"],
              STRATEGIES["PINCH"]]

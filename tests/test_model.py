@@ -6,13 +6,18 @@ import math
 
 import pytest
 import torch
-
-from grasp_demo.model import GraspNetConfig, ViewPool, pack_targets, scene_targets
-from grasp_demo.model.backbone import (PseudoColor, TableLookup, build_backbone, make_layers,
-                                       out_channels)
-from grasp_demo.model.config import ConfigError
-from grasp_demo.model.vocab import BOS_ID, EOS_ID, PAD_ID, MAX_STEPS, VocabError, encode
 from model_support import tiny_config, tiny_net
+
+from grasp_demo.model import GraspNetConfig, Targets, ViewPool, pack_targets, scene_targets
+from grasp_demo.model.backbone import (
+    PseudoColor,
+    TableLookup,
+    build_backbone,
+    make_layers,
+    out_channels,
+)
+from grasp_demo.model.config import ConfigError
+from grasp_demo.model.vocab import BOS_ID, EOS_ID, MAX_STEPS, PAD_ID, VocabError, encode
 
 TARGETS = [scene_targets(["reach:top", "close:power"], None),
            scene_targets(None, {"reach:top slide:edge edge-grasp": 0.75,
@@ -29,7 +34,7 @@ def test_forward_shapes_and_loss(color, pool, seed_mode, merge):
     tokens, index, weights = pack_targets(TARGETS)
     assert tokens.shape == (3, MAX_STEPS + 1) and index.tolist() == [0, 1, 1]
     dims, known = torch.zeros(2, 6), torch.ones(2, 6, dtype=torch.bool)
-    logits, loss = net(views, mask, tokens, index, weights, dims, known)
+    logits, loss = net(views, mask, Targets(tokens, index, weights, dims, known))
     assert logits.shape == (3, MAX_STEPS, 12)
     assert torch.isfinite(loss) and loss.item() > 0
     (maps,) = net.view_features(views, mask)  # one stream without a fovea
@@ -42,8 +47,8 @@ def test_loss_is_expected_nll_over_the_valid_set():
     net = tiny_net().eval()
     views, mask = torch.rand(1, 2, 1, 32, 32), torch.ones(1, 2, dtype=torch.bool)
     tokens, index, weights = pack_targets([TARGETS[1]])
-    _, loss = net(views, mask, tokens, index, weights)
-    single = [net(views, mask, tokens[i:i + 1])[1] for i in range(2)]
+    _, loss = net(views, mask, Targets(tokens, index, weights))
+    single = [net(views, mask, Targets(tokens[i:i + 1]))[1] for i in range(2)]
     assert loss.item() == pytest.approx(0.75 * single[0].item() + 0.25 * single[1].item(), rel=1e-5)
 
 
@@ -86,7 +91,7 @@ def test_predicate_loss_is_part_of_the_loss_and_trains_its_head():
     losses = []
     for w in (0.0, 1.0):
         net = tiny_net(predicate_weight=w).eval()
-        _, loss = net(views, mask, tokens, index, weights, dims, known)
+        _, loss = net(views, mask, Targets(tokens, index, weights, dims, known))
         losses.append(loss)
     assert (tiny_net().predicates is None) and losses[1].item() > losses[0].item()
     losses[1].backward()
@@ -101,9 +106,9 @@ def test_view_aux_loss_is_the_aux_loss_of_every_view_read_alone():
     dims, known = torch.randn(2, 6) * 0.5, torch.ones(2, 6, dtype=torch.bool)
     known[0, 5] = False  # scene 0 has no wall distance
     net = tiny_net(predicate_weight=1.0, view_aux_weight=0.5).eval()
-    _, loss = net(views, mask, tokens, index, weights, dims, known)
+    _, loss = net(views, mask, Targets(tokens, index, weights, dims, known))
     net.config.view_aux_weight = 0.0
-    _, pooled_only = net(views, mask, tokens, index, weights, dims, known)
+    _, pooled_only = net(views, mask, Targets(tokens, index, weights, dims, known))
     one = torch.ones(1, 1, dtype=torch.bool)
     real = mask.nonzero().tolist()  # (scene, view) of the 5 real views
     single = torch.cat([net.encode(views[b:b + 1, v:v + 1], one) for b, v in real])
@@ -186,8 +191,8 @@ def test_fovea_stream_reads_the_centre_at_full_resolution():
                               net.encode(views[:1, perm], mask[:1]), atol=1e-6)
     net.train()
     tokens, index, weights = pack_targets(TARGETS)
-    _, loss = net(views, mask, tokens, index, weights, torch.zeros(2, 6),
-                  torch.ones(2, 6, dtype=torch.bool))
+    _, loss = net(views, mask, Targets(tokens, index, weights, torch.zeros(2, 6),
+                                       torch.ones(2, 6, dtype=torch.bool)))
     loss.backward()
     assert all(p.grad is not None for p in net.parameters())
     assert net.head.proj[0].in_features == 2 * 16 * 2 * 2  # two streams, 16 channels, 2 x 2 grid
@@ -200,6 +205,7 @@ def test_fovea_stream_reads_the_centre_at_full_resolution():
 
 def test_patch_conv_is_a_strided_conv_in_values_and_gradients():
     import torch.nn.functional as F
+
     from grasp_demo.model.backbone import PatchConv
     torch.manual_seed(0)
     conv = PatchConv(3, 8, 4)
@@ -240,7 +246,7 @@ def test_patch_stem_reads_the_whole_view_at_full_resolution():
         assert torch.allclose(a, b, atol=0.01) == same, stem
     net.train()
     tokens, index, weights = pack_targets(TARGETS)
-    _, loss = net(views, mask, tokens, index, weights)
+    _, loss = net(views, mask, Targets(tokens, index, weights))
     loss.backward()
     assert all(p.grad is not None for p in net.backbone.parameters())
     assert net.color.mix.weight.grad is not None
@@ -282,12 +288,13 @@ def test_middle_stream_reads_the_centre_crop_at_the_context_size(resize_first):
     assert net.head.proj[0].in_features == 3 * 16 * 2 * 2  # three streams
     net.train()
     tokens, index, weights = pack_targets(TARGETS)
-    _, loss = net(views, mask, tokens, index, weights)
+    _, loss = net(views, mask, Targets(tokens, index, weights))
     loss.backward()
     assert all(p.grad is not None for p in net.middle.parameters())
     assert GraspNetConfig.from_dict(net.config.to_dict()).middle == 24
     assert GraspNetConfig.from_dict({"fovea": 16}).middle == 0  # older checkpoints
-    for bad in (dict(middle=24), dict(middle=16, context_size=16), dict(middle=64, context_size=16)):
+    for bad in (dict(middle=24), dict(middle=16, context_size=16),
+                dict(middle=64, context_size=16)):
         with pytest.raises(ConfigError, match="middle"):
             tiny_config(**bad)
 
@@ -309,7 +316,7 @@ def test_resize_first_colours_the_resized_view_and_leaves_the_fovea_as_it_was():
         assert torch.allclose(w[mask], net.backbone(net.color(small)), atol=1e-6)
     net.train()
     tokens, index, weights = pack_targets(TARGETS)
-    _, loss = net(views, mask, tokens, index, weights)
+    _, loss = net(views, mask, Targets(tokens, index, weights))
     loss.backward()
     assert float(net.color.mix.weight.grad.abs().sum()) > 0  # the colouring still learns
     assert GraspNetConfig.from_dict(net.config.to_dict()).resize_first
@@ -403,8 +410,8 @@ def test_coordinate_planes_and_head_max_options():
     assert rich.head.proj[0].in_features == plain.head.proj[0].in_features + 16  # + C maxima
     views, mask = torch.rand(2, 3, 1, 32, 32), torch.ones(2, 3, dtype=torch.bool)
     tokens, index, weights = pack_targets(TARGETS)
-    _, loss = rich(views, mask, tokens, index, weights, torch.zeros(2, 6),
-                   torch.ones(2, 6, dtype=torch.bool))
+    _, loss = rich(views, mask, Targets(tokens, index, weights, torch.zeros(2, 6),
+                                        torch.ones(2, 6, dtype=torch.bool)))
     loss.backward()
     assert all(p.grad is not None for p in rich.parameters())
     rich.eval()
@@ -429,7 +436,8 @@ def test_head_loads_checkpoints_written_before_the_head_class():
 
 
 @pytest.mark.parametrize("has_bf16_lstm", [False, True])
-def test_bf16_autocast_runs_the_lstm_in_fp32_where_onednn_has_no_bf16_lstm(monkeypatch, has_bf16_lstm):
+def test_bf16_autocast_runs_the_lstm_in_fp32_where_onednn_has_no_bf16_lstm(monkeypatch,
+                                                                           has_bf16_lstm):
     import grasp_demo.model.net as net_module
     if has_bf16_lstm and not net_module._cpu_has_bf16_lstm():
         pytest.skip("this CPU has no oneDNN bf16 LSTM (no AVX-512 or AMX)")
@@ -438,11 +446,11 @@ def test_bf16_autocast_runs_the_lstm_in_fp32_where_onednn_has_no_bf16_lstm(monke
     views, mask = torch.rand(2, 3, 1, 32, 32), torch.ones(2, 3, dtype=torch.bool)
     tokens, index, weights = pack_targets(TARGETS)
     with torch.no_grad():
-        ref, _ = net(views, mask, tokens, index, weights)
+        ref, _ = net(views, mask, Targets(tokens, index, weights))
     seen = []
     hook = net.decoder.lstm.register_forward_hook(lambda m, a, out: seen.append(out[0].dtype))
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        logits, loss = net(views, mask, tokens, index, weights)
+        logits, loss = net(views, mask, Targets(tokens, index, weights))
     hook.remove()
     loss.backward()
     assert set(seen) == {torch.bfloat16 if has_bf16_lstm else torch.float32}

@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import pytest
 import torch
+from model_support import synthetic_scenes, tiny_net
 
-from grasp_demo.model import (LSTMStepper, MarkovModel, beam_search, decode, grad_cam, greedy,
-                              pack_targets, sample)
+from grasp_demo.model import (
+    LSTMStepper,
+    MarkovModel,
+    beam_search,
+    decode,
+    grad_cam,
+    greedy,
+    pack_targets,
+    sample,
+)
+from grasp_demo.model.batch import Targets
 from grasp_demo.model.markov import total_mass
 from grasp_demo.model.net import sequence_nll
 from grasp_demo.model.vocab import BOS_ID, EOS_ID, PAD_ID, encode
 from grasp_demo.spec import MAX_PRIMITIVES, STRATEGIES, strategy_name
-from model_support import synthetic_scenes, tiny_net
 
 
 def _feat(seed: int, B: int = 4):
@@ -120,7 +129,7 @@ def _overfit(steps: int = 150):
     opt = torch.optim.Adam(net.parameters(), lr=1e-2)
     net.train()
     for _ in range(steps):
-        _, loss = net(batch.views, batch.mask, batch.tokens, batch.scene_index, batch.weights)
+        _, loss = net(batch.views, batch.mask, batch.targets)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -194,7 +203,8 @@ def test_grad_cam_adds_the_fovea_over_the_crop_it_reads():
     out = torch.ones(32, 32, dtype=torch.bool)
     out[8:24, 8:24] = False  # the fovea of a 32 px view is its centre 16 x 16
     both = grad_cam(tiny_net(seed=1, fovea=16), views, tokens)
-    assert both.heat.shape == (3, 32, 32) and float(both.share.sum()) == pytest.approx(1.0, abs=1e-5)
+    assert both.heat.shape == (3, 32, 32)
+    assert float(both.share.sum()) == pytest.approx(1.0, abs=1e-5)
     fovea_only = grad_cam(_silence(tiny_net(seed=1, fovea=16), 0), views, tokens)
     assert float(fovea_only.heat[:, out].abs().max()) == 0  # nothing lands outside the crop
     assert float(fovea_only.heat[:, ~out].max()) == 1
@@ -231,7 +241,7 @@ def test_vgg_backbone_loads_a_locally_saved_state_dict(tmp_path, color):
         w = want[k].sum(dim=1, keepdim=True) if (color == "gray1" and k == "0.weight") else want[k]
         assert torch.equal(got[k], w), k
     _, loss = net(torch.rand(1, 2, 1, 64, 64), torch.ones(1, 2, dtype=torch.bool),
-                  pack_targets([[(STRATEGIES["TOP"], 1.0)]])[0])
+                  Targets(pack_targets([[(STRATEGIES["TOP"], 1.0)]])[0]))
     assert torch.isfinite(loss)
     with pytest.raises(ValueError):
         load_backbone_weights(tiny_net().backbone, state)

@@ -30,8 +30,8 @@ def test_shipped_weights_reach_valid_rate_090(fresh_scenes):
 
 
 def test_shipped_markov_baseline_loads_and_is_blind(fresh_scenes):
-    from grasp_demo.training.evaluate import evaluate_markov, load_markov
     from grasp_demo.model.markov import total_mass
+    from grasp_demo.training.evaluate import evaluate_markov, load_markov
     _, scenes = fresh_scenes
     markov = load_markov(DEFAULT_MARKOV)
     assert total_mass(markov) == pytest.approx(1.0, abs=1e-4)

@@ -94,7 +94,8 @@ def test_model_flags_set_the_config():
     cfg = model_config(parse("--fovea", "24", "--context-size", "32", "--resize-first"))
     assert (cfg.fovea, cfg.context_size, cfg.resize_first) == (24, 32, True)
     assert not model_config(parse("--fovea", "24")).resize_first
-    assert model_config(parse("--fovea", "24", "--context-size", "32", "--middle", "64")).middle == 64
+    cfg = model_config(parse("--fovea", "24", "--context-size", "32", "--middle", "64"))
+    assert cfg.middle == 64
     assert model_config(parse("--fovea", "24")).middle == 0
     with pytest.raises(TrainError, match="middle"):
         model_config(parse("--middle", "64"))  # the crop is resized to --context-size
@@ -178,8 +179,8 @@ def test_evaluate_json_keys(trained, tiny_dataset):
 
 def test_torchrun_two_processes(tiny_dataset, tmp_path):
     """Each rank validates every second scene; the metrics are those of the whole set."""
-    from grasp_demo.training.evaluate import evaluate
     from grasp_demo.data.scenes import load_scene_set
+    from grasp_demo.training.evaluate import evaluate
     out = tmp_path / "ddp" / "grasp_net.pt"
     flags = [a for a in TINY if a not in ("--val-fraction", "0.25")]
     r = _cli("train", "--data", str(tiny_dataset), *flags, "--val-data", str(tiny_dataset),
@@ -201,8 +202,8 @@ def test_torchrun_local_sgd_averages_the_processes_models(tiny_dataset, tmp_path
     """Two processes stepping alone (--local-sgd 3: two steps in all, none of them an averaging
     step) on their own halves of the scenes: averaged before each validation, so the validation
     gathered from both halves is that of the one model saved."""
-    from grasp_demo.training.evaluate import evaluate
     from grasp_demo.data.scenes import load_scene_set
+    from grasp_demo.training.evaluate import evaluate
     out, run = tmp_path / "lsgd" / "grasp_net.pt", tmp_path / "lsgd" / "run"
     flags = [a for a in TINY if a not in ("--val-fraction", "0.25")]
     r = _cli("train", "--data", str(tiny_dataset), *flags, "--val-data", str(tiny_dataset),
@@ -271,8 +272,9 @@ def test_lr_schedule_and_time_progress():
 
 
 def test_fine_tune_on_corrections(trained, tmp_path):
-    from grasp_demo.training.fine_tune import FineTuneOptions, fine_tune
     from model_support import synthetic_scenes
+
+    from grasp_demo.training.fine_tune import FineTuneOptions, fine_tune
     scenes = synthetic_scenes(4)
     examples = [(scenes.views[i].numpy(), scenes.labels[i]) for i in range(4)]
     seen = []
@@ -303,7 +305,13 @@ def test_margins_flag_leaves_in_margin_scenes_out_of_generated_training_data():
 def test_near_flag_shapes_the_training_scenes_and_not_the_validation_set():
     import torch
 
-    from grasp_demo.commands.train import TrainError, _check, generated_scene_set, get_args_parser, load_data
+    from grasp_demo.commands.train import (
+        TrainError,
+        _check,
+        generated_scene_set,
+        get_args_parser,
+        load_data,
+    )
     from grasp_demo.world.labeler import near_boundary
     from grasp_demo.world.sampler import SamplerOptions, sample_scene
     parse = get_args_parser().parse_args
@@ -323,7 +331,8 @@ def test_near_flag_shapes_the_training_scenes_and_not_the_validation_set():
     assert hard[2]["hard_appearance_share"] == 1.0 and recipe["hard_appearance_share"] == 0.0
     assert torch.equal(hard[1].views, plain_val.views)  # validation is drawn as always
     assert not torch.equal(hard[0].views, load_data(parse(base), 32, progress=False)[0].views)
-    with pytest.raises(TrainError, match="--hard-appearance-share -0.1: the hard-appearance share must be from 0 to 1"):
+    with pytest.raises(TrainError, match="--hard-appearance-share -0.1: "
+                                         "the hard-appearance share must be from 0 to 1"):
         _check(parse([*base, "--hard-appearance-share", "-0.1"]))
     for bad in (["--near", "2"], ["--near", "0.5", "--near-band", "1"],
                 ["--near", "0.5", "--near-strategies", "TOP,GRASP"]):
@@ -337,9 +346,9 @@ def test_train_step_augments_by_stream_where_the_model_reads_gray_windows(monkey
     (augment_streams), unless by_stream=False; both train (finite loss, weights move)."""
     import torch
 
-    from grasp_demo.training import loop as trainer
     from grasp_demo.model import AugmentConfig, GraspNet, GraspNetConfig
     from grasp_demo.model.batch import SceneSet
+    from grasp_demo.training import loop as trainer
     calls = {"streams": 0, "batch": 0}
     for name, key in (("augment_streams", "streams"), ("augment_batch", "batch")):
         real = getattr(trainer, name)

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from model_support import synthetic_scenes, tiny_net
 
 from grasp_demo.training.loop import FitOptions, TrainError, autocast, fit, make_ema
-from model_support import synthetic_scenes, tiny_net
 
 
 def test_ema_ramps_up_and_averages_weights_and_batchnorm_statistics():
@@ -59,8 +59,8 @@ def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy):
     the augmentation and dropout streams where they were. ``legacy``: a resume file written
     before the epoch's position and the random streams were kept (dropout off: its draws from
     the global stream are what such a file cannot restore)."""
-    from grasp_demo.model.augment import AugmentConfig
     from grasp_demo.checkpoint import read_checkpoint, save_checkpoint
+    from grasp_demo.model.augment import AugmentConfig
     train, val = synthetic_scenes(48), synthetic_scenes(8, seed=1)
     dropout = 0.0 if legacy else 0.3
 

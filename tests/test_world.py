@@ -330,7 +330,8 @@ def test_near_draws_scenes_close_to_a_threshold_and_leaves_other_sets_as_they_we
             "bracket")
     plain = SamplerOptions(balanced=True, margins=True, jitter=True, families=nine)
     # the first scenes of the README's iid test set (seed 10001), made before ``near`` existed
-    assert [(s.shape, s.w, s.h, s.e) for s in (sample_scene(10001, i, plain) for i in range(3))] == [
+    first = [sample_scene(10001, i, plain) for i in range(3)]
+    assert [(s.shape, s.w, s.h, s.e) for s in first] == [
         ("bottle", 0.045931, 0.068908, 0.09703), ("cone", 0.031379, 0.036789, 0.106565),
         ("box", 0.011987, 0.148969, 0.193065)]
     every = replace(plain, near=1.0)
@@ -355,8 +356,10 @@ def test_near_strategies_limit_the_redraw_to_the_listed_strategies():
             assert near_boundary(scene.dims, 0.3)
         else:
             assert scene == as_drawn
-    assert tops.near_applies("PINCH") and not tops.near_applies("FAIL") and plain.near_applies("FAIL")
-    assert parse_strategies(" top,PINCH,top ") == ("TOP", "PINCH") and parse_strategies(None) is None
+    assert tops.near_applies("PINCH") and not tops.near_applies("FAIL")
+    assert plain.near_applies("FAIL")
+    assert parse_strategies(" top,PINCH,top ") == ("TOP", "PINCH")
+    assert parse_strategies(None) is None
     with pytest.raises(ValueError, match="unknown near-threshold strategy GRASP; choose from: TOP"):
         replace(tops, near_strategies=("TOP", "GRASP")).check()
     with pytest.raises(ValueError, match="none given"):

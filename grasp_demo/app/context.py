@@ -13,8 +13,15 @@ from pathlib import Path
 
 from ..checkpoint import DEFAULT_WEIGHTS
 from ..training.regression import REGRESSION_N
-from .auth import (AuthFileError, LoginThrottle, LoginThrottled, User,  # noqa: F401
-                   login_client, read_auth_file, verify_password)
+from .auth import (  # noqa: F401
+    AuthFileError,
+    LoginThrottle,
+    LoginThrottled,
+    User,
+    login_client,
+    read_auth_file,
+    verify_password,
+)
 from .checks import plain_name
 from .files import Outbox
 from .jobs import Retrainer

@@ -95,7 +95,7 @@ class Engine:
         return [to_gray_square(g, self.size)[0] for g in grays]
 
     def predict(self, grays: list[np.ndarray], beam: int = 3, n_best: int = 3) -> Prediction:
-        """The n_best sequences by beam search and the baseline's answer (pictures: ``colorize``)."""
+        """Beam search's n_best sequences and the baseline's answer (pictures: ``colorize``)."""
         beam, n_best = limits(beam, n_best)
         with self._lock:
             p = self.predictor.predict(grays, beam=beam, n_best=n_best)

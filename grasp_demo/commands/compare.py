@@ -30,8 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _answers(ckpt, data: str, beam: int, mirror: bool) -> tuple[list[bool], list[bool]]:
     """Each scene's answer: valid, and canonical."""
-    from ..training.evaluate import EvaluationError, predict_scenes
     from ..data.scenes import load_scene_set
+    from ..training.evaluate import EvaluationError, predict_scenes
 
     scenes = load_scene_set(data, ckpt.config.image_size)
     if any(v is None for v in scenes.valids):

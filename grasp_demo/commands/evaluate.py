@@ -11,8 +11,14 @@ from pathlib import Path
 import torch
 
 from ..metrics import calibration, fill_breakdown, strategy_breakdown
-from ..training.evaluate import (JSON_KEYS, EvaluationError, _metrics, evaluate_markov,  # noqa: F401
-                                 load_markov, predict_scenes)
+from ..training.evaluate import (  # noqa: F401
+    JSON_KEYS,
+    EvaluationError,
+    _metrics,
+    evaluate_markov,
+    load_markov,
+    predict_scenes,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -41,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the answers with p >= 0.5, 0.7, 0.9 (key calibration)")
     parser.add_argument("--by-fill", action="store_true",
                         help="also give the valid rate by footprint fill (projected area over the "
-                             "footprint rectangle's): < 0.4, 0.4-0.6, 0.6-0.8, >= 0.8 (key by_fill)")
+                             "footprint rectangle's): < 0.4, 0.4-0.6, 0.6-0.8, >= 0.8 "
+                             "(key by_fill)")
 
 
 def scene_fills(data: str) -> list[float]:

@@ -1,4 +1,7 @@
-"""``python -m grasp_demo.commands.experiments``: the thesis's three results, reproduced at a reduced budget.
+"""The thesis's three results, reproduced at a reduced budget.
+
+    python -m grasp_demo.commands.experiments
+
 
 1. pseudo-colouring vs channel replication vs a 1-channel first conv;
 2. 1, 2, 3, 6 views, and max vs mean view pooling;
@@ -83,8 +86,8 @@ def _score(net, test, cfg: ExperimentConfig, variant: str) -> dict:
 
 def run(cfg: ExperimentConfig, log=print) -> dict:
     """Train and score every (variant, seed); returns everything results.md is made from."""
-    from ..training.evaluate import evaluate_markov
     from ..model import GraspNetConfig
+    from ..training.evaluate import evaluate_markov
     from ..training.loop import fit_markov
     torch.set_num_threads(cfg.threads)
     t0 = time.time()
@@ -173,7 +176,8 @@ def plots(res: dict, out_dir: Path) -> list[str]:
               f"Markov beam {res['config']['beam']}"]
     vals = [_mean_std(summarise(res, "greedy", best)["valid_rate"]),
             _mean_std(summarise(res, "beam", best)["valid_rate"]),
-            (res["markov"]["greedy"]["valid_rate"], 0.0), (res["markov"]["beam"]["valid_rate"], 0.0)]
+            (res["markov"]["greedy"]["valid_rate"], 0.0),
+            (res["markov"]["beam"]["valid_rate"], 0.0)]
     ax.bar(labels, [m for m, _ in vals], yerr=[s for _, s in vals], capsize=3)
     ax.set_ylim(0, 1)
     ax.set_ylabel("valid rate")
@@ -235,7 +239,8 @@ def get_args_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-val", type=int, default=d.n_val)
     p.add_argument("--epochs", type=int, default=d.epochs)
     p.add_argument("--seeds", default=",".join(map(str, d.seeds)), help="comma-separated")
-    p.add_argument("--from-json", metavar="PATH", help="only rewrite results.md from a results.json")
+    p.add_argument("--from-json", metavar="PATH",
+                   help="only rewrite results.md from a results.json")
     return p
 
 

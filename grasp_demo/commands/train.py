@@ -18,15 +18,26 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
+from ..data.scenes import generated_scene_set, load_scene_set  # noqa: F401
 from ..model import AugmentConfig, GraspNet, GraspNetConfig
 from ..model.batch import SceneSet
 from ..model.config import BACKBONES, CONTEXT_STEMS
 from ..spec import MAX_VIEWS, MIN_VIEWS, STRATEGY_ORDER
-from ..data.scenes import generated_scene_set, load_scene_set  # noqa: F401
-from ..training.loop import (KEEPS, LR_SCHEDULES, PRECISIONS, Dist, FitOptions, TrainError,  # noqa: F401
-                      TrainState, fit, fit_markov, init_distributed, train_one_epoch)
+from ..training.loop import (  # noqa: F401
+    KEEPS,
+    LR_FLOOR,
+    LR_SCHEDULES,
+    PRECISIONS,
+    Dist,
+    FitOptions,
+    TrainError,
+    TrainState,
+    fit,
+    fit_markov,
+    init_distributed,
+    train_one_epoch,
+)
 from ..world.sampler import parse_strategies
-
 
 # --------------------------------------------------------------------------- data
 
@@ -80,13 +91,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a = parser.add_argument
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--data", metavar="DIR", help="train on this spec-format dataset folder")
-    src.add_argument("--generate", type=int, metavar="N", help="train on N freshly generated scenes")
+    src.add_argument("--generate", type=int, metavar="N",
+                     help="train on N freshly generated scenes")
     a("--val-data", metavar="DIR", help="validation dataset (default: generated, or a split)")
     a("--val-fraction", type=float, default=0.05, help="held-out share of --data (default 0.05)")
     a("--val-n", type=int, default=600, help="generated validation scenes (default 600)")
     a("--val-seed", type=int, default=None, help="seed of generated validation (default seed+1)")
     a("--seed", type=int, default=0, help="seed of data generation, init and order (default 0)")
-    a("--families", metavar="a,b,...", help="shape families to generate (default all)")
+    a("--families", metavar="a,b,...",
+      help="shape families to generate (default: the default families, which leave out the "
+           "opt-in ones)")
     a("--jitter", action="store_true", help="jitter the cameras of generated scenes (§3)")
     a("--balanced", action="store_true", help="balance the canonical strategies when generating")
     a("--margins", action="store_true",
@@ -152,8 +166,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--weight-decay", type=float, default=1e-4, help="AdamW weight decay (default 1e-4)")
     a("--lr-schedule", default="cosine", choices=LR_SCHEDULES,
       help="decay of the learning rate after its warm-up over 3 %% of training (default cosine)")
-    a("--lr-floor", type=float, default=0.02, metavar="F",
-      help="the learning rate at the end of training, as a share of --lr (default 0.02)")
+    a("--lr-floor", type=float, default=LR_FLOOR, metavar="F",
+      help=f"the learning rate at the end of training, as a share of --lr (default {LR_FLOOR})")
     a("--dropout", type=float, default=0.1, metavar="P",
       help="dropout after the image head's projection and before the decoder's output layer "
            "(default 0.1)")
@@ -169,16 +183,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="set one augmentation range, e.g. --aug blur=0 --aug noise=0.01; keys: "
            + ", ".join(f"{k} ({v})" for k, v in AugmentConfig().to_dict().items()))
     a("--precision", default="fp32", choices=PRECISIONS,
-      help="bf16: forward pass under bf16 autocast, about 2x faster on CPUs with AMX (default fp32)")
+      help="bf16: forward pass under bf16 autocast, about 2x faster on CPUs with AMX "
+           "(default fp32)")
     a("--ema", type=float, default=0.0, metavar="DECAY",
-      help="validate and keep an exponential moving average of the weights, e.g. 0.998 (default off)")
+      help="validate and keep an exponential moving average of the weights, e.g. 0.998 "
+           "(default off)")
     a("--ema-log-raw", action="store_true", help="with --ema, also validate the raw weights")
     a("--local-sgd", type=int, default=0, metavar="K",
       help="under torchrun: each process takes K optimizer steps on its own gradients between "
            "averages of the parameters (local SGD; default 0: DistributedDataParallel's gradient "
            "all-reduce at every step)")
     a("--time-budget-min", type=float, default=None, help="stop after this many minutes in all")
-    a("--out", default="weights/grasp_net.pt", help="final checkpoint (default weights/grasp_net.pt)")
+    a("--out", default="weights/grasp_net.pt",
+      help="final checkpoint (default weights/grasp_net.pt)")
     a("--markov-out", default=None, help="Markov baseline JSON (default: markov.json beside --out)")
     a("--run-dir", default=None, help="folder for config.json, log.jsonl, last.pt (default runs/…)")
     a("--resume", action="store_true", help="continue from --run-dir/last.pt")

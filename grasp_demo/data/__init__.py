@@ -4,8 +4,15 @@ Only the format is imported here; ``grasp_demo.data.generate`` pulls in the rend
 on demand.
 """
 
-from .dataset_io import (DatasetError, Record, load_dataset, load_views, read_manifest,
-                         record_from_dict, write_dataset)
+from .dataset_io import (
+                         DatasetError,
+                         Record,
+                         load_dataset,
+                         load_views,
+                         read_manifest,
+                         record_from_dict,
+                         write_dataset,
+)
 
 __all__ = ["DatasetError", "Record", "load_dataset", "load_views", "read_manifest",
            "record_from_dict", "write_dataset"]

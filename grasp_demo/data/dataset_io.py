@@ -6,10 +6,10 @@ A dataset is a folder::
     s000000/v00.png ...     the views, 8-bit grayscale PNG, paths relative to the folder
 
 The reader is strict: a line that is not JSON, a field of the wrong type, an unknown token or a
-missing image raises :class:`DatasetError` naming the file and the line; nothing is skipped silently.
-The writer builds the whole dataset in a hidden sibling folder and renames it into place at the end,
-so an interrupted or failed write leaves nothing behind; it never replaces a folder that is not empty
-unless asked to, and never one that is not a dataset.
+missing image raises :class:`DatasetError` naming the file and the line; nothing is skipped
+silently. The writer builds the whole dataset in a hidden sibling folder and renames it into place
+at the end, so an interrupted or failed write leaves nothing behind; it never replaces a folder
+that is not empty unless asked to, and never one that is not a dataset.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ _SCENE_NUMBERS = ("w", "l", "h", "e", "yaw_deg")
 
 
 class DatasetError(Exception):
-    """A dataset that cannot be read or written as §6 says; the message names the file (and line)."""
+    """A dataset not readable or writable as §6 says; the message names the file (and line)."""
 
 
 @dataclass
@@ -212,7 +212,8 @@ def read_manifest(dataset_dir: str | os.PathLike, *, check_images: bool = True) 
             if check_images:
                 for v in rec.views:
                     if not (root / v).is_file():
-                        raise DatasetError(f"{where}: scene {rec.id!r}: image {root / v} is missing")
+                        raise DatasetError(
+                            f"{where}: scene {rec.id!r}: image {root / v} is missing")
             records.append(rec)
     if not records:
         raise DatasetError(f"{path}: the manifest holds no scenes")
@@ -357,7 +358,7 @@ def _write_into(tmp: Path, items: Iterable[tuple[Record, np.ndarray]],
 
 
 def _move_into_place(tmp: Path, out: Path) -> None:
-    """Rename the finished ``tmp`` to ``out``; an old dataset at ``out`` is removed only afterwards."""
+    """Rename the finished ``tmp`` to ``out``; an old dataset there is removed only afterwards."""
     if not out.exists():
         os.rename(tmp, out)
         return

@@ -23,8 +23,8 @@ def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, famil
                         hard_share: float = 0.0, workers: int = 2,
                         progress: bool = True) -> SceneSet:
     """``n`` freshly generated scenes (deterministic in the arguments) as a SceneSet."""
-    from .generate import generate
     from ..world.sampler import SamplerOptions
+    from .generate import generate
 
     options = SamplerOptions(balanced=balanced, margins=margins,
                              families=tuple(families) if families else None, jitter=jitter,

@@ -14,17 +14,29 @@ from .vocab import DEFAULT_VOCAB, pack_targets, scene_targets
 
 
 @dataclass
-class Batch:
-    """views (B, V, 1, S, S) float in [0, 1]; mask (B, V); target rows (R, T), (R,), (R,);
-    geometry targets (B, 6) and which of them are known (B, 6)."""
+class Targets:
+    """What a batch is trained towards: target rows (R, T) ``<bos> ... <eos> <pad>*``, the scene
+    of each row (R,; default one row a scene) and its weight within its scene (R,; default 1);
+    geometry targets (B, 6) and which of them are known (B, 6), when given."""
 
-    views: torch.Tensor
-    mask: torch.Tensor
-    tokens: torch.Tensor | None = None
+    tokens: torch.Tensor
     scene_index: torch.Tensor | None = None
     weights: torch.Tensor | None = None
     dims: torch.Tensor | None = None
     dims_known: torch.Tensor | None = None
+
+    def to(self, device) -> "Targets":
+        return Targets(*(None if t is None else t.to(device) for t in (
+            self.tokens, self.scene_index, self.weights, self.dims, self.dims_known)))
+
+
+@dataclass
+class Batch:
+    """views (B, V, 1, S, S) float in [0, 1]; mask (B, V); what they are trained towards."""
+
+    views: torch.Tensor
+    mask: torch.Tensor
+    targets: Targets | None = None
 
 
 def to_uint8_views(views: np.ndarray | torch.Tensor, size: int) -> torch.Tensor:
@@ -120,15 +132,16 @@ class SceneSet:
             return Batch(views, mask)
         tokens, scene_index, weights = pack_targets(
             [scene_targets(self.labels[i], self.valids[i]) for i in ix], self.vocab)
-        return Batch(views, mask, tokens, scene_index, weights, self.dims[index],
-                     self.dims_known[index])
+        return Batch(views, mask, Targets(tokens, scene_index, weights, self.dims[index],
+                                          self.dims_known[index]))
 
     def label_batch(self, index: torch.Tensor) -> Batch:
         """Like ``batch`` but with each scene's drawn label only (for the §5 NLL)."""
         ix = index.tolist()
         tokens, scene_index, weights = pack_targets(
             [scene_targets(self.labels[i], None) for i in ix], self.vocab)
-        return Batch(to_input(self.views[index]), self.mask[index], tokens, scene_index, weights)
+        return Batch(to_input(self.views[index]), self.mask[index],
+                     Targets(tokens, scene_index, weights))
 
     def all_targets(self) -> list[list[tuple[tuple[str, ...], float]]]:
         return [scene_targets(lab, val) for lab, val in zip(self.labels, self.valids)]

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .backbone import build_backbone, coordinate_planes, make_color, out_channels
+from .batch import Targets
 from .config import GraspNetConfig
 from .geometry import N_PREDICATES, N_TARGETS, geometry_loss, predicate_loss
 from .pooling import ViewPool
@@ -79,7 +80,7 @@ class Decoder(nn.Module):
         return self.out(self.drop(out))
 
     def forward(self, feat: torch.Tensor, inputs: torch.Tensor) -> torch.Tensor:
-        """Teacher forcing: feat (N, E), inputs (N, T) ids starting with <bos> -> logits (N, T, V)."""
+        """Teacher forcing: feat (N, E), inputs (N, T) ids from <bos> -> logits (N, T, V)."""
         state = self.seed(feat)
         out, _ = self._lstm(self.embed(inputs), state[:2])  # (N, T, Hd)
         return constrain(self._logits(out, state))  # (N, T, V), disallowed tokens at -inf
@@ -258,26 +259,28 @@ class GraspNet(nn.Module):
         views, mask = with_mirror(views, mask)
         return mirror_mean(self.embed_maps(self.view_features(views, mask), mask))
 
-    def forward(self, views: torch.Tensor | None, mask: torch.Tensor, tokens: torch.Tensor,
-                scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None,
-                dims: torch.Tensor | None = None, dims_known: torch.Tensor | None = None,
+    def forward(self, views: torch.Tensor | None, mask: torch.Tensor,
+                targets: Targets | None = None,
                 streams: tuple[torch.Tensor, ...] | None = None
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Teacher-forced logits and the loss.
+                ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Teacher-forced logits and the loss, or without ``targets`` the pooled feature.
 
         Args:
             views: (B, V, 1, H, W) float in [0, 1]; mask: (B, V) bool.
-            tokens: (R, T) ids ``<bos> ... <eos> <pad>*``; R == B unless scene_index says otherwise.
-            scene_index: (R,) scene of each row (several valid sequences per scene), default arange.
-            weights: (R,) weight of each row within its scene (p of the valid sequence), default 1.
-            dims, dims_known: (B, 6) geometry targets and which are known (see ``geometry``).
+            targets: the rows to teacher-force (``Targets``: tokens (R, T), R == B unless
+                ``scene_index`` says otherwise; weights; geometry targets).
             streams: the real views' stream inputs in place of ``views`` (``view_features``).
         Returns:
-            logits (R, T-1, V) predicting tokens[:, 1:]; loss = sum over rows of weight x sequence
-            NLL (nats, padding ignored), divided by B: the expected NLL per scene; plus
-            aux_weight x the geometry loss and predicate_weight x the predicate loss when
-            targets are given, and with ``view_aux_weight`` those of every view read alone.
+            with targets: logits (R, T-1, V) predicting tokens[:, 1:] and the loss = sum over
+            rows of weight x sequence NLL (nats, padding ignored), divided by B: the expected
+            NLL per scene; plus aux_weight x the geometry loss and predicate_weight x the
+            predicate loss when geometry targets are given, and with ``view_aux_weight`` those
+            of every view read alone. Without: the (B, E) pooled feature and None.
         """
+        if targets is None:
+            return self.embed_maps(self.view_features(views, mask, streams), mask), None
+        tokens, scene_index, weights = targets.tokens, targets.scene_index, targets.weights
+        dims, dims_known = targets.dims, targets.dims_known
         B = mask.shape[0]
         maps = self.view_features(views, mask, streams)
         img = self.embed_maps(maps, mask)  # (B, E)

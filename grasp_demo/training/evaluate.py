@@ -58,9 +58,10 @@ def predict_scenes(model: torch.nn.Module, scenes: SceneSet, *, beam: int = 1,
         have = [i for i in idx.tolist() if scenes.labels[i] is not None]
         if have:
             lb = scenes.label_batch(torch.tensor(have))
-            rows = torch.tensor([i - start for i in have])[lb.scene_index]
-            logits = net.decoder(feat[rows.to(device)], lb.tokens[:, :-1].to(device))
-            nlls += sequence_nll(logits, lb.tokens[:, 1:].to(device)).cpu().tolist()
+            t = lb.targets
+            rows = torch.tensor([i - start for i in have])[t.scene_index]
+            logits = net.decoder(feat[rows.to(device)], t.tokens[:, :-1].to(device))
+            nlls += sequence_nll(logits, t.tokens[:, 1:].to(device)).cpu().tolist()
     net.train(was_training)
     return ScenePredictions(preds, nlls, probs)
 

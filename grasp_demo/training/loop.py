@@ -15,10 +15,10 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from .evaluate import evaluate
 from ..model import AugmentConfig, GraspNet, MarkovModel, augment_batch
 from ..model.augment import augment_streams, streams_supported
 from ..model.batch import SceneSet
+from .evaluate import evaluate
 
 
 class TrainError(ValueError):
@@ -92,9 +92,10 @@ class TrainState:
 
 LR_SCHEDULES = ("cosine", "linear")
 KEEPS = ("best", "last")  # which weights a fit ends with
+LR_FLOOR = 0.02  # the learning rate at the end of a schedule, as a share of its peak
 
 
-def lr_at(progress: float, base: float, warmup: float = 0.03, floor: float = 0.02,
+def lr_at(progress: float, base: float, warmup: float = 0.03, floor: float = LR_FLOOR,
           schedule: str = "cosine") -> float:
     """Linear warm-up, then cosine (or linear) decay to ``floor * base``."""
     if progress < warmup:
@@ -134,7 +135,7 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
                     on_step: Callable[[TrainState, float], bool] | None = None,
                     clip: float = 5.0, precision: str = "fp32", by_stream: bool = True,
                     average_every: int = 0, schedule: str = "cosine",
-                    lr_floor: float = 0.02, freeze_bn: bool = False,
+                    lr_floor: float = LR_FLOOR, freeze_bn: bool = False,
                     anchor: list[torch.Tensor] | None = None, pull: float = 0.0) -> dict:
     """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
 
@@ -182,9 +183,7 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
             group["lr"] = step_lr
         with autocast(d.device, precision):
             _, loss = model(None if views is None else views.to(d.device), mask.to(d.device),
-                            b.tokens.to(d.device), b.scene_index.to(d.device),
-                            b.weights.to(d.device), b.dims.to(d.device),
-                            b.dims_known.to(d.device), streams=streams)
+                            b.targets.to(d.device), streams=streams)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -223,7 +222,7 @@ class FitOptions:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     lr_schedule: str = "cosine"    # decay after the warm-up: "cosine" or "linear"
-    lr_floor: float = 0.02         # the learning rate at the end, as a share of ``lr``
+    lr_floor: float = LR_FLOOR     # the learning rate at the end, as a share of ``lr``
     seed: int = 0
     eval_every: int = 300          # steps between validations (and at each epoch's end)
     patience: int = 8              # validations without improvement before stopping

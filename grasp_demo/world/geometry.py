@@ -48,7 +48,7 @@ class Primitive(ABC):
 
 @dataclass
 class Polytope(Primitive):
-    """Convex polytope: the intersection of half-spaces n_k·x <= off_k; ``verts`` are its corners."""
+    """Convex polytope: the intersection of half-spaces n_k·x <= off_k, with corners ``verts``."""
 
     normals: np.ndarray  # (K, 3) unit outward normals
     offsets: np.ndarray  # (K,)

@@ -12,7 +12,10 @@ H_BAND = (0.8 * K.H, 1.2 * K.H)
 
 @dataclass(frozen=True)
 class Dims:
-    """What the label depends on: footprint sides w <= l, height h, edge gap e, wall gap g (or None)."""
+    """What the label depends on.
+
+    Footprint sides w <= l, height h, edge gap e, wall gap g (None without a wall).
+    """
 
     w: float
     l: float
@@ -54,7 +57,8 @@ def valid_sequences(d: Dims) -> dict[str, float]:
 def canonical(d: Dims) -> str:
     """Name of the strategy with the greatest p; a tie goes to the one listed first in §1."""
     p = strategy_probs(d)
-    return max((n for n in STRATEGY_ORDER if n in p), key=lambda n: (p[n], -STRATEGY_ORDER.index(n)))
+    return max((n for n in STRATEGY_ORDER if n in p),
+               key=lambda n: (p[n], -STRATEGY_ORDER.index(n)))
 
 
 def _perturbed(d: Dims, factors: tuple[float, ...] = (0.9, 1.1)):

@@ -172,7 +172,8 @@ def sample_appearance(rng: np.random.Generator) -> Appearance:
         if abs(obj - table) >= MIN_ALBEDO_GAP:
             break
     return Appearance(
-        light_elevation_deg=float(rng.uniform(30, 80)), light_azimuth_deg=float(rng.uniform(0, 360)),
+        light_elevation_deg=float(rng.uniform(30, 80)),
+        light_azimuth_deg=float(rng.uniform(0, 360)),
         ambient=float(rng.uniform(*AMBIENT)), albedo_table=float(table),
         albedo_wall=float(rng.uniform(0.5, 0.9)), albedo_floor=float(rng.uniform(0.05, 0.25)),
         albedo_object=float(obj), albedo_background=float(rng.uniform(0.0, 0.3)),
