@@ -1,7 +1,7 @@
 """How well the OOD score tells in-distribution scenes from inputs that break the world's rules.
 
     python benchmarks/bench_ood.py [--weights weights/grasp_net.pt] [--n-iid 600] [--n 300]
-                                   [--json FILE] [--compare]
+                                   [--json FILE] [--compare [--n-fit-pooled 1000]]
 
 The checkpoint must hold OOD statistics (``python -m grasp_demo calibrate-ood``). Held-out
 in-distribution scenes (seed 60003, drawn like the calibration set) are scored against:
@@ -16,7 +16,10 @@ in-distribution scenes (seed 60003, drawn like the calibration set) are scored a
 and, as a control that is *not* a break of the world, scenes of the shape families left out of
 training (the model handles them; a low AUROC there is the wanted answer).
 AUROC is the probability that a shifted input scores above an in-distribution one (ties half).
-``--compare`` also scores the first decoding step's energy and max log-probability.
+Reported: the stored score ("score", its "flagged" share above the threshold) and its two parts
+alone (layout, consistency). ``--compare`` also scores the first decoding step's energy and
+max log-probability, and the previous score, the pooled feature's Mahalanobis distance, fitted
+here on ``--n-fit-pooled`` scenes drawn like the training recipe (seed FIT_SEED).
 """
 
 from __future__ import annotations
@@ -37,7 +40,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from grasp_demo.checkpoint import DEFAULT_WEIGHTS, load_checkpoint  # noqa: E402
 from grasp_demo.model.batch import SceneSet  # noqa: E402
-from grasp_demo.ood import CALIB_SEED, features, recipe_sets  # noqa: E402
+from grasp_demo.ood import (  # noqa: E402
+    CALIB_SEED,
+    FIT_SEED,
+    PARTS,
+    features,
+    ledoit_wolf,
+    recipe_sets,
+    tapped_maps,
+)
 from grasp_demo.world.camera import look_at_camera, nominal_azimuths, ring  # noqa: E402
 from grasp_demo.world.render import env_hit, layout, render_views  # noqa: E402
 from grasp_demo.world.sampler import SamplerOptions, sample_scene  # noqa: E402
@@ -215,6 +226,23 @@ def first_step_scores(model, scenes: SceneSet) -> dict[str, np.ndarray]:
             "neg_max_logprob": (-torch.log_softmax(finite, dim=1).max(dim=1).values).numpy()}
 
 
+def pooled_mahalanobis(model, recipe: dict, n_fit: int):
+    """The previous score: the pooled feature's Mahalanobis distance (Ledoit-Wolf), fitted on
+    ``n_fit`` scenes drawn like the training recipe; a function of a SceneSet."""
+    from grasp_demo.data.scenes import generated_scene_set
+
+    fit_kw, _ = recipe_sets(recipe)
+    fit = generated_scene_set(n_fit, FIT_SEED, size=model.config.image_size, progress=False,
+                              **fit_kw)
+    mean, cov, _ = ledoit_wolf(features(model, fit).double().numpy())
+    prec = np.linalg.pinv(cov, hermitian=True)
+
+    def score(scenes: SceneSet) -> np.ndarray:
+        d = features(model, scenes).double().numpy() - mean
+        return np.sqrt(np.maximum(((d @ prec) * d).sum(axis=1), 0))
+    return score
+
+
 def build_sets(recipe: dict, size: int, n_iid: int, n: int) -> dict[str, np.ndarray]:
     """Every set's (N, V, S, S) uint8 views, in-distribution first."""
     options, V = scene_options(recipe)
@@ -238,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--n-iid", type=int, default=600, help="held-out iid scenes (default 600)")
     p.add_argument("--n", type=int, default=300, help="scenes of each shifted kind (default 300)")
     p.add_argument("--compare", action="store_true", help="also the first step's energy / MSP")
+    p.add_argument("--n-fit-pooled", type=int, default=1000,
+                   help="with --compare: scenes the pooled feature's statistics are fitted on")
     p.add_argument("--json", metavar="FILE", help="write the table as JSON too")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -250,17 +280,23 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.time()
     size = ckpt.config.image_size
     sets = build_sets(ckpt.data_recipe, size, args.n_iid, args.n)
+    pooled = pooled_mahalanobis(ckpt.model, ckpt.data_recipe, args.n_fit_pooled) if (
+        args.compare) else None
     scores: dict[str, dict[str, np.ndarray]] = {}
     for name, views in sets.items():
         scenes = as_scenes(views, size)
-        scores[name] = {"mahalanobis": stats.score(features(ckpt.model, scenes)).numpy()}
+        t = tapped_maps(ckpt.model, scenes)
+        parts = stats.parts(t.taps, t.mask)
+        scores[name] = {"score": stats.combine(parts).numpy(),
+                        **{p: parts[:, k].numpy() for k, p in enumerate(PARTS)}}
         if args.compare:
+            scores[name]["pooled_mahalanobis"] = pooled(scenes)
             scores[name].update(first_step_scores(ckpt.model, scenes))
     methods = list(scores["iid"])
     rows = []
     for name, sc in scores.items():
-        row = {"set": name, "n": len(sc["mahalanobis"]),
-               "flagged": float((sc["mahalanobis"] > stats.threshold).mean())}
+        row = {"set": name, "n": len(sc["score"]),
+               "flagged": float((sc["score"] > stats.threshold).mean())}
         if name != "iid":
             row.update({f"auroc_{m}": auroc(scores["iid"][m], sc[m]) for m in methods})
         rows.append(row)

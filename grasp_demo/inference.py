@@ -179,10 +179,13 @@ class Predictor:
                 ) -> tuple[list[list[Hypothesis]], list[Unusual | None]]:
         """(B, V, 1, S, S) views and their (B, V) mask -> the n-best hypotheses per scene and
         each scene's OOD verdict, both from one encoder pass."""
-        feat = self.net.encode(x, mask, mirror=self.mirror)  # (B, E), one pass with mirrors
+        if self.ood is None:
+            feat = self.net.encode(x, mask, mirror=self.mirror)  # (B, E), one pass with mirrors
+        else:  # the same pass, also keeping the maps the OOD score reads
+            feat, taps = self.net.encode_taps(x, mask, self.ood.taps, mirror=self.mirror)
         stepper = LSTMCellStepper(self.net.decoder, feat, self._cell)
         hyps = beam_search(stepper, x.shape[0], beam=beam, n_best=n_best)
-        return hyps, self.ood.assess(feat) if self.ood else [None] * x.shape[0]
+        return hyps, self.ood.assess(taps, mask) if self.ood else [None] * x.shape[0]
 
     def _markov_answer(self, beam: int) -> Answer | None:
         """The image-blind baseline's answer: the same for every view set, so decoded once."""

@@ -23,7 +23,16 @@ from grasp_demo.checkpoint import (
 )
 from grasp_demo.inference import Predictor
 from grasp_demo.model.batch import SceneSet
-from grasp_demo.ood import OODError, fit_ood, fit_stats, ledoit_wolf
+from grasp_demo.model.frozen import for_inference
+from grasp_demo.ood import (
+    TAPS,
+    OODError,
+    Tapped,
+    fit_ood,
+    fit_stats,
+    ledoit_wolf,
+    tapped_maps,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 QUANTILE = 0.95
@@ -34,6 +43,15 @@ def _noise_scenes(n: int, seed: int = 9, views: int = 3, size: int = 32) -> Scen
     rng = np.random.default_rng(seed)
     return SceneSet.from_items(((rng.integers(0, 256, (views, size, size), dtype=np.uint8),
                                  None, None) for _ in range(n)), size)
+
+
+def _same(a, b) -> bool:
+    """Stored OOD entries equal, tensors included."""
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, torch.Tensor):
+        return isinstance(b, torch.Tensor) and torch.equal(a, b)
+    return a == b
 
 
 @pytest.fixture(scope="module")
@@ -60,20 +78,53 @@ def test_ledoit_wolf_shrinks_towards_a_scaled_identity():
 def test_stats_round_trip_through_the_checkpoint(fitted):
     net, stats, path = fitted
     back = load_checkpoint(path).ood
-    assert back == stats and back.info["n_fit"] == 160 and back.info["n_calib"] == 80
-    feat = torch.randn(5, stats.dim)
-    assert torch.equal(back.score(feat), stats.score(feat))
+    assert _same(back.to_dict(), stats.to_dict())
+    assert back.info["n_fit"] == 160 and back.info["n_calib"] == 80
+    t = tapped_maps(net, synthetic_scenes(5, seed=3))
+    assert torch.equal(back.score(t.taps, t.mask), stats.score(t.taps, t.mask))
     raw, fresh = read_checkpoint(path), net.state_dict()  # the weights are untouched
     assert all(torch.equal(raw["model"][k], fresh[k]) for k in fresh)
-    assert json.loads(json.dumps(stats.to_dict())) == stats.to_dict()  # JSON-safe
+
+
+def test_the_tapped_maps_come_from_the_encoder_pass_of_either_copy():
+    net = tiny_net(3).eval()
+    b = synthetic_scenes(4, seed=5)
+    mask = b.mask.clone()
+    mask[1, 2:] = False  # a padded scene
+    x = b.batch(torch.arange(4), targets=False).views
+    with torch.inference_mode():
+        feat, taps = net.encode_taps(x, mask, TAPS, mirror=True)
+        assert torch.equal(feat, net.encode(x, mask, mirror=True))  # the same feature
+        feat2, taps2 = for_inference(net).encode_taps(x, mask, TAPS, mirror=True)
+    assert torch.allclose(feat2, feat, atol=1e-5)
+    assert [t.shape for t in taps] == [(4, 3, 16 * 16), (4, 3, 8)]  # 4 x 4 cells; 1 cell
+    for a, c in zip(taps, taps2):
+        assert torch.allclose(a, c, rtol=1e-4, atol=1e-5)
+        assert not a[1, 2:].any()  # zeros where padded
+
+
+def test_one_view_has_no_inconsistency_and_mixed_views_have_some(fitted):
+    net, stats, _ = fitted
+    t = tapped_maps(net, synthetic_scenes(8, seed=6))
+    one = stats.parts([x[:, :1] for x in t.taps], t.mask[:, :1])
+    assert torch.equal(one[:, 1], torch.zeros(8))
+    mixed = [torch.stack([x[0, 0], x[1, 0] * 3, x[2, 0]])[None] for x in t.taps]  # (1, 3, D)
+    same = [x[:1] for x in t.taps]
+    m = t.mask[:1]
+    assert stats.parts(mixed, m)[0, 1] > 2 * stats.parts(same, m)[0, 1]
 
 
 @pytest.mark.parametrize("entry, message", [
     ({"format": "other"}, "not OOD statistics"),
-    ({"format": "grasp_demo.ood/1", "method": "energy"}, "unknown OOD method 'energy'"),
-    ({"format": "grasp_demo.ood/1", "method": "mahalanobis", "mean": [0.0]}, "malformed"),
-    ({"format": "grasp_demo.ood/1", "method": "mahalanobis", "mean": [0.0, 1.0],
-      "precision": [[1.0]], "shrinkage": 0.1, "calib": [1.0], "quantile": 0.9,
+    ({"format": "grasp_demo.ood/1", "method": "mahalanobis", "mean": [0.0]},
+     "old format grasp_demo.ood/1.*re-run python -m grasp_demo calibrate-ood"),
+    ({"format": "grasp_demo.ood/2", "method": "energy"}, "unknown OOD method 'energy'"),
+    ({"format": "grasp_demo.ood/2", "method": "view-mahalanobis", "taps": [[1, 4]]},
+     "malformed"),
+    ({"format": "grasp_demo.ood/2", "method": "view-mahalanobis", "taps": [[1, 4], [0, 1]],
+      "layout": {"mean": torch.zeros(2), "white": torch.eye(3), "shrinkage": 0.1},
+      "consistency": {"mean": torch.zeros(2), "white": torch.eye(2), "shrinkage": 0.1},
+      "scale": [[0.0, 1.0], [0.0, 1.0]], "calib": [1.0], "quantile": 0.9,
       "threshold": 1.0}, "shapes do not agree"),
 ])
 def test_a_malformed_entry_gives_a_clear_error(fitted, tmp_path, entry, message):
@@ -90,21 +141,21 @@ def test_a_malformed_entry_gives_a_clear_error(fitted, tmp_path, entry, message)
 
 
 def test_bad_fit_arguments_are_refused():
-    feat = torch.randn(10, 4)
+    t = Tapped([torch.rand(10, 3, 4), torch.rand(10, 3, 2)], torch.ones(10, 3, dtype=torch.bool))
     with pytest.raises(OODError, match="quantile"):
-        fit_stats(feat, feat, quantile=1.0)
+        fit_stats(t, t, quantile=1.0)
     with pytest.raises(OODError, match="at least 2 fit"):
-        fit_stats(feat[:1], feat)
-    with pytest.raises(OODError, match=r"features must be \(B, 4\)"):
-        fit_stats(feat, feat).score(torch.randn(3, 5))
+        fit_stats(Tapped([x[:1] for x in t.taps], t.mask[:1]), t)
+    with pytest.raises(OODError, match="at least 2 views"):
+        fit_stats(Tapped([x[:, :1] for x in t.taps], t.mask[:, :1]), t)
+    with pytest.raises(OODError, match="two tapped maps"):
+        fit_stats(t, t).score(t.taps[:1], t.mask)
 
 
 def test_held_out_scenes_score_below_and_broken_inputs_above_the_threshold(fitted):
     net, stats, _ = fitted
-    from grasp_demo.ood import features
-
-    iid = stats.score(features(net, synthetic_scenes(80, seed=2)))
-    noise = stats.score(features(net, _noise_scenes(40)))
+    t, u = tapped_maps(net, synthetic_scenes(80, seed=2)), tapped_maps(net, _noise_scenes(40))
+    iid, noise = stats.score(t.taps, t.mask), stats.score(u.taps, u.mask)
     assert (iid <= stats.threshold).float().mean() >= 0.85  # the threshold is their 95 % quantile
     assert (noise > stats.threshold).all()
     assert stats.judge(float(noise.min())).percentile == 100.0
@@ -184,7 +235,7 @@ def test_calibrate_ood_command_is_deterministic_and_keeps_the_weights(fitted, tm
         assert r.returncode == 0, r.stderr
         assert "wrote OOD statistics" in r.stderr
     a, b, src = (read_checkpoint(p) for p in (*outs, path))
-    assert a["ood"] == b["ood"] and a["ood"]["info"]["n_fit"] == 6
+    assert _same(a["ood"], b["ood"]) and a["ood"]["info"]["n_fit"] == 6
     assert all(torch.equal(a["model"][k], src["model"][k]) for k in src["model"])
     r = subprocess.run([sys.executable, "-m", "grasp_demo", "calibrate-ood", "--weights",
                         str(path), "--data", str(fit_dir)], capture_output=True, text=True,
@@ -197,5 +248,6 @@ def test_the_shipped_weights_hold_calibrated_stats():
     ckpt = load_checkpoint(DEFAULT_WEIGHTS)
     stats = ckpt.ood
     assert stats is not None, "run python -m grasp_demo calibrate-ood"
-    assert stats.dim == ckpt.config.embed_dim and stats.info["n_calib"] == len(stats.calib)
+    assert stats.taps == TAPS and stats.info["n_calib"] == len(stats.calib)
+    assert stats.layout.mean.shape == (64 * 4 * 4,) and stats.tone.mean.shape == (32,)
     assert stats.threshold == pytest.approx(np.quantile(stats.calib, stats.quantile))

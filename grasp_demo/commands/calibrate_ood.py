@@ -1,8 +1,9 @@
 """``python -m grasp_demo calibrate-ood``: store the out-of-distribution statistics in a checkpoint.
 
-Fits the Mahalanobis statistics of the pooled feature (``grasp_demo.ood``) on scenes drawn like
-the checkpoint's training recipe and reads the threshold off held-out scenes of the same world;
-a model trained on a dataset folder takes ``--data`` and ``--calib-data`` instead. Only the "ood"
+Fits the per-view Mahalanobis statistics of the backbone's intermediate maps (``grasp_demo.ood``:
+a layout and a cross-view consistency part) on scenes drawn like the checkpoint's training
+recipe and reads the threshold off held-out scenes of the same world; a model trained on a
+dataset folder takes ``--data`` and ``--calib-data`` instead. Only the "ood"
 entry of the checkpoint changes (atomically); the same arguments give the same statistics.
 """
 
@@ -26,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--out", metavar="PATH", default=None,
       help="write the calibrated checkpoint here instead of over --weights")
     a("--n-fit", type=int, default=DEFAULT_N_FIT, metavar="N",
-      help=f"scenes the mean and covariance are fitted on (default {DEFAULT_N_FIT})")
+      help=f"scenes the means and covariances are fitted on (default {DEFAULT_N_FIT})")
     a("--n-calib", type=int, default=DEFAULT_N_CALIB, metavar="N",
       help=f"held-out scenes the threshold is read from (default {DEFAULT_N_CALIB})")
     a("--quantile", type=float, default=DEFAULT_QUANTILE, metavar="Q",
@@ -84,6 +85,7 @@ def main(args: argparse.Namespace) -> int:
         return 2
     print(f"wrote OOD statistics to {out}: threshold {stats.threshold:.3f} (the "
           f"{100 * stats.quantile:g} % quantile of {len(stats.calib)} held-out scenes), "
-          f"fitted on {stats.info['n_fit']} scenes, shrinkage {stats.shrinkage:.3f} "
+          f"fitted on {stats.info['n_fit']} scenes, shrinkage " + ", ".join(
+              f"{k} {v:.3f}" for k, v in stats.shrinkage.items()) + " "
           f"({time.time() - t0:.0f} s)", file=sys.stderr)
     return 0

@@ -222,6 +222,29 @@ def build_backbone(name: str, in_channels: int = 3, full_resolution: bool = Fals
     return features
 
 
+Taps = tuple[tuple[int, int], ...]  # (ReLU index in the stack, grid side) a tapped map
+
+
+def tapped_forward(features: nn.Sequential, x: torch.Tensor, taps: Taps
+                   ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``features(x)``, and the maps after its ReLUs number ``taps[i][0]`` (counted from 0, so
+    the same in a stack whose BatchNorm was folded away) average-pooled to ``taps[i][1]``
+    squared cells: (N, C, h, w) and one (N, C g g) a tap, in the order of ``taps``."""
+    want = {k: g for k, g in taps}
+    found: dict[int, torch.Tensor] = {}
+    n = 0
+    for m in features:
+        x = m(x)
+        if isinstance(m, nn.ReLU):
+            if n in want:
+                found[n] = F.adaptive_avg_pool2d(x, want[n]).flatten(1)
+            n += 1
+    missing = [k for k in want if k not in found]
+    if missing:
+        raise ValueError(f"the feature stack has {n} ReLUs; no tap {missing}")
+    return x, [found[k] for k, _ in taps]
+
+
 def coordinate_planes(x: torch.Tensor) -> torch.Tensor:
     """x (N, C, H, W) -> (N, C + 2, H, W): the column and row coordinates in [-1, 1] appended.
 

@@ -8,7 +8,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .backbone import build_backbone, coordinate_planes, make_color, out_channels
+from .backbone import (
+    Taps,
+    build_backbone,
+    coordinate_planes,
+    make_color,
+    out_channels,
+    tapped_forward,
+)
 from .config import GraspNetConfig
 from .geometry import N_PREDICATES, N_TARGETS, geometry_loss, predicate_loss
 from .pooling import ViewPool
@@ -195,6 +202,13 @@ class GraspNet(nn.Module):
         perturb them there, where they are small: ``augment.augment_streams``), replaces
         ``views``.
         """
+        return self._view_maps(views, mask, streams)[0]
+
+    def _view_maps(self, views: torch.Tensor | None, mask: torch.Tensor,
+                   streams: tuple[torch.Tensor, ...] | None = None, taps: Taps = ()
+                   ) -> tuple[tuple[torch.Tensor, ...], list[torch.Tensor]]:
+        """``view_features``, and the whole-view stream's maps at ``taps`` (``tapped``): one
+        (B, V, C g g) a tap, zeros where padded."""
         B, V = mask.shape
         dense = bool(mask.all())  # no padding: reshapes instead of a gather and a scatter
         if streams is None:
@@ -202,16 +216,23 @@ class GraspNet(nn.Module):
         # The pseudo-colouring is a per-pixel function of the gray value, so colouring the
         # crop equals cropping the coloured view, and only the resize order changes the
         # model: with resize_first it colours the resized view, never the full-resolution one.
-        feats = [net(self.color(t) if self.config.resize_first else t)  # (N, C, h, w)
-                 for (net, _, _), t in zip(self.streams(), streams)]
+        feats, tapped = [], []
+        for k, ((net, _, _), t) in enumerate(zip(self.streams(), streams)):
+            t = self.color(t) if self.config.resize_first else t
+            if k == 0 and taps:
+                f, tapped = tapped_forward(net, t, taps)
+            else:
+                f = net(t)
+            feats.append(f)  # (N, C, h, w)
         if dense:
-            return tuple(f.unflatten(0, (B, V)) for f in feats)
+            return (tuple(f.unflatten(0, (B, V)) for f in feats),
+                    [t.unflatten(0, (B, V)) for t in tapped])
         out = []
-        for f in feats:
+        for f in feats + tapped:
             full = f.new_zeros((B, V) + f.shape[1:])
             full[mask] = f
             out.append(full)
-        return tuple(out)  # (B, V, C, h, w) each
+        return tuple(out[:len(feats)]), out[len(feats):]  # (B, V, C, h, w) each; taps
 
     def stream_inputs(self, x: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """What each stream reads of the views x (N, 1, H, W): its window (``windows``), resized
@@ -257,6 +278,19 @@ class GraspNet(nn.Module):
             raise ValueError("mirror averaging reads the views, not stream inputs")
         views, mask = with_mirror(views, mask)
         return mirror_mean(self.embed_maps(self.view_features(views, mask), mask))
+
+    def encode_taps(self, views: torch.Tensor, mask: torch.Tensor, taps: Taps,
+                    mirror: bool = False) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """``encode`` that also returns, from the same pass, the whole-view stream's maps after
+        its ReLUs at ``taps`` ((ReLU index, grid) each), average-pooled to a grid x grid layout:
+        one (B, V, C grid grid) a tap, of the views as given (not their mirror images)."""
+        if not mirror:
+            maps, tapped = self._view_maps(views, mask, taps=taps)
+            return self.embed_maps(maps, mask), tapped
+        B = views.shape[0]
+        views, mask2 = with_mirror(views, mask)
+        maps, tapped = self._view_maps(views, mask2, taps=taps)
+        return mirror_mean(self.embed_maps(maps, mask2)), [t[:B] for t in tapped]
 
     def forward(self, views: torch.Tensor | None, mask: torch.Tensor, tokens: torch.Tensor,
                 scene_index: torch.Tensor | None = None, weights: torch.Tensor | None = None,
