@@ -116,12 +116,15 @@ def part_scores(layout: Gaussian, tone: Gaussian, taps: list[torch.Tensor],
     the layout and the consistency part."""
     if len(taps) != 2 or any(t.ndim != 3 or t.shape[:2] != mask.shape for t in taps):
         raise OODError(f"need the two tapped maps (B, V, D) of a (B, V) mask {tuple(mask.shape)}")
-    m = mask.to(torch.float32).unsqueeze(-1)  # (B, V, 1)
     lay, ton = (t.detach().float().cpu().clamp(min=0).sqrt() for t in taps)
-    m = m.cpu()
-    d_lay = layout.distance(lay).masked_fill(~mask.cpu(), float("-inf")).amax(dim=1)
+    if lay.shape[2] != layout.mean.shape[0] or ton.shape[2] != tone.mean.shape[0]:
+        raise OODError(f"tapped maps of {lay.shape[2]} and {ton.shape[2]} numbers a view; the "
+                       f"statistics are of {layout.mean.shape[0]} and {tone.mean.shape[0]}")
+    real = mask.cpu()
+    m = real.to(torch.float32).unsqueeze(-1)  # (B, V, 1)
+    d_lay = layout.distance(lay).masked_fill(~real, float("-inf")).amax(dim=1)
     centre = (ton * m).sum(dim=1, keepdim=True) / m.sum(dim=1, keepdim=True).clamp(min=1)
-    d_ton = tone.distance((ton - centre) * m).masked_fill(~mask.cpu(), float("-inf"))
+    d_ton = tone.distance((ton - centre) * m).masked_fill(~real, float("-inf"))
     return torch.stack([d_lay, d_ton.amax(dim=1)], dim=1)
 
 
