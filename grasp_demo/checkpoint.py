@@ -30,7 +30,7 @@ class CheckpointError(Exception):
 
 @dataclass
 class Checkpoint:
-    """A loaded checkpoint: the model (eval mode, CPU unless asked) plus everything saved with it."""
+    """A loaded checkpoint: the model (eval mode, CPU unless asked) and all saved with it."""
 
     model: Any  # GraspNet
     config: Any  # GraspNetConfig

@@ -88,7 +88,8 @@ def ood_dict(verdict: Unusual | None) -> dict | None:
 
 @dataclass
 class ViewExplanation:
-    """Per view: heat maps in [0, 1] at each view's own size, and its share of the pooled features."""
+    """Per view: heat maps in [0, 1] at the view's own size, and its share of the pooled
+    features."""
 
     tokens: list[str]
     token_index: int | None

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 import torch
+from model_support import tiny_net
 
 from grasp_demo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from model_support import tiny_net
 
 
 @pytest.mark.parametrize("kw", [dict(pool="mean", seed_mode="state"),

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from model_support import tiny_net
 from PIL import Image
 
 from grasp_demo.checkpoint import save_checkpoint
 from grasp_demo.inference import InputError, Predictor
 from grasp_demo.model import MarkovModel
 from grasp_demo.spec import STRATEGIES
-from model_support import tiny_net
 
 
 @pytest.fixture(scope="module")

@@ -127,7 +127,7 @@ def make_color(mode: str, mean: tuple[float, ...], std: tuple[float, ...],
 
 
 def make_layers(cfg: list[Union[str, int]], in_channels: int = 3) -> nn.Sequential:
-    """torchvision's ``vgg.make_layers`` with BN, plus a parametric input width and "S<n>" strides."""
+    """torchvision's ``vgg.make_layers`` with BN, a parametric input width and "S<n>" strides."""
     layers: list[nn.Module] = []
     c = in_channels
     for v in cfg:
@@ -194,10 +194,10 @@ def build_backbone(name: str, in_channels: int = 3, full_resolution: bool = Fals
                    patch: int = 0) -> nn.Sequential:
     """A feature extractor (N, in_channels, H, W) -> (N, C, h, w), randomly initialised.
 
-    "vgg11_bn"/"vgg16_bn" are torchvision's ``features`` (no classifier, no downloads); for one input
-    channel their first conv is rebuilt with one input plane. ``full_resolution`` builds a compact
-    cfg without its stem's stride (``stride_free``), as the fovea stream uses; ``patch`` = P builds
-    it with a P x P, stride-P patchify stem instead of its stride-2 one (``patch_stem``).
+    "vgg11_bn"/"vgg16_bn" are torchvision's ``features`` (no classifier, no downloads); for one
+    input channel their first conv is rebuilt with one input plane. ``full_resolution`` builds a
+    compact cfg without its stem's stride (``stride_free``), as the fovea stream uses; ``patch`` =
+    P builds it with a P x P, stride-P patchify stem instead of its stride-2 one (``patch_stem``).
     """
     if name in CFGS:
         if full_resolution and patch:

@@ -26,8 +26,8 @@ def grad_cam(model: GraspNet, views: torch.Tensor, tokens: torch.Tensor,
     Args:
         views: (1, V, 1, H, W) float in [0, 1] (one scene, every view real).
         tokens: (T,) ids ``<bos> t1 .. tn <eos>``; the explained score is the sum of the chosen
-            tokens' logits (the class score of Grad-CAM, pre-softmax so it does not saturate), or the
-            logit of output ``token_index`` (0 = first primitive; n = <eos>) alone.
+            tokens' logits (the class score of Grad-CAM, pre-softmax so it does not saturate), or
+            the logit of output ``token_index`` (0 = first primitive; n = <eos>) alone.
         mirror: explain ``GraspNet.encode(..., mirror=True)``: the feature is the mean of the views'
             and their mirror images', and each view's map is the sum of its own map and the
             mirrored-back map of its mirror image (its share the mean of the two shares).

@@ -61,8 +61,8 @@ def geometry_loss(pred: torch.Tensor, target: torch.Tensor, known: torch.Tensor)
     l1 = F.smooth_l1_loss(pred[:, reg], target[:, reg], reduction="none", beta=0.1)
     bce = F.binary_cross_entropy_with_logits(pred[:, 4], target[:, 4], reduction="none")
     wall_known = known[:, 4].float()
-    return (l1 * m).sum() / m.sum().clamp(min=1) + (bce * wall_known).sum() / wall_known.sum().clamp(
-        min=1)
+    size = (l1 * m).sum() / m.sum().clamp(min=1)
+    return size + (bce * wall_known).sum() / wall_known.sum().clamp(min=1)
 
 
 def predicate_targets(target: torch.Tensor, known: torch.Tensor

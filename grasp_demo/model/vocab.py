@@ -33,7 +33,7 @@ def encode(tokens: Sequence[str], vocab: Sequence[str] = DEFAULT_VOCAB) -> list[
 
 
 def decode(ids: Sequence[int], vocab: Sequence[str] = DEFAULT_VOCAB) -> list[str]:
-    """Primitive tokens of an id sequence, stopping at ``<eos>`` and skipping ``<bos>``/``<pad>``."""
+    """Primitive tokens of an id sequence, stopping at ``<eos>``, skipping ``<bos>``/``<pad>``."""
     out = []
     for i in ids:
         i = int(i)
