@@ -97,7 +97,7 @@ def annotate(client, folder: Path, annotator: str = "bench") -> list[float]:
         files = [handle_file(str(folder / v)) for v in rec["views"]]
         out, ms = _predict(client, files)
         times.append(ms)
-        predicted, pid = out[0], out[-1]
+        predicted, pid = out[5], out[-1]  # the answer as the editor shows it; prediction_id
         client.predict(files, predicted, " ".join(rec["label"]), annotator, "", None, None, pid,
                        api_name="/save_correction")
     return times
