@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -9,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from grasp_demo.checkpoint import load_checkpoint, read_checkpoint
 from grasp_demo.training.evaluate import JSON_KEYS
@@ -26,6 +29,19 @@ def _cli(*args: str, torchrun: int = 0, timeout: int = 240) -> subprocess.Comple
         cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone",
                f"--nproc_per_node={torchrun}", "-m", "grasp_demo", *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env, cwd=ROOT)
+
+
+def _in(*args: str) -> subprocess.CompletedProcess:
+    """``_cli`` in this process (``grasp_demo.cli.main``; no interpreter start-up and torch
+    import per call), for the commands that only read: evaluate, compare."""
+    from grasp_demo.cli import main
+    out, err, threads = io.StringIO(), io.StringIO(), torch.get_num_threads()
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            code = main(list(args))
+    finally:
+        torch.set_num_threads(threads)
+    return subprocess.CompletedProcess(args, code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture(scope="module")
@@ -127,16 +143,16 @@ def test_aug_key_value_sets_the_augmentation():
 
 
 def test_bad_arguments_give_a_message(tiny_dataset, tmp_path):
-    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--pool", "median",
-             "--out", str(tmp_path / "x.pt"))
+    r = _in("train", "--data", str(tiny_dataset), *TINY, "--pool", "median",
+            "--out", str(tmp_path / "x.pt"))
     assert r.returncode == 2 and "max" in r.stderr and "Traceback" not in r.stderr
-    r = _cli("train", "--data", str(tmp_path / "none"), *TINY, "--out", str(tmp_path / "x.pt"))
+    r = _in("train", "--data", str(tmp_path / "none"), *TINY, "--out", str(tmp_path / "x.pt"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
 
 
 def test_evaluate_json_keys(trained, tiny_dataset):
     for model, weights in (("lstm", trained), ("markov", trained.parent / "markov.json")):
-        r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(weights),
+        r = _in("evaluate", "--data", str(tiny_dataset), "--weights", str(weights),
                  "--model", model, "--views", "2", "--beam", "2", "--json")
         assert r.returncode == 0, r.stderr
         out = json.loads(r.stdout)
@@ -145,14 +161,14 @@ def test_evaluate_json_keys(trained, tiny_dataset):
         assert 0 <= out["valid_rate"] <= 1 and out["nll"] > 0
     nll = {}
     for flag in ("--mirror", "--no-mirror"):
-        r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), flag, "--json")
+        r = _in("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), flag, "--json")
         assert r.returncode == 0, r.stderr
         out = json.loads(r.stdout)
         nll[out["mirror"]] = out["nll"]
     assert set(nll) == {True, False} and nll[True] != nll[False]  # two different models
-    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--views", "13")
+    r = _in("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--views", "13")
     assert r.returncode == 2 and "--views" in r.stderr
-    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--beam", "1",
+    r = _in("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--beam", "1",
              "--by-strategy", "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
@@ -161,9 +177,9 @@ def test_evaluate_json_keys(trained, tiny_dataset):
     wrong = sum(k for _, _, k in out["confusions"])
     right = sum(s["n"] * s["valid_rate"] for s in out["by_strategy"].values())
     assert right == pytest.approx(8 * out["valid_rate"]) and wrong <= 8 - round(right)
-    r = _cli("evaluate", "--data", str(tiny_dataset), "--model", "markov", "--by-strategy")
+    r = _in("evaluate", "--data", str(tiny_dataset), "--model", "markov", "--by-strategy")
     assert r.returncode == 2 and "--model lstm" in r.stderr and "Traceback" not in r.stderr
-    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--beam", "1",
+    r = _in("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--beam", "1",
              "--calibration", "--json")
     assert r.returncode == 0, r.stderr
     cal = json.loads(r.stdout)["calibration"]
@@ -171,9 +187,9 @@ def test_evaluate_json_keys(trained, tiny_dataset):
     right = sum(b[2] * b[4] for b in cal["bins"])
     assert right == pytest.approx(8 * out["valid_rate"])  # the same greedy answers as above
     assert all(0 <= b[3] <= 1 and b[0] <= b[3] <= b[1] for b in cal["bins"])
-    r = _cli("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--calibration")
+    r = _in("evaluate", "--data", str(tiny_dataset), "--weights", str(trained), "--calibration")
     assert r.returncode == 0 and "ece" in r.stdout and "p >= 0.9" in r.stdout, r.stderr
-    r = _cli("evaluate", "--data", str(tiny_dataset), "--model", "markov", "--calibration")
+    r = _in("evaluate", "--data", str(tiny_dataset), "--model", "markov", "--calibration")
     assert r.returncode == 2 and "--calibration needs --model lstm" in r.stderr
 
 
@@ -229,14 +245,14 @@ def test_compare_splits_two_models_answers_scene_by_scene(trained, tiny_dataset,
     generate_dataset(more, 5, seed=11, n_views=6, size=32, options=SamplerOptions(), workers=1,
                      progress=False)
     shipped = str(ROOT / "weights" / "grasp_net.pt")
-    r = _cli("compare", str(trained), shipped, "--data", str(tiny_dataset), "--data", str(more),
+    r = _in("compare", str(trained), shipped, "--data", str(tiny_dataset), "--data", str(more),
              "--beam", "1", "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     rows = [out["sets"][str(d)] for d in (tiny_dataset, more)]
     for d, row in zip((tiny_dataset, more), rows):
         for w, side in ((trained, "a"), (shipped, "b")):  # the rates are evaluate's
-            ev = json.loads(_cli("evaluate", "--data", str(d), "--weights", str(w), "--beam", "1",
+            ev = json.loads(_in("evaluate", "--data", str(d), "--weights", str(w), "--beam", "1",
                                  "--json").stdout)
             assert (row[f"valid_{side}"], row[f"canonical_{side}"]) == (ev["valid_rate"],
                                                                          ev["canonical_rate"])
@@ -245,15 +261,15 @@ def test_compare_splits_two_models_answers_scene_by_scene(trained, tiny_dataset,
     pooled = out["pooled"]
     assert pooled["n"] == 13 and pooled["only_a"] == sum(r["only_a"] for r in rows)
     assert pooled["only_b"] == sum(r["only_b"] for r in rows)
-    same = json.loads(_cli("compare", str(trained), str(trained), "--data", str(more),
+    same = json.loads(_in("compare", str(trained), str(trained), "--data", str(more),
                            "--json").stdout)
     assert "pooled" not in same and same["sets"][str(more)]["only_a"] == 0
     assert same["sets"][str(more)]["only_b"] == 0 and same["sets"][str(more)]["sign_p"] == 1.0
-    text = _cli("compare", str(trained), shipped, "--data", str(more), "--beam", "1")
+    text = _in("compare", str(trained), shipped, "--data", str(more), "--beam", "1")
     assert text.returncode == 0 and "right only by A" in text.stdout
-    bad = _cli("compare", str(trained), shipped, "--data", str(tmp_path / "none"))
+    bad = _in("compare", str(trained), shipped, "--data", str(tmp_path / "none"))
     assert bad.returncode == 2 and "none" in bad.stderr and "Traceback" not in bad.stderr
-    bad = _cli("compare", str(trained), str(tmp_path / "x.pt"), "--data", str(more))
+    bad = _in("compare", str(trained), str(tmp_path / "x.pt"), "--data", str(more))
     assert bad.returncode == 2 and "x.pt" in bad.stderr and "Traceback" not in bad.stderr
 
 
