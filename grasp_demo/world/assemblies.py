@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 
 from . import parts
+from .catalog import _r, family
 from .geometry import Ellipsoid, Polytope, hull_polytope, lying_matrix
-from .shapes import _r, family
 
 MIN_PART = 0.003  # the thinnest bar, leg or rod (half a pixel at 128 px)
 

@@ -13,12 +13,13 @@ x = y = 0 and puts the lowest point at z = 0 (§2). So w, l and h are exact by c
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
+from . import assemblies  # noqa: F401  (registers the opt-in families)
+from .catalog import FAMILIES, OPT_IN, Family, _r, family, family_of  # noqa: F401
 from .geometry import (
     Ellipsoid,
     Frustum,
@@ -32,36 +33,6 @@ from .geometry import (
 )
 
 EYE = np.eye(3)
-ParamsFn = Callable[[float, float, float, np.random.Generator], "dict | None"]
-PrimsFn = Callable[[dict], list[Primitive]]
-
-
-@dataclass(frozen=True)
-class Family:
-    name: str
-    params: ParamsFn      # target (w, l, h), rng -> parameters, or None if it cannot come close
-    primitives: PrimsFn   # parameters -> primitives (any frame)
-    description: str
-
-
-FAMILIES: dict[str, Family] = {}  # drawn by default
-OPT_IN: dict[str, Family] = {}    # drawn only when a set names them
-
-
-def family(name: str, description: str, primitives: PrimsFn, opt_in: bool = False):
-    def register(params: ParamsFn) -> ParamsFn:
-        (OPT_IN if opt_in else FAMILIES)[name] = Family(name, params, primitives, description)
-        return params
-    return register
-
-
-def family_of(name: str) -> Family:
-    """The family called ``name``, default or opt-in; ValueError listing them all otherwise."""
-    found = FAMILIES.get(name) or OPT_IN.get(name)
-    if found is None:
-        raise ValueError(f"unknown shape family {name!r}; choose from "
-                         f"{', '.join([*FAMILIES, *OPT_IN])}")
-    return found
 
 
 @dataclass(frozen=True)
@@ -72,10 +43,6 @@ class ObjectModel:
     w: float
     l: float
     h: float
-
-
-def _r(x: float) -> float:
-    return round(float(x), 6)
 
 
 def build_object(shape: str, params: dict) -> ObjectModel:
@@ -243,6 +210,3 @@ def _prism(w, l, h, rng):
     if r > 0.2 or r < 0.004:
         return None
     return {"sides": sides, "r": _r(r), "length": _r(max(l, 2 * r))}
-
-
-from . import assemblies  # noqa: E402,F401  (registers the opt-in families; it imports this module)
