@@ -8,8 +8,8 @@ instead of the tiny random one).
 
 from __future__ import annotations
 
-import json
 import itertools
+import json
 import os
 import re
 import shutil
@@ -284,7 +284,7 @@ def test_race_example_edge_then_side_then_save(tmp_path) -> None:
 def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> None:
     """Alt+N, Alt+A, Alt+S 250 ms apart, item after item: no record pairs the previous item's
     answer with the next item's views."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import sync_playwright
 
     from grasp_demo.app import admin as A
 
@@ -441,3 +441,53 @@ def test_a_keyboard_annotator_corrects_every_item_without_a_mismatch(tmp_path,
             browser.close()
     assert len(times) == 8 and mismatches(ctx, labels) == []
     assert ctx.store.query("SELECT COUNT(*) FROM corrections")[0][0] == 8
+
+
+def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_path) -> None:
+    """An admin starts a tiny job from the form (every field reaches its parameter): the bar,
+    the loss plot, the comparison with its set sizes, version 1 as the reference, and after a
+    promote the status line says the new version answers."""
+    from playwright.sync_api import expect, sync_playwright
+
+    from grasp_demo.app import handlers as H
+
+    url, demo = launch("retrain", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))
+    ctx = demo.grasp_ctx
+    for k, seq in enumerate(["reach:top close:power", "reach:side close:power",
+                             "reach:top close:pinch"]):
+        H.save_correction(ctx, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
+    line = "#retrain-status textarea, #retrain-status input"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(f"{url}?tab=retrain")
+            _field(page, "annotator").fill("admin")
+            expect(page.locator("#versions")).to_contain_text("(the reference)",
+                                                              timeout=20_000)
+            page.locator("#rt-epochs input").fill("1")
+            page.locator("#rt-generated input").fill("6")
+            page.locator("#rt-lr input").fill("0.001")
+            page.locator("#retrain-btn").click()
+            expect(page.locator(line).first).to_have_value(re.compile(r"^Job 1 \(admin\)"),
+                                                           timeout=20_000)
+            expect(page.locator("#retrain-bar [role=progressbar]")).to_be_visible(
+                timeout=120_000)
+            expect(page.locator("#loss-plot")).to_be_visible(timeout=60_000)
+            expect(page.locator(line).first).to_have_value(
+                re.compile(r"succeeded.*version 2 is not answering.*promote it"),
+                timeout=180_000)
+            expect(page.locator("#retrain-bar")).to_contain_text("100 % of the training steps")
+            expect(page.locator("#comparison")).to_contain_text("regression")
+            expect(page.locator("#comparison").get_by_role("gridcell", name="40",
+                                                           exact=True)).to_have_count(1)
+            page.locator("#version-number input").fill("2")
+            page.locator("#promote-anyway input").check()
+            page.locator("#promote-btn").click()
+            expect(_field(page, "version-status")).to_have_value(
+                "Model version 2 (retrain) is now answering.", timeout=20_000)
+            expect(page.locator(line).first).to_have_value(
+                re.compile(r"version 2 is answering now$"), timeout=20_000)
+        finally:
+            browser.close()
+    assert ctx.registry.active_id() == 2

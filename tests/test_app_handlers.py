@@ -422,3 +422,19 @@ def test_retraining_progress_gives_a_fraction_and_the_time_left(ctx, monkeypatch
     assert "version 1 is answering now" in A.retrain_status(ctx)["line"]
     job.update(result={"version": 2})
     assert "promote it to use it" in A.retrain_status(ctx)["line"]
+
+
+def test_with_no_job_yet_the_progress_draws_nothing(ctx) -> None:
+    from grasp_demo.app.wiring import _progress
+
+    o = A.retrain_status(ctx)
+    assert o["state"] == "none" and o["bar"] is None and o["losses"] == []
+    html, plot = _progress(ctx)  # what the timer's tick draws: no bar, the plot hidden
+    assert html == "" and plot["visible"] is False
+
+
+def test_corrections_table_widths_name_every_column() -> None:
+    from grasp_demo.app.texts import TABLE_HEADERS, TABLE_WIDTHS
+
+    assert list(TABLE_WIDTHS) == C.COLUMNS and set(TABLE_HEADERS) == set(C.COLUMNS)
+    assert sum(TABLE_WIDTHS.values()) <= 1280 - 64  # fits the page at 1280 px, no side scroll

@@ -181,7 +181,7 @@ def retrain_status(ctx: AppContext, job_id=None) -> dict:
     job = job_row(ctx.store, int(job_id) if job_id not in (None, "", 0) else None)
     if job is None:
         return {"state": "none", "running": False, "line": "No retraining job yet.",
-                "comparison": [], "job": {}}
+                "comparison": [], "job": {}, "bar": None, "losses": []}
     p = job["progress"]
     line = f"Job {job['id']} ({job['started_by']}): {job['state']}"
     bar = None

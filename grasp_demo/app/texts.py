@@ -20,7 +20,11 @@ TABLE_HEADERS = {"id": "id", "created": "saved", "annotator": "annotator",
                  "model_version": "model", "predicted": "predicted", "corrected": "corrected",
                  "strategy": "strategy", "accepted_prediction": "accepted as is",
                  "review": "review", "reviewer": "reviewer", "note": "note", "views": "views",
-                 "predicted_prob": "p (predicted)"}
+                 "predicted_prob": "p (pred.)"}
+# their widths: the whole table fits 1280 px; narrower screens scroll it sideways (id pinned)
+TABLE_WIDTHS = {"id": 44, "created": 128, "annotator": 90, "model_version": 56, "predicted": 140,
+                "corrected": 140, "strategy": 88, "accepted_prediction": 88, "review": 80,
+                "reviewer": 84, "note": 140, "views": 56, "predicted_prob": 80}
 
 
 def _strategies() -> str:
@@ -133,7 +137,10 @@ CSS = """
 #corrected-hint .hint { font-size: 0.92em; padding: 2px 12px; }
 #corrected-hint .hint-warn { color: #9a3412; font-weight: 600; }
 #strategy-btns button { font-size: 0.85em; padding: 2px 6px; }
-#corrections table th { white-space: nowrap; }
+/* table headers wrap between words, never inside one */
+#corrections th .header, #steps th .header, #alternatives th .header { word-break: normal;
+  overflow-wrap: normal; hyphens: none; }
+#corrections { font-size: 0.9em; }
 #retrain-bar .bar { height: 14px; border-radius: 7px; background: var(--neutral-200);
   overflow: hidden; }
 #retrain-bar .bar > div { height: 100%; background: var(--color-accent); }
@@ -142,9 +149,30 @@ CSS = """
   #page > #header { order: -3; }
   #page:has(#headline .has-answer) > #workspace { order: -2; }
   #workspace-row > #answer-col { order: -1; }
-  #steps table, #alternatives table { font-size: 0.85em; }
+  #steps table, #alternatives table { font-size: 0.8em; table-layout: fixed !important; }
+/*NARROW*/  /* two views a row, so their captions are whole */
+  #input-gallery .grid-container { --grid-cols: 2 !important; }
 }
 """
+
+
+
+def _narrow_columns() -> str:
+    """Steps and alternatives on a phone: the short columns get what their words need, the long
+    one (meaning, sequence) the rest; the page's percentages would cut 'step' to 29 px."""
+    rest = "calc(100vw - 294px)"  # the table is the page width less 66 px of margins
+    rules = []
+    for k, width in enumerate(("44px", "96px", rest, "88px")):
+        cells = ", ".join(f"#{t} th[data-heading='{k}']" for t in ("steps", "alternatives"))
+        body = ", ".join(f"#{t} [role=gridcell][data-col='{k}']"
+                         for t in ("steps", "alternatives"))
+        rules.append(f"  {cells}\n    {{ width: {width} !important; min-width: {width} !important;"
+                     f" max-width: {width} !important; }}\n  {body}\n"
+                     f"    {{ width: {width} !important; flex: 0 0 {width} !important; }}\n")
+    return "".join(rules)
+
+
+CSS = CSS.replace("/*NARROW*/", _narrow_columns())
 
 VIEWS_CHANGED = ("The views changed: press **Predict** for their answer (Accept and Save wait "
                  "for it).")

@@ -20,7 +20,7 @@ from ..checkpoint import DEFAULT_WEIGHTS
 from ..spec import PRIMITIVES, STRATEGIES
 from . import admin as A
 from . import corrections as C
-from . import guard, records_ui
+from . import guard, records_ui, texts
 from . import handlers as H
 from .answer import headline
 from .context import EXAMPLES_DIR, AppContext, User
@@ -164,7 +164,7 @@ def _workspace(w: SimpleNamespace) -> None:
     with gr.Row(equal_height=False, elem_id="workspace-row"):
         with gr.Column(scale=2, min_width=260, elem_id="item-col"):
             w.gallery = gr.Gallery(label="Views (upload order)", elem_id="input-gallery",
-                                   columns=3, height="auto", format="png", interactive=False,
+                                   columns=3, height=230, format="png", interactive=False,
                                    object_fit="contain")
         with gr.Column(scale=3, min_width=320, elem_id="answer-col"):
             w.headline = gr.HTML(headline(None, H.LOW_CONFIDENCE), elem_id="headline")
@@ -173,9 +173,10 @@ def _workspace(w: SimpleNamespace) -> None:
                                  elem_classes=["small-note"])
             w.steps = gr.Dataframe(headers=H.STEP_COLUMNS, label="Generated sequence",
                                    elem_id="steps", interactive=False, wrap=True,
-                                   column_widths=["9%", "21%", "52%", "18%"])
+                                   max_height=900, column_widths=["9%", "21%", "52%", "18%"])
             w.alternatives = gr.Dataframe(headers=H.ALT_COLUMNS, label="Top alternatives",
                                           elem_id="alternatives", interactive=False, wrap=True,
+                                          max_height=900,
                                           column_widths=["9%", "16%", "57%", "18%"])
             w.markov = gr.Markdown(elem_id="markov", label="Baseline")
             _explanations(w)
@@ -194,7 +195,8 @@ def _table_panel(w: SimpleNamespace) -> None:
     w.table = gr.Dataframe(headers=[TABLE_HEADERS[c] for c in C.COLUMNS],
                            label="Saved corrections (click a row to pick it)",
                            elem_id="corrections", interactive=False, wrap=True,
-                           max_height=420, pinned_columns=1)
+                           max_height=420, pinned_columns=1,
+                           column_widths=[texts.TABLE_WIDTHS[c] for c in C.COLUMNS])
     with gr.Row(equal_height=False):
         with gr.Column(scale=2, min_width=260):
             with gr.Row(equal_height=True):
@@ -207,7 +209,7 @@ def _table_panel(w: SimpleNamespace) -> None:
                                      interactive=False, max_lines=3)
         with gr.Column(scale=1, min_width=200):
             w.record_views = gr.Gallery(label="The record's views", elem_id="record-views",
-                                        columns=4, height=160, format="png",
+                                        columns=3, height=230, format="png",
                                         interactive=False, object_fit="contain")
     with gr.Row(equal_height=True):
         w.export_name = gr.Textbox(label="Export name", value="corrections",

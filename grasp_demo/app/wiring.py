@@ -378,8 +378,9 @@ def _wire_retrain(page: Page) -> None:
 
     status_outs = [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
     bars = [w.retrain_bar, w.loss_plot]
-    page.on(w.retrain_btn.click, retrain, [w.annotator, w.epochs, w.n_generated,
-                                           w.lr, w.again], status_outs, event="retrain",
+    # in the order of ``retrain``'s parameters (and of the API's /retrain)
+    form = [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr, w.again]
+    page.on(w.retrain_btn.click, retrain, form, status_outs, event="retrain",
             shown_in=w.retrain_line, fmt=_says("Not started"), api_name="retrain").success(
         lambda: _progress(ctx), None, bars, **PRIVATE)
     w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
