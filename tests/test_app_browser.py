@@ -141,7 +141,17 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
             page.goto(url)
             page.locator("#annotator textarea, #annotator input").first.fill("quinn")
             page.get_by_role("tab", name="Work queue").click()
-            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+            # a failed import: its message stays in Progress; no pill covers the session list
+            page.get_by_text("Admin: import a dataset folder as a session").click()
+            _field(page, "import-folder").fill("/no/such/folder")
+            page.locator("#import-btn").click()
+            expect(page.locator(progress).first).to_have_value(
+                re.compile(r"^Not imported: '/no/such/folder' is not a folder"), timeout=15_000)
+            time.sleep(0.5)
+            assert not page.locator("#session [data-testid=status-tracker] .error").first.is_visible()
+            expect(page.locator("#session input")).not_to_have_value("Error")
+            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")  # clickable at once
+            expect(page.locator(progress).first).to_have_value(re.compile(r"^Not imported"))
             page.keyboard.press("Alt+n")
             expect(page.locator(progress).first).to_have_value(
                 re.compile(r"^0 of 8 done\. Now: scene s\d+"), timeout=15_000)

@@ -74,11 +74,13 @@ def identify(ctx: AppContext, request, typed: str | None, admin: bool = False) -
 
 
 def preview(files) -> list[tuple[np.ndarray, str]]:
-    """The uploaded views as a gallery, in upload order, captioned with what they are."""
+    """The uploaded views as a gallery, in upload order, captioned with what they are: gray, at
+    their own size (the page scales them up without smoothing), so a queue item's six views cost
+    the server and the browser a sixth of what upscaled RGB copies did."""
     if not files:
         return []
     views = load_views(files)
-    return [(render.gray_rgb(render.fit(v.gray)), f"view {k + 1} · {v.width}×{v.height}")
+    return [(render.fit(v.gray), f"view {k + 1} · {v.width}×{v.height}")
             for k, v in enumerate(views)]
 
 

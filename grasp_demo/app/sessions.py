@@ -154,3 +154,10 @@ def done_record(store: Store, item_id: int) -> int | None:
     rows = store.query("SELECT correction_id FROM session_items WHERE id = ? AND done IS NOT NULL",
                        (int(item_id),))
     return rows[0]["correction_id"] if rows else None
+
+
+def still_open(store: Store, item_id: int) -> bool:
+    """Whether an item is still being worked on: claimed and not saved (not skipped, not done)."""
+    rows = store.query("SELECT 1 FROM session_items WHERE id = ? AND done IS NULL AND "
+                       "claimed_by IS NOT NULL", (int(item_id),))
+    return bool(rows)

@@ -138,8 +138,8 @@ CSS = """
 #corrected-hint .hint-warn { color: #9a3412; font-weight: 600; }
 #strategy-btns button { font-size: 0.85em; padding: 2px 6px; }
 /* table headers wrap between words, never inside one */
-#corrections th .header, #steps th .header, #alternatives th .header { word-break: normal;
-  overflow-wrap: normal; hyphens: none; }
+#corrections th .header, #steps th .header, #alternatives th .header, #versions th .header,
+#comparison th .header { word-break: normal; overflow-wrap: normal; hyphens: none; }
 #corrections { font-size: 0.9em; }
 #retrain-bar .bar { height: 14px; border-radius: 7px; background: var(--neutral-200);
   overflow: hidden; }
@@ -150,6 +150,7 @@ CSS = """
   #page:has(#headline .has-answer) > #workspace { order: -2; }
   #workspace-row > #answer-col { order: -1; }
   #steps table, #alternatives table { font-size: 0.8em; table-layout: fixed !important; }
+  #steps [role=gridcell], #alternatives [role=gridcell] { font-size: 0.8em; }
 /*NARROW*/  /* two views a row, so their captions are whole */
   #input-gallery .grid-container { --grid-cols: 2 !important; }
 }

@@ -123,6 +123,7 @@ def _editor(w: SimpleNamespace) -> None:
             w.edit_btn = gr.Button("Apply edit", elem_id="edit-btn", min_width=90, size="md")
         w.note = gr.Textbox(label="Note (optional)", elem_id="note", max_lines=3, lines=1)
     w.status = gr.Textbox(label="Status", elem_id="status", interactive=False, max_lines=3)
+    w.save_api = gr.Button(visible=False)  # the API's save_correction (the page's Save does more)
     # kept for the events, out of sight: the headline shows the version, the status the record
     w.version = gr.Number(label="Model version", elem_id="model-version", interactive=False,
                           precision=0, visible=False)
@@ -164,7 +165,7 @@ def _workspace(w: SimpleNamespace) -> None:
     with gr.Row(equal_height=False, elem_id="workspace-row"):
         with gr.Column(scale=2, min_width=260, elem_id="item-col"):
             w.gallery = gr.Gallery(label="Views (upload order)", elem_id="input-gallery",
-                                   columns=3, height=230, format="png", interactive=False,
+                                   columns=3, height="auto", format="png", interactive=False,
                                    object_fit="contain")
         with gr.Column(scale=3, min_width=320, elem_id="answer-col"):
             w.headline = gr.HTML(headline(None, H.LOW_CONFIDENCE), elem_id="headline")
@@ -248,7 +249,8 @@ def _retrain_panel(w: SimpleNamespace) -> None:
         w.job = gr.JSON(elem_id="job-json", label="Job")
     w.timer = gr.Timer(1.0, active=False)  # polls retrain_status while a job runs
     w.versions = gr.Dataframe(headers=A.VERSION_COLUMNS, label="Model versions",
-                              elem_id="versions", interactive=False, wrap=True)
+                              elem_id="versions", interactive=False, wrap=True,
+                              column_widths=[72, 64, 80, 64, 170, 130, 150, 140, 300])
     with gr.Row(equal_height=True) as w.version_form:
         w.version_no = gr.Number(label="Version", precision=0, elem_id="version-number")
         w.promote_btn = gr.Button("Promote (admin)", elem_id="promote-btn")

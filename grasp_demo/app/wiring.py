@@ -7,12 +7,14 @@ headline for Predict, Status for saves, Progress for the queue, the tab's own li
 from __future__ import annotations
 
 import json
+import time
 from types import SimpleNamespace
 
 import gradio as gr
 
 from . import admin as A
 from . import handlers as H
+from . import sessions as S
 from .answer import failed, headline, sequence_hint, waiting
 from .context import AppContext
 from .inline import Errors, catching
@@ -21,6 +23,7 @@ from .texts import TABS, VIEWS_CHANGED, clear_answer_js
 PRIVATE = dict(api_visibility="private")
 UNDOC = dict(api_visibility="undocumented")
 EMPTY = headline(None, H.LOW_CONFIDENCE)
+PICTURES_AFTER_S = 0.8  # a queue item's explanations are drawn once it is this long unsaved
 
 
 def answer_outputs(w: SimpleNamespace) -> list:
@@ -123,11 +126,25 @@ def _wire_demo(page: Page):
             return tuple(gr.skip() for _ in pictures)
         return visualize(files, predicted)
 
+    def item_pictures(files, predicted, item):
+        """A queue item's pictures, drawn once it has been on screen for PICTURES_AFTER_S
+        unsaved: a keyboard annotator who saves at once pays nothing for them (in the browser,
+        drawing them cost about as much as the rest of an item), and pictures of an item that
+        was saved, skipped or left meanwhile never arrive beside the next one."""
+        skip = tuple(gr.skip() for _ in pictures)
+        if item in (None, "") or not predicted:
+            return skip
+        time.sleep(PICTURES_AFTER_S)
+        if not S.still_open(ctx.store, item):
+            return skip
+        out = visualize(files, predicted)
+        return out if S.still_open(ctx.store, item) else skip
+
     def answer_then_pictures(event, queue_item=None, name: str = "prefill_pictures",
-                             arm: bool = True):
+                             arm: bool = True, later: bool = False):
         """Once an answer is in: its headline, Accept and Save armed if it is for the views
         shown (``arm``: unless the event did both), and its pictures (a second event: the answer
-        shows first)."""
+        shows first; ``later``: a queue item's, see ``item_pictures``)."""
         if arm:
             event.success(lambda result: headline(result, H.LOW_CONFIDENCE), w.result,
                           w.headline, queue=False, **PRIVATE)
@@ -137,8 +154,9 @@ def _wire_demo(page: Page):
                            event="visualize", shown_in=w.info,
                            fmt=_says("Drawing the explanations failed"), api_name="visualize",
                            concurrency_limit=2)
-        return event.success(queue_pictures, [w.views, w.predicted, queue_item], pictures,
-                             api_name=name, concurrency_limit=2, **UNDOC)
+        return event.success(item_pictures if later else queue_pictures,
+                             [w.views, w.predicted, queue_item], pictures,
+                             api_name=name, concurrency_limit=4, **UNDOC)
 
     w.views.change(H.preview, w.views, w.gallery, api_name="preview")
     # what the user does to the views; views the server sets (an example, a queue item) come
@@ -214,14 +232,22 @@ def _wire_correct(page: Page) -> None:
 
     page.on(w.accept_btn.click, accept, w.predicted, w.corrected, event="accept",
             shown_in=w.status, fmt=to_status, api_name="accept")
-    saved = page.on(w.save_btn.click, save,
-                    [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version, w.item,
-                     w.prediction_id], [w.status, w.last_id, w.item], event="save",
-                    shown_in=w.status, fmt=_says("Not saved"), api_name="save_correction",
-                    concurrency_limit=8)
+    def page_save(files, predicted, corrected, annotator, note, model_version, item,
+                  prediction_id, session_id, trail, request: gr.Request):
+        """The page's Save: the record and the queue's progress line in one server call."""
+        out = save(files, predicted, corrected, annotator, note, model_version, item,
+                   prediction_id, request)
+        return (*out, *_queue_line(ctx, session_id, trail))
+
+    fields = [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version, w.item,
+              w.prediction_id]
+    saved = page.on(w.save_btn.click, page_save, [*fields, w.session, w.trail],
+                    [w.status, w.last_id, w.item, w.progress, w.session], event="save",
+                    shown_in=w.status, fmt=_says("Not saved"), concurrency_limit=8, **PRIVATE)
     saved.success(listing, _filters(w), w.table, api_name="refresh_after_save", **UNDOC)
-    saved.success(lambda sid, trail: _queue_line(ctx, sid, trail), [w.session, w.trail],
-                  [w.progress, w.session], **PRIVATE)
+    page.on(w.save_api.click, save, fields, [w.status, w.last_id, w.item], event="save_api",
+            shown_in=w.status, fmt=_says("Not saved"), api_name="save_correction",
+            concurrency_limit=8)
 
     def undo(annotator, request: gr.Request):
         return H.undo(ctx, request, annotator)
@@ -323,7 +349,7 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
                      [*moved, *outs, w.headline, w.accept_btn, w.save_btn], event=kind,
                      shown_in=w.progress, fmt=_says("Not moved"), concurrency_limit=4,
                      **PRIVATE)
-        answer_then_pictures(ev, w.item, name=f"pictures_{kind}", arm=False)
+        answer_then_pictures(ev, w.item, name=f"pictures_{kind}", arm=False, later=True)
         page.on(w.queue_api.click, api(kind), inputs, moved, event=f"api_{kind}",
                 shown_in=w.progress, fmt=_says("Not moved"), api_name=kind)
     page.on(w.import_btn.click, import_session, [w.annotator, w.folder, w.session_name],
