@@ -241,10 +241,12 @@ def _wire_correct(page: Page) -> None:
 
     fields = [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version, w.item,
               w.prediction_id]
-    saved = page.on(w.save_btn.click, page_save, [*fields, w.session, w.trail],
+    page.on(w.save_btn.click, page_save, [*fields, w.session, w.trail],
                     [w.status, w.last_id, w.item, w.progress, w.session], event="save",
                     shown_in=w.status, fmt=_says("Not saved"), concurrency_limit=8, **PRIVATE)
-    saved.success(listing, _filters(w), w.table, api_name="refresh_after_save", **UNDOC)
+    # the table is refreshed when its tab is opened, not after every save: re-sending every
+    # row to a hidden table at each save slowed the queue as the records grew
+    w.tab_table.select(listing, _filters(w), w.table, api_name="refresh_on_open", **UNDOC)
     page.on(w.save_api.click, save, fields, [w.status, w.last_id, w.item], event="save_api",
             shown_in=w.status, fmt=_says("Not saved"), api_name="save_correction",
             concurrency_limit=8)
