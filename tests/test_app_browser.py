@@ -53,6 +53,7 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
                                                               timeout=15_000)
             time.sleep(0.5)
             assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
+            expect(page.locator(".toast-body")).to_have_count(0)  # no toast over the corner
             expect(page.locator("#headline")).to_contain_text("Predict failed")
 
             page.locator("#annotator textarea, #annotator input").first.fill("alice")

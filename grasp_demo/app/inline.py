@@ -1,8 +1,9 @@
 """Errors written on the page, where the action was, instead of a pill over the controls.
 
-Handlers raise ``gr.Error`` (API callers get it as an exception, and the page shows a toast).
-:func:`catching` wraps an event's function so that the message is also kept, per browser tab and
-event, until that event's ``.failure`` listener (:meth:`Errors.shown`) writes it inline.
+Handlers raise ``gr.Error`` (API callers get it as an exception). :func:`catching` wraps an
+event's function so that the message is kept, per browser tab and event, until that event's
+``.failure`` listener (:meth:`Errors.shown`) writes it inline; the page shows no toast for it,
+which would cover the controls in the corner.
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ def catching(errors: Errors, event: str, fn: Callable) -> Callable:
             return fn(**call)
         except gr.Error as exc:
             errors.put(request, event, str(exc.message))
+            exc.visible = False  # written inline: no toast over the page (API callers get it)
             raise
 
     wrapper.__signature__ = sig.replace(parameters=[first, *rest])
