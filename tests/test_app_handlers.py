@@ -438,3 +438,17 @@ def test_corrections_table_widths_name_every_column() -> None:
 
     assert list(TABLE_WIDTHS) == C.COLUMNS and set(TABLE_HEADERS) == set(C.COLUMNS)
     assert sum(TABLE_WIDTHS.values()) <= 1280 - 64  # fits the page at 1280 px, no side scroll
+
+
+def test_a_queue_items_pictures_are_drawn_only_while_it_is_open(ctx, tiny_dataset) -> None:
+    from grasp_demo.app import sessions as S
+
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    first = A.next_item(ctx, None, "ann", sid)
+    assert S.still_open(ctx.store, first["item"])  # shown and unsaved: its pictures are drawn
+    second = A.skip_item(ctx, None, "ann", sid, first["item"], first["trail"])
+    assert not S.still_open(ctx.store, first["item"])  # skipped: released, no pictures
+    answer = H.predict(ctx, second["files"])
+    H.save_correction(ctx, None, second["files"], answer["predicted"], answer["predicted"],
+                      "ann", "", None, second["item"], answer["prediction_id"])
+    assert not S.still_open(ctx.store, second["item"])  # saved: no pictures

@@ -116,7 +116,8 @@ CSS = """
 #saliency img, #pseudo img, #input-gallery img, #record-views img { image-rendering: pixelated; }
 #intro h1 { margin-bottom: 0.2em; }
 /* the views gallery as tall as its rows: no empty block under two views */
-#input-gallery .grid-wrap { height: auto !important; max-height: none !important; }
+#input-gallery .grid-wrap { height: auto !important; min-height: 0 !important;
+  max-height: none !important; }
 #intro p, .small-note p { margin: 0; }
 .small-note { font-size: 0.92em; opacity: 0.85; }
 /* an error is written inline where the action was; never a pill over the controls */
