@@ -149,7 +149,8 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
             expect(page.locator(progress).first).to_have_value(
                 re.compile(r"^Not imported: '/no/such/folder' is not a folder"), timeout=15_000)
             time.sleep(0.5)
-            assert not page.locator("#session [data-testid=status-tracker] .error").first.is_visible()
+            pill = page.locator("#session [data-testid=status-tracker] .error")
+            assert not pill.first.is_visible()
             expect(page.locator("#session input")).not_to_have_value("Error")
             _pick(page, "session", f"{sid}: tiny (0 of 8 done)")  # clickable at once
             expect(page.locator(progress).first).to_have_value(re.compile(r"^Not imported"))
