@@ -53,6 +53,7 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
                                                               timeout=15_000)
             time.sleep(0.5)
             assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
+            expect(page.locator(".toast-body")).to_have_count(0)  # no toast over the corner
             expect(page.locator("#headline")).to_contain_text("Predict failed")
 
             page.locator("#annotator textarea, #annotator input").first.fill("alice")
@@ -141,7 +142,18 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
             page.goto(url)
             page.locator("#annotator textarea, #annotator input").first.fill("quinn")
             page.get_by_role("tab", name="Work queue").click()
-            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+            # a failed import: its message stays in Progress; no pill covers the session list
+            page.get_by_text("Admin: import a dataset folder as a session").click()
+            _field(page, "import-folder").fill("/no/such/folder")
+            page.locator("#import-btn").click()
+            expect(page.locator(progress).first).to_have_value(
+                re.compile(r"^Not imported: '/no/such/folder' is not a folder"), timeout=15_000)
+            time.sleep(0.5)
+            pill = page.locator("#session [data-testid=status-tracker] .error")
+            assert not pill.first.is_visible()
+            expect(page.locator("#session input")).not_to_have_value("Error")
+            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")  # clickable at once
+            expect(page.locator(progress).first).to_have_value(re.compile(r"^Not imported"))
             page.keyboard.press("Alt+n")
             expect(page.locator(progress).first).to_have_value(
                 re.compile(r"^0 of 8 done\. Now: scene s\d+"), timeout=15_000)
@@ -441,3 +453,53 @@ def test_a_keyboard_annotator_corrects_every_item_without_a_mismatch(tmp_path,
             browser.close()
     assert len(times) == 8 and mismatches(ctx, labels) == []
     assert ctx.store.query("SELECT COUNT(*) FROM corrections")[0][0] == 8
+
+
+def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_path) -> None:
+    """An admin starts a tiny job from the form (every field reaches its parameter): the bar,
+    the loss plot, the comparison with its set sizes, version 1 as the reference, and after a
+    promote the status line says the new version answers."""
+    from playwright.sync_api import expect, sync_playwright
+
+    from grasp_demo.app import handlers as H
+
+    url, demo = launch("retrain", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))
+    ctx = demo.grasp_ctx
+    for k, seq in enumerate(["reach:top close:power", "reach:side close:power",
+                             "reach:top close:pinch"]):
+        H.save_correction(ctx, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
+    line = "#retrain-status textarea, #retrain-status input"
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(f"{url}?tab=retrain")
+            _field(page, "annotator").fill("admin")
+            expect(page.locator("#versions")).to_contain_text("(the reference)",
+                                                              timeout=20_000)
+            page.locator("#rt-epochs input").fill("1")
+            page.locator("#rt-generated input").fill("6")
+            page.locator("#rt-lr input").fill("0.001")
+            page.locator("#retrain-btn").click()
+            expect(page.locator(line).first).to_have_value(re.compile(r"^Job 1 \(admin\)"),
+                                                           timeout=20_000)
+            expect(page.locator("#retrain-bar [role=progressbar]")).to_be_visible(
+                timeout=120_000)
+            expect(page.locator("#loss-plot")).to_be_visible(timeout=60_000)
+            expect(page.locator(line).first).to_have_value(
+                re.compile(r"succeeded.*version 2 is not answering.*promote it"),
+                timeout=180_000)
+            expect(page.locator("#retrain-bar")).to_contain_text("100 % of the training steps")
+            expect(page.locator("#comparison")).to_contain_text("regression")
+            expect(page.locator("#comparison").get_by_role("gridcell", name="40",
+                                                           exact=True)).to_have_count(1)
+            page.locator("#version-number input").fill("2")
+            page.locator("#promote-anyway input").check()
+            page.locator("#promote-btn").click()
+            expect(_field(page, "version-status")).to_have_value(
+                "Model version 2 (retrain) is now answering.", timeout=20_000)
+            expect(page.locator(line).first).to_have_value(
+                re.compile(r"version 2 is answering now$"), timeout=20_000)
+        finally:
+            browser.close()
+    assert ctx.registry.active_id() == 2

@@ -422,3 +422,33 @@ def test_retraining_progress_gives_a_fraction_and_the_time_left(ctx, monkeypatch
     assert "version 1 is answering now" in A.retrain_status(ctx)["line"]
     job.update(result={"version": 2})
     assert "promote it to use it" in A.retrain_status(ctx)["line"]
+
+
+def test_with_no_job_yet_the_progress_draws_nothing(ctx) -> None:
+    from grasp_demo.app.wiring import _progress
+
+    o = A.retrain_status(ctx)
+    assert o["state"] == "none" and o["bar"] is None and o["losses"] == []
+    html, plot = _progress(ctx)  # what the timer's tick draws: no bar, the plot hidden
+    assert html == "" and plot["visible"] is False
+
+
+def test_corrections_table_widths_name_every_column() -> None:
+    from grasp_demo.app.texts import TABLE_HEADERS, TABLE_WIDTHS
+
+    assert list(TABLE_WIDTHS) == C.COLUMNS and set(TABLE_HEADERS) == set(C.COLUMNS)
+    assert sum(TABLE_WIDTHS.values()) <= 1280 - 64  # fits the page at 1280 px, no side scroll
+
+
+def test_a_queue_items_pictures_are_drawn_only_while_it_is_open(ctx, tiny_dataset) -> None:
+    from grasp_demo.app import sessions as S
+
+    sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
+    first = A.next_item(ctx, None, "ann", sid)
+    assert S.still_open(ctx.store, first["item"])  # shown and unsaved: its pictures are drawn
+    second = A.skip_item(ctx, None, "ann", sid, first["item"], first["trail"])
+    assert not S.still_open(ctx.store, first["item"])  # skipped: released, no pictures
+    answer = H.predict(ctx, second["files"])
+    H.save_correction(ctx, None, second["files"], answer["predicted"], answer["predicted"],
+                      "ann", "", None, second["item"], answer["prediction_id"])
+    assert not S.still_open(ctx.store, second["item"])  # saved: no pictures

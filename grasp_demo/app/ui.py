@@ -20,7 +20,7 @@ from ..checkpoint import DEFAULT_WEIGHTS
 from ..spec import PRIMITIVES, STRATEGIES
 from . import admin as A
 from . import corrections as C
-from . import guard, records_ui
+from . import guard, records_ui, texts
 from . import handlers as H
 from .answer import headline
 from .context import EXAMPLES_DIR, AppContext, User
@@ -123,6 +123,7 @@ def _editor(w: SimpleNamespace) -> None:
             w.edit_btn = gr.Button("Apply edit", elem_id="edit-btn", min_width=90, size="md")
         w.note = gr.Textbox(label="Note (optional)", elem_id="note", max_lines=3, lines=1)
     w.status = gr.Textbox(label="Status", elem_id="status", interactive=False, max_lines=3)
+    w.save_api = gr.Button(visible=False)  # the API's save_correction (the page's Save does more)
     # kept for the events, out of sight: the headline shows the version, the status the record
     w.version = gr.Number(label="Model version", elem_id="model-version", interactive=False,
                           precision=0, visible=False)
@@ -173,9 +174,10 @@ def _workspace(w: SimpleNamespace) -> None:
                                  elem_classes=["small-note"])
             w.steps = gr.Dataframe(headers=H.STEP_COLUMNS, label="Generated sequence",
                                    elem_id="steps", interactive=False, wrap=True,
-                                   column_widths=["9%", "21%", "52%", "18%"])
+                                   max_height=900, column_widths=["9%", "21%", "52%", "18%"])
             w.alternatives = gr.Dataframe(headers=H.ALT_COLUMNS, label="Top alternatives",
                                           elem_id="alternatives", interactive=False, wrap=True,
+                                          max_height=900,
                                           column_widths=["9%", "16%", "57%", "18%"])
             w.markov = gr.Markdown(elem_id="markov", label="Baseline")
             _explanations(w)
@@ -194,7 +196,8 @@ def _table_panel(w: SimpleNamespace) -> None:
     w.table = gr.Dataframe(headers=[TABLE_HEADERS[c] for c in C.COLUMNS],
                            label="Saved corrections (click a row to pick it)",
                            elem_id="corrections", interactive=False, wrap=True,
-                           max_height=420, pinned_columns=1)
+                           max_height=420, pinned_columns=1,
+                           column_widths=[texts.TABLE_WIDTHS[c] for c in C.COLUMNS])
     with gr.Row(equal_height=False):
         with gr.Column(scale=2, min_width=260):
             with gr.Row(equal_height=True):
@@ -207,7 +210,7 @@ def _table_panel(w: SimpleNamespace) -> None:
                                      interactive=False, max_lines=3)
         with gr.Column(scale=1, min_width=200):
             w.record_views = gr.Gallery(label="The record's views", elem_id="record-views",
-                                        columns=4, height=160, format="png",
+                                        columns=3, height=230, format="png",
                                         interactive=False, object_fit="contain")
     with gr.Row(equal_height=True):
         w.export_name = gr.Textbox(label="Export name", value="corrections",
@@ -246,7 +249,8 @@ def _retrain_panel(w: SimpleNamespace) -> None:
         w.job = gr.JSON(elem_id="job-json", label="Job")
     w.timer = gr.Timer(1.0, active=False)  # polls retrain_status while a job runs
     w.versions = gr.Dataframe(headers=A.VERSION_COLUMNS, label="Model versions",
-                              elem_id="versions", interactive=False, wrap=True)
+                              elem_id="versions", interactive=False, wrap=True,
+                              column_widths=[72, 64, 80, 64, 170, 130, 150, 140, 300])
     with gr.Row(equal_height=True) as w.version_form:
         w.version_no = gr.Number(label="Version", precision=0, elem_id="version-number")
         w.promote_btn = gr.Button("Promote (admin)", elem_id="promote-btn")
