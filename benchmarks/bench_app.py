@@ -214,7 +214,7 @@ def bench_page(url: str, n: int = 5) -> list[float] | None:
             t0 = time.perf_counter()
             page.goto(url)
             page.wait_for_selector("#predict-btn")
-            page.wait_for_selector("#corrections")
+            page.wait_for_selector("#save-btn")  # the answer panel: the page is usable
             times.append((time.perf_counter() - t0) * 1000)
             page.close()
         browser.close()

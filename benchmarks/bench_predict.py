@@ -48,6 +48,22 @@ def median_ms(fn, repeats: int, warmup: int = 3) -> float:
     return 1e3 * statistics.median(times)
 
 
+def interleaved_ms(fns: dict, rounds: int, per: int = 4, warmup: int = 10) -> dict:
+    """Median ms of each of several functions, measured in alternating rounds, so that caches
+    warming up and the machine's drift fall on all of them alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            for _ in range(per):
+                t = time.perf_counter()
+                fn()
+                times[k].append(time.perf_counter() - t)
+    return {k: 1e3 * statistics.median(v) for k, v in times.items()}
+
+
 def predictor_for(config: GraspNetConfig, weights: Path | None, tmp: Path,
                   mirror: bool = True) -> Predictor:
     if weights is not None and weights.exists():
@@ -111,9 +127,17 @@ def main() -> int:
         peak = matmul_peak()
         pred, expl, tput = timings(ours, views, args.repeats, args.batch)
         flops, by_op = flops_of(lambda: ours.predict(views, beam=3, n_best=3))
-        net, ours.net = ours.net, ours.model  # the same prediction on the plain eval model
-        plain = median_ms(lambda: ours.predict(views, beam=3, n_best=3), args.repeats)
+        net = ours.net  # the same prediction on the plain eval model, in alternating rounds
+
+        def on(model):
+            def run():
+                ours.net = model
+                ours.predict(views, beam=3, n_best=3)
+            return run
+        side = interleaved_ms({"copy": on(net), "plain": on(ours.model)},
+                              max(5, args.repeats // 2))
         ours.net = net
+        copy_ms, plain = side["copy"], side["plain"]
         ours.mirror = False
         one_pred, one_expl, one_tput = timings(ours, views, args.repeats, args.batch)
         ours.mirror = True
@@ -132,7 +156,8 @@ def main() -> int:
           f"{params / 1e6:.2f} M   load average: {os.getloadavg()[0]:.2f}")
     print(f"predict  (6 views, {S} px, beam 3): {pred:8.1f} ms median  (target <= 12: "
           f"{'met' if pred <= 12 else 'NOT met'})")
-    print(f"  on the plain eval model: {plain:.1f} ms; the inference copy is {plain / pred:.2f} x "
+    print(f"  in alternating rounds: inference copy {copy_ms:.1f} ms, plain eval model "
+          f"{plain:.1f} ms; the copy is {plain / copy_ms:.2f} x "
           "as fast")
     ops = ", ".join(f"{k.split('.')[-1]} {v / 1e6:.0f}" for k, v in by_op.items())
     print(f"  {flops / 1e9:.3f} GFLOP a prediction (MFLOP: {ops}): {flops / pred / 1e6:.1f} "
