@@ -10,6 +10,9 @@ import atexit
 import io
 import os
 import socket
+import subprocess
+import time
+import urllib.request
 from pathlib import Path
 
 os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
@@ -81,3 +84,24 @@ def launch(key: str, data_dir: Path, weights: Path, users=None) -> tuple[str, ob
     _SERVERS[key] = (url, demo)
     atexit.register(demo.close)
     return url, demo
+
+
+class Req:
+    """A stand-in for gr.Request: the logged-in user's name."""
+
+    def __init__(self, username):
+        self.username = username
+
+
+def wait_up(url: str, proc: subprocess.Popen, timeout: float = 120.0) -> None:
+    """Wait until a server started as ``proc`` answers ``url``; its stderr if it exits first."""
+    end = time.time() + timeout
+    while time.time() < end:
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited: {proc.stderr.read().decode()[-2000:]}")
+        try:
+            urllib.request.urlopen(url, timeout=2)
+            return
+        except OSError:
+            time.sleep(0.3)
+    raise AssertionError("server did not come up")

@@ -7,7 +7,7 @@ import sqlite3
 
 import gradio as gr
 import pytest
-from app_support import EXAMPLE_VIEWS, make_checkpoint
+from app_support import EXAMPLE_VIEWS, Req, make_checkpoint
 
 from grasp_demo.app import admin as A
 from grasp_demo.app import events
@@ -16,11 +16,6 @@ from grasp_demo.app import records as R
 from grasp_demo.app.context import AppContext, User
 
 TOP = "reach:top close:power"
-
-
-class Req:
-    def __init__(self, username):
-        self.username = username
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ from pathlib import Path
 import gradio as gr
 import httpx
 import pytest
-from app_support import EXAMPLE_VIEWS, launch, make_checkpoint
+from app_support import EXAMPLE_VIEWS, Req, launch, make_checkpoint
 from gradio_client import Client, handle_file
 
 from grasp_demo.app import handlers as H
@@ -20,11 +20,6 @@ from grasp_demo.app.context import AppContext, User
 
 TOP = "reach:top close:power"
 PASSWORDS = {"ann": "ann-pw", "bob": "bob-pw", "boss": "boss-pw"}
-
-
-class Req:
-    def __init__(self, username):
-        self.username = username
 
 
 @pytest.fixture(scope="module")

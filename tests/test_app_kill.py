@@ -10,25 +10,11 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
-from app_support import EXAMPLE_VIEWS, REPO, free_port, make_checkpoint
+from app_support import EXAMPLE_VIEWS, REPO, free_port, make_checkpoint, wait_up
 from gradio_client import Client, handle_file
-
-
-def _wait_up(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> None:
-    end = time.time() + timeout
-    while time.time() < end:
-        if proc.poll() is not None:
-            raise AssertionError(f"server exited: {proc.stderr.read().decode()[-2000:]}")
-        try:
-            urllib.request.urlopen(url, timeout=2)
-            return
-        except OSError:
-            time.sleep(0.3)
-    raise AssertionError("server did not come up")
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL is POSIX")
@@ -41,7 +27,7 @@ def test_sigkill_mid_save_keeps_every_acknowledged_save(tmp_path) -> None:
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         url = f"http://127.0.0.1:{port}/"
-        _wait_up(url, proc)
+        wait_up(url, proc)
         acked: list[int] = []
         stop = threading.Event()
 

@@ -12,11 +12,10 @@ import os
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import pytest
-from app_support import EXAMPLE_VIEWS, REPO, free_port, make_checkpoint
+from app_support import EXAMPLE_VIEWS, REPO, free_port, make_checkpoint, wait_up
 from gradio_client import Client, handle_file
 from png_support import zero_16bit_views
 
@@ -31,19 +30,6 @@ def _status(pid: int, key: str) -> float:
     raise KeyError(key)
 
 
-def _wait_up(url: str, proc: subprocess.Popen, timeout: float = 120.0) -> None:
-    end = time.time() + timeout
-    while time.time() < end:
-        if proc.poll() is not None:
-            raise AssertionError(f"server exited: {proc.stderr.read().decode()[-2000:]}")
-        try:
-            urllib.request.urlopen(url, timeout=2)
-            return
-        except OSError:
-            time.sleep(0.3)
-    raise AssertionError("server did not come up")
-
-
 @pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="needs Linux /proc")
 def test_twelve_decompression_bombs_stay_within_300_mb(tmp_path) -> None:
     weights = make_checkpoint(tmp_path / "w" / "grasp_net.pt")
@@ -55,7 +41,7 @@ def test_twelve_decompression_bombs_stay_within_300_mb(tmp_path) -> None:
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         url = f"http://127.0.0.1:{port}/"
-        _wait_up(url, proc)
+        wait_up(url, proc)
         client = Client(url, verbose=False)
         client.predict([handle_file(p) for p in EXAMPLE_VIEWS], 3, 3, api_name="/predict")
         Path(f"/proc/{proc.pid}/clear_refs").write_text("5")  # peak := now
