@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import replace
 from pathlib import Path
 
 from . import sessions as S
@@ -160,8 +159,8 @@ def retrain(ctx: AppContext, request, annotator: str, epochs=None, n_generated=N
                                        n_generated=None if n_generated is None
                                        else int(n_generated),
                                        lr=None if lr is None else float(lr),
-                                       accepted_only=bool(accepted_only))
-        params = replace(params, regression_n=ctx.regression_n)
+                                       accepted_only=bool(accepted_only),
+                                       regression_n=ctx.regression_n)
         job_id = ctx.retrainer.start(user, params, again=bool(again))
     except (StoreError, ValueError, TypeError) as exc:
         raise fail(exc) from exc

@@ -53,12 +53,12 @@ class RetrainParams:
 
     @classmethod
     def of_form(cls, epochs=None, n_generated=None, lr=None, accepted_only=False,
-                **tune) -> "RetrainParams":
+                regression_n: int = REGRESSION_N, **tune) -> "RetrainParams":
         """The admin form's fields; a blank field keeps the recipe's default."""
         given = {"epochs": epochs, "n_replay": n_generated, "lr": lr, **tune}
         opts = replace(FineTuneOptions(), **{k: v for k, v in given.items()
                                              if v not in (None, "")})
-        return cls(tune=opts, accepted_only=bool(accepted_only))
+        return cls(tune=opts, accepted_only=bool(accepted_only), regression_n=int(regression_n))
 
     def check(self) -> "RetrainParams":
         self.tune.check()
