@@ -2,7 +2,9 @@
 
     python benchmarks/bench_generate.py [--n 1500]
 
-Prints one line per setup and the ratio to the issue's target of 100 scenes/s on 2 cores.
+Prints one line per setup and the ratio to the target of 200 scenes/s to disk on 2 cores. The
+last row writes as the generator did before 2026-12-22 (the parent process encoding every PNG at
+zlib level 6), for the ratio.
 """
 
 from __future__ import annotations
@@ -15,10 +17,11 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from grasp_demo.data import dataset_io  # noqa: E402
 from grasp_demo.data.generate import generate, generate_dataset  # noqa: E402
 from grasp_demo.world.sampler import SamplerOptions  # noqa: E402
 
-TARGET = 100.0
+TARGET = 200.0
 
 
 def rate(fn, n: int) -> float:
@@ -46,6 +49,13 @@ def main() -> None:
         r = rate(lambda: generate_dataset(f"{tmp}/ds", args.n, 0, args.views, args.size, opts,
                                           workers=2, progress=False), args.n)
         rows.append(("to disk (PNG + manifest), 2 workers", r))
+        level, dataset_io.PNG_LEVEL = dataset_io.PNG_LEVEL, 6
+        try:  # arrays to the parent, which encodes them: the writer before 2026-12-22
+            r = rate(lambda: dataset_io.write_dataset(
+                f"{tmp}/old", generate(args.n, 0, args.views, args.size, opts, 2, False)), args.n)
+        finally:
+            dataset_io.PNG_LEVEL = level
+        rows.append(("to disk, the parent encoding (level 6)", r))
     print(f"GraspWorld generator: {args.views} views, {args.size} px, balanced, jitter, "
           f"{args.n} scenes per row")
     for name, r in rows:

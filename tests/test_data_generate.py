@@ -37,6 +37,18 @@ def test_same_arguments_same_bytes_for_any_worker_count(tmp_path: Path) -> None:
     assert _tree_bytes(tmp_path / "c") != a
 
 
+def test_files_written_hold_the_pixels_generated_in_memory(tmp_path: Path) -> None:
+    """The workers encode the PNGs; decoded, they are the arrays ``generate`` yields."""
+    opts = SamplerOptions(jitter=True, balanced=True)
+    generate_dataset(tmp_path / "d", 4, seed=13, n_views=2, size=40, options=opts, workers=2,
+                     progress=False)
+    records, stored = load_dataset(tmp_path / "d")
+    made = list(generate(4, 13, 2, 40, opts, workers=1, progress=False))
+    assert [r.id for r in records] == [r.id for r, _ in made]
+    for (_, views), got in zip(made, stored):
+        assert got.shape == views.shape == (2, 40, 40) and np.array_equal(got, views)
+
+
 def test_scenes_come_in_index_order_with_spec_fields() -> None:
     items = list(generate(6, seed=5, n_views=4, size=24, workers=2, progress=False))
     assert [r.id for r, _ in items] == [f"s{i:06d}" for i in range(6)]

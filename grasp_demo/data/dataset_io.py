@@ -14,6 +14,7 @@ that is not empty unless asked to, and never one that is not a dataset.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -37,8 +38,31 @@ _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # ids the writer turns int
 _SCENE_NUMBERS = ("w", "l", "h", "e", "yaw_deg")
 
 
+PNG_LEVEL = 1  # zlib level of written views: a quarter of level 6's time, files ~20 % larger
+
+
 class DatasetError(Exception):
     """A dataset not readable or writable as §6 says; the message names the file (and line)."""
+
+
+@dataclass(frozen=True)
+class PngViews:
+    """A scene's (V, H, W) uint8 views encoded as PNG files: what the generator's worker
+    processes hand the writer, so that encoding runs in parallel and a quarter of the bytes
+    cross the process boundary."""
+
+    shape: tuple[int, int, int]
+    pngs: tuple[bytes, ...]
+
+    @classmethod
+    def encode(cls, views: np.ndarray) -> "PngViews":
+        out = []
+        for view in views:
+            buf = io.BytesIO()
+            Image.fromarray(np.ascontiguousarray(view)).save(buf, format="PNG",
+                                                             compress_level=PNG_LEVEL)
+            out.append(buf.getvalue())
+        return cls(tuple(int(n) for n in views.shape), tuple(out))
 
 
 @dataclass
@@ -315,18 +339,21 @@ def _check_target(out: Path, overwrite: bool) -> None:
                            "refusing to replace it even with overwrite")
 
 
-def _check_views(rec: Record, views: Any) -> np.ndarray:
+def _check_views(rec: Record, views: Any) -> PngViews:
+    """The scene's views as PNG files (encoded here unless they come encoded)."""
     if not _ID_RE.match(rec.id):
         raise DatasetError(f"scene id {rec.id!r}: use letters, digits, '.', '_' and '-' only "
                            "(it names a folder)")
+    if isinstance(views, PngViews) and len(views.pngs) == views.shape[0] >= 1:
+        return views
     if not isinstance(views, np.ndarray) or views.dtype != np.uint8 or views.ndim != 3 \
             or views.shape[0] < 1:
         desc = f"{views.dtype} {views.shape}" if isinstance(views, np.ndarray) else type(views)
         raise DatasetError(f"scene {rec.id!r}: views must be a uint8 array (V, H, W), got {desc}")
-    return views
+    return PngViews.encode(views)
 
 
-def _write_into(tmp: Path, items: Iterable[tuple[Record, np.ndarray]],
+def _write_into(tmp: Path, items: Iterable[tuple[Record, np.ndarray | PngViews]],
                 info: dict | None) -> list[Record]:
     """Write every scene's PNGs and then the manifest into ``tmp``; return the written records."""
     records: list[Record] = []
@@ -336,15 +363,14 @@ def _write_into(tmp: Path, items: Iterable[tuple[Record, np.ndarray]],
         if rec.id in seen:
             raise DatasetError(f"scene id {rec.id!r} appears twice")
         seen.add(rec.id)
-        rec = replace(rec, views=[f"{rec.id}/v{k:02d}.png" for k in range(views.shape[0])])
+        rec = replace(rec, views=[f"{rec.id}/v{k:02d}.png" for k in range(len(views.pngs))])
         try:
             record_from_dict(rec.to_dict())  # never write what the reader would reject
         except _Invalid as exc:
             raise DatasetError(f"scene {rec.id!r}: {exc}") from exc
         (tmp / rec.id).mkdir()
-        for rel, view in zip(rec.views, views):
-            Image.fromarray(np.ascontiguousarray(view)).save(tmp / rel, format="PNG",
-                                                             compress_level=6)
+        for rel, png in zip(rec.views, views.pngs):
+            (tmp / rel).write_bytes(png)
         records.append(rec)
     if not records:
         raise DatasetError("no scenes to write")
@@ -376,14 +402,15 @@ def _move_into_place(tmp: Path, out: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def write_dataset(out_dir: str | os.PathLike, items: Iterable[tuple[Record, np.ndarray]], *,
+def write_dataset(out_dir: str | os.PathLike,
+                  items: Iterable[tuple[Record, np.ndarray | PngViews]], *,
                   overwrite: bool = False, info: dict | None = None) -> list[Record]:
     """Write scenes as a §6 dataset at ``out_dir``, atomically.
 
-    Each item is (record, views) with views a uint8 (V, H, W) array. Views are written as
-    ``<id>/vNN.png``; the record's own ``views`` paths are replaced by those. Everything goes into a
-    hidden temporary sibling folder that is renamed to ``out_dir`` only when complete; on any error
-    or interrupt it is removed and ``out_dir`` is left as it was.
+    Each item is (record, views) with views a uint8 (V, H, W) array or its ``PngViews``. Views
+    are written as ``<id>/vNN.png``; the record's own ``views`` paths are replaced by those.
+    Everything goes into a hidden temporary sibling folder that is renamed to ``out_dir`` only
+    when complete; on any error or interrupt it is removed and ``out_dir`` is left as it was.
     Args:
         out_dir: the dataset folder to create. It may exist if empty; a non-empty one is replaced
             only with ``overwrite=True`` and only if it is a dataset (holds manifest.jsonl).

@@ -24,7 +24,7 @@ from ..world.camera import nominal_azimuths
 from ..world.labeler import valid_sequences
 from ..world.render import render_views
 from ..world.sampler import SamplerOptions, family_names, sample_scene
-from .dataset_io import Record, write_dataset
+from .dataset_io import PngViews, Record, write_dataset
 
 # What the generator accepts (the CLI checks the same bounds).
 MIN_SIZE = 1            # §3: any S is accepted (a tiny view shows next to nothing)
@@ -98,10 +98,12 @@ def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,
     return record, views
 
 
-def _make_indexed(seed: int, n_views: int, size: int, options: SamplerOptions,
-                  index: int) -> tuple[Record, np.ndarray]:
-    """``make_scene`` with the index last, for ``Pool.imap`` over indices."""
-    return make_scene(seed, index, n_views, size, options)
+def _make_indexed(seed: int, n_views: int, size: int, options: SamplerOptions, encode: bool,
+                  index: int) -> tuple[Record, np.ndarray | PngViews]:
+    """``make_scene`` with the index last, for ``Pool.imap`` over indices; ``encode``: the
+    views as PNG files, encoded in the worker."""
+    record, views = make_scene(seed, index, n_views, size, options)
+    return record, (PngViews.encode(views) if encode else views)
 
 
 def _worker_init() -> None:
@@ -119,7 +121,8 @@ def _mp_context() -> mp.context.BaseContext:
 
 def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
              options: SamplerOptions = SamplerOptions(), workers: int = 2,
-             progress: bool = True) -> Iterator[tuple[Record, np.ndarray]]:
+             progress: bool = True, encode: bool = False
+             ) -> Iterator[tuple[Record, np.ndarray | PngViews]]:
     """Yield (record, views) for scenes 0..n-1, in index order.
 
     Args:
@@ -130,16 +133,17 @@ def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
         options: sampler options (balanced, margins, families, jitter, near).
         workers: processes rendering in parallel (1: render in this process).
         progress: show a tqdm progress bar on stderr.
+        encode: yield the views as ``PngViews`` (encoded by the workers) instead of arrays.
     Raises:
         ValueError: for an argument out of bounds (checked before any work starts).
     """
     check_args(n, seed, n_views, size, options, workers)
-    job = partial(_make_indexed, seed, n_views, size, options)
+    job = partial(_make_indexed, seed, n_views, size, options, encode)
     bar = tqdm(total=n, desc="generate", unit="scene", disable=not progress, dynamic_ncols=True)
     pool = None
     try:
         if workers == 1 or n == 1:
-            results: Iterator[tuple[Record, np.ndarray]] = map(job, range(n))
+            results: Iterator[tuple[Record, np.ndarray | PngViews]] = map(job, range(n))
         else:
             pool = _mp_context().Pool(min(workers, n), initializer=_worker_init)
             chunk = max(1, min(16, n // (workers * 8)))
@@ -174,5 +178,6 @@ def generate_dataset(out: str | os.PathLike, n: int, seed: int = 0, n_views: int
             "size": size, "options": {k: (list(v) if isinstance(v, tuple) else v)
                                       for k, v in asdict(options).items()}}
     # closing(): if writing fails, stop the workers now rather than when the generator is collected
-    with closing(generate(n, seed, n_views, size, options, workers, progress)) as scenes:
+    with closing(generate(n, seed, n_views, size, options, workers, progress,
+                          encode=True)) as scenes:
         return write_dataset(Path(out), scenes, overwrite=overwrite, info=info)
