@@ -65,3 +65,25 @@ def test_the_regression_set_follows_the_shipped_recipe() -> None:
     r = RegressionRecipe.of_shipped(DEFAULT_WEIGHTS)
     assert r.n >= 1000 and "box" in r.families and "cup" not in r.families  # held-out family
     assert r.key == RegressionRecipe.of_shipped(DEFAULT_WEIGHTS).key
+
+
+def test_the_regression_set_is_generated_once_then_read_back(tmp_path, monkeypatch) -> None:
+    import torch
+
+    import grasp_demo.data.generate as gen
+
+    r = RegressionRecipe(("box", "sphere"), n=6, n_views=2)
+    fresh = r.scenes(32)
+    (tmp_path / f".{r.key}.partial-dead").mkdir()  # what a terminated job leaves
+    first = r.scenes(32, cache=tmp_path)
+    assert not list(tmp_path.glob(".*partial*"))
+
+    def refuse(*a, **k):
+        raise AssertionError("generated again")
+    monkeypatch.setattr(gen, "generate_dataset", refuse)
+    again = r.scenes(32, cache=tmp_path)
+    for s in (first, again):
+        assert torch.equal(s.views, fresh.views) and s.valids == fresh.valids
+    (tmp_path / r.key / "manifest.jsonl").write_text("{not json\n")  # damaged: made again
+    monkeypatch.undo()
+    assert torch.equal(r.scenes(32, cache=tmp_path).views, fresh.views)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,11 +49,34 @@ class RegressionRecipe:
         fam = "all" if not self.families else "-".join(self.families)
         return f"regression_n{self.n}_s{self.seed}_v{self.n_views}_{fam}"
 
-    def scenes(self, size: int, workers: int = 1) -> SceneSet:
-        from ..data.scenes import generated_scene_set
-        return generated_scene_set(self.n, self.seed, size=size, n_views=self.n_views,
-                                   families=self.families, jitter=True, margins=True,
-                                   balanced=True, workers=workers, progress=False)
+    def scenes(self, size: int, workers: int = 1, cache: Path | None = None) -> SceneSet:
+        """The set's scenes; with ``cache``, written there as a dataset folder the first time
+        (``<cache>/<key>``) and read back afterwards, a few seconds instead of generating
+        them again (a damaged folder is made again)."""
+        from ..data.dataset_io import DatasetError
+        from ..data.generate import generate_dataset
+        from ..data.scenes import generated_scene_set, load_scene_set
+        from ..world.sampler import SamplerOptions
+
+        if cache is None:
+            return generated_scene_set(self.n, self.seed, size=size, n_views=self.n_views,
+                                       families=self.families, jitter=True, margins=True,
+                                       balanced=True, workers=workers, progress=False)
+        folder = Path(cache) / self.key
+        if folder.is_dir():
+            try:
+                scenes = load_scene_set(folder, size)
+                if len(scenes) == self.n:
+                    return scenes
+            except (DatasetError, OSError):
+                pass
+        for stale in folder.parent.glob(f".{folder.name}.partial-*"):  # a terminated job's
+            shutil.rmtree(stale, ignore_errors=True)
+        options = SamplerOptions(balanced=True, margins=True, jitter=True,
+                                 families=self.families)
+        generate_dataset(folder, self.n, self.seed, self.n_views, size, options,
+                         workers=workers, progress=False, overwrite=True)
+        return load_scene_set(folder, size)
 
 
 def right_answers(model, scenes: SceneSet) -> list[bool]:

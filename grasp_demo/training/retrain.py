@@ -31,7 +31,7 @@ class RetrainSpec:
     parent: int                  # its version id (names its cached regression scores)
     shipped: str                 # the shipped weights, whose recipe draws the regression set
     out: str                     # where the new weights go
-    cache_dir: str               # cached regression scores, one file a version
+    cache_dir: str               # cached regression scores, one file a version, and the set
     train: list[Example]
     held: list[Example]
     options: FineTuneOptions = field(default_factory=FineTuneOptions)
@@ -58,7 +58,7 @@ def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> di
     recipe = RegressionRecipe.of_shipped(spec.shipped)
     recipe = RegressionRecipe(recipe.families, n=spec.regression_n, n_views=recipe.n_views)
     size = int(old.config.image_size)
-    scenes = recipe.scenes(size)
+    scenes = recipe.scenes(size, cache=Path(spec.cache_dir) / "sets")
     old_right = cached_right(Path(spec.cache_dir), spec.parent, recipe.key,
                              lambda: right_answers(old.model, scenes))
     new_right = right_answers(new.model, scenes)
