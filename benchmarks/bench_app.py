@@ -10,9 +10,10 @@ Uses the shipped weights when they exist; otherwise a randomly initialised model
 in one run: ``POST /api/v1/predict`` through one keep-alive ``httpx.Client``, then ``/predict``
 through ``gradio_client``; predictions/s with ``--clients`` concurrent clients of each kind (the
 API batches concurrent requests into one forward pass); and page load in Debian's Chromium when
-Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads).
+Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads), beside the
+floor: a Gradio page of two buttons alone, served and timed the same way.
 Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
-median <= 300 ms (issue 4).
+median <= 300 ms (issue 4); page load <= 1.0 s (issue 33).
 """
 
 from __future__ import annotations
@@ -187,6 +188,33 @@ def start_app(data_dir: Path, weights: Path, threads: int) -> tuple[str, subproc
     raise RuntimeError("app.py did not answer within 180 s")
 
 
+# The smallest Gradio page with the two controls the page load waits for: Gradio's own floor.
+FLOOR_PAGE = """
+import sys, gradio as gr
+with gr.Blocks() as demo:
+    gr.Button("Predict", elem_id="predict-btn")
+    gr.Button("Save", elem_id="save-btn")
+demo.launch(server_name="127.0.0.1", server_port=int(sys.argv[1]))
+"""
+
+
+def start_floor_page() -> tuple[str, subprocess.Popen]:
+    import httpx
+    port = _port()
+    proc = subprocess.Popen([sys.executable, "-c", FLOOR_PAGE, str(port)], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}/"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if httpx.get(url, timeout=5).status_code == 200:
+                return url, proc
+        except httpx.HTTPError:
+            time.sleep(0.5)
+    proc.kill()
+    raise RuntimeError("the floor page did not answer within 120 s")
+
+
 def _line(label: str, t: list[float], target: float | None = None) -> str:
     med = statistics.median(t)
     verdict = "" if target is None else \
@@ -260,9 +288,15 @@ def main() -> None:
             if pages is None:
                 print("page load: skipped (playwright or /usr/bin/chromium missing)")
             else:
-                print(f"page load in chromium (until the page's controls exist): first "
-                      f"{pages[0]:.0f} ms, median of the rest {statistics.median(pages[1:]):.0f}"
-                      " ms")
+                floor_url, floor = start_floor_page()
+                try:
+                    least = bench_page(floor_url)
+                finally:
+                    floor.terminate()
+                    floor.wait(30)
+                for label, t in (("the app", pages), ("a page of two Gradio buttons", least)):
+                    print(f"page load in chromium until the controls exist, {label}: first "
+                          f"{t[0]:.0f} ms, median of the rest {statistics.median(t[1:]):.0f} ms")
             print(f"load average after: {os.getloadavg()[0]:.2f}")
         finally:
             proc.terminate()
