@@ -33,7 +33,7 @@ def test_an_existing_database_gains_the_tables_and_keeps_its_records(tmp_path, m
                         (time.time(), "fail", TOP))
     ctx = AppContext.create(tmp_path / "d", weights)
     assert 5 in {r["number"] for r in ctx.store.query("SELECT number FROM migrations")}
-    row = dict(zip(H.C.COLUMNS, H.list_corrections(ctx)[0]))
+    row = dict(zip(H.corrections.COLUMNS, H.list_corrections(ctx)[0]))
     assert row["corrected"] == TOP and row["predicted_prob"] is None
     out = H.predict(ctx, EXAMPLE_VIEWS[:2])
     H.save_correction(ctx, None, EXAMPLE_VIEWS[:2], "", TOP, "ann", "", None, None,

@@ -278,7 +278,7 @@ def test_a_bound_save_takes_answer_probability_and_version_from_the_server(ctx) 
     assert row["predicted"] == out["predicted"] and row["model_version"] == 1
     assert math.isclose(row["predicted_prob"], out["result"]["prob"])
     assert row["prediction_id"] == out["prediction_id"]
-    listed = dict(zip(H.C.COLUMNS, H.list_corrections(ctx)[0]))
+    listed = dict(zip(H.corrections.COLUMNS, H.list_corrections(ctx)[0]))
     assert listed["predicted_prob"] == round(out["result"]["prob"], 4)
     # the same answer is saved once; an undo frees it
     with pytest.raises(gr.Error, match=f"already saved as record {saved['id']}"):

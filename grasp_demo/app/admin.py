@@ -6,7 +6,7 @@ import json
 import time
 from pathlib import Path
 
-from . import sessions as S
+from . import sessions
 from .checks import plain_name, whole_number
 from .context import AppContext
 from .handlers import engine_of, fail, identify
@@ -32,18 +32,18 @@ def import_session(ctx: AppContext, request, annotator: str, folder: str, name: 
     cb = None if progress is None else (lambda i, n: progress((i, n), desc="scoring scenes"))
     try:
         name = plain_name(name, "the session name") if str(name or "").strip() else ""
-        sid = S.import_dataset(ctx.store, path, engine_of(ctx), user=user, name=name,
+        sid = sessions.import_dataset(ctx.store, path, engine_of(ctx), user=user, name=name,
                                progress=cb)
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
-    done, total = S.progress(ctx.store, sid)
+    done, total = sessions.progress(ctx.store, sid)
     return {"id": sid, "message": f"Imported session {sid} with {total} item(s).",
             "choices": session_choices(ctx)}
 
 
 def session_choices(ctx: AppContext) -> list[tuple[str, int]]:
     return [(f"{s['id']}: {s['name']} ({s['done']} of {s['total']} done)", s["id"])
-            for s in S.list_sessions(ctx.store)]
+            for s in sessions.list_sessions(ctx.store)]
 
 
 def _trail(trail: dict | None) -> dict:
@@ -55,7 +55,7 @@ def _trail(trail: dict | None) -> dict:
 
 def _served(ctx: AppContext, sid: int, item, trail: dict, now: str) -> dict:
     """What the page gets for a served item: its views, id, the progress line, the trail."""
-    done, total = S.progress(ctx.store, sid)
+    done, total = sessions.progress(ctx.store, sid)
     conf = "" if item.confidence is None else f"; model confidence {item.confidence:.0%}"
     trail["shown"] = item.id
     return {"item": item.id, "files": ctx.outbox.hand(item.view_paths), "trail": trail,
@@ -79,14 +79,14 @@ def next_item(ctx: AppContext, request, annotator: str, session_id, trail=None,
     user = identify(ctx, request, annotator)
     sid, t = _session(session_id), _trail(trail)
     try:
-        S.progress(ctx.store, sid)
-        item = S.next_item(ctx.store, sid, user, skip=t["skipped"])
+        sessions.progress(ctx.store, sid)
+        item = sessions.next_item(ctx.store, sid, user, skip=t["skipped"])
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     if t["shown"] is not None and (item is None or t["shown"] != item.id):
         t["history"] = [*t["history"], t["shown"]][-50:]
     if item is None:
-        done, total = S.progress(ctx.store, sid)
+        done, total = sessions.progress(ctx.store, sid)
         t["shown"] = None
         return {"item": None, "files": None, "trail": t, "choices": session_choices(ctx),
                 "progress": f"{done} of {total} done: nothing left in this session."}
@@ -104,7 +104,7 @@ def skip_item(ctx: AppContext, request, annotator: str, session_id, item_id=None
     t = _trail(trail)
     current = item_id if item_id is not None else t["shown"]
     if current is not None:
-        S.release(ctx.store, int(current), user)
+        sessions.release(ctx.store, int(current), user)
         t["skipped"] = [*t["skipped"], int(current)][-200:]
     return next_item(ctx, request, annotator, session_id, t, now="Skipped; now")
 
@@ -118,10 +118,10 @@ def back_item(ctx: AppContext, request, annotator: str, session_id, item_id=None
     if not t["history"]:
         raise fail("there is no earlier item in this tab; press Next item")
     if item_id is not None:
-        S.release(ctx.store, int(item_id), user)
+        sessions.release(ctx.store, int(item_id), user)
     previous = t["history"][-1]
     try:
-        item, record = S.claim(ctx.store, previous, user)
+        item, record = sessions.claim(ctx.store, previous, user)
     except StoreError as exc:
         raise fail(exc) from exc
     t["history"] = t["history"][:-1]
@@ -136,10 +136,10 @@ def after_save(ctx: AppContext, session_id, trail=None) -> dict | None:
     t = _trail(trail)
     if session_id in (None, "") or t["shown"] is None:
         return None
-    record = S.done_record(ctx.store, int(t["shown"]))
+    record = sessions.done_record(ctx.store, int(t["shown"]))
     if record is None:
         return None
-    done, total = S.progress(ctx.store, int(session_id))
+    done, total = sessions.progress(ctx.store, int(session_id))
     left = ("nothing is left in this session." if done == total else
             "press Next item (Alt+N) for the next one.")
     return {"progress": f"{done} of {total} done. Saved as record {record}; {left}",

@@ -13,9 +13,7 @@ import numpy as np
 
 from ..inference import ood_dict
 from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_name
-from . import corrections as C
-from . import predictions as P
-from . import render
+from . import corrections, predictions, render
 from .answer import input_notes, not_a_strategy
 from .checks import whole_number
 from .context import AppContext
@@ -39,7 +37,7 @@ def parse_tokens(text: str | list | None, what: str = "the corrected sequence") 
     """A sequence given as "tok tok" (or a list) -> checked tokens; raises gr.Error."""
     toks = text if isinstance(text, list) else str(text or "").split()
     try:
-        return C.check_tokens([str(t) for t in toks], what)
+        return corrections.check_tokens([str(t) for t in toks], what)
     except ValueError as exc:
         raise fail(exc) from exc
 
@@ -140,7 +138,7 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
     best = pred.best
     base = pred.markov
     try:  # remembered server-side, so a save can be bound to exactly these views
-        pid = P.record(ctx.store, views, best.tokens, best.prob, pred.version)
+        pid = predictions.record(ctx.store, views, best.tokens, best.prob, pred.version)
     except StoreError as exc:
         raise fail(exc) from exc
     total_ms = (time.perf_counter() - t0) * 1000
@@ -177,7 +175,7 @@ def bound(ctx: AppContext, files, prediction_id: str | None) -> bool:
         views = read_views(files)
     except UploadError:
         return False
-    return P.matches(ctx.store, prediction_id, views)
+    return predictions.matches(ctx.store, prediction_id, views)
 
 
 def _explained(ctx: AppContext, files, sequence: str, choice: str | None,
@@ -302,14 +300,14 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     prob = None
     try:
         if pid:  # the server's record decides; the caller's version is ignored
-            rec = P.check(ctx.store, pid, views)
+            rec = predictions.check(ctx.store, pid, views)
             pred, prob, version = rec.sequence, rec.prob, rec.model_version
         else:
             version = (None if model_version in (None, "") else
                        ctx.registry.get(whole_number(model_version, "model version")).id)
         if session_item is not None:
-            P.check_item(ctx.store, int(session_item), views)
-        cid = C.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user,
+            predictions.check_item(ctx.store, int(session_item), views)
+        cid = corrections.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user,
                      note=note, model_version=version, session_item=session_item,
                      predicted_prob=prob, prediction_id=pid)
     except (StoreError, ValueError) as exc:
@@ -319,36 +317,38 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     return {"id": cid, "message": f"{user} {verb} as record {cid}." + (f" {warn}" if warn else "")}
 
 
-def filters(annotator: str = "", version=None, strategy: str = "", review: str = "") -> C.Filters:
+def filters(annotator: str = "", version=None, strategy: str = "", review: str = ""
+            ) -> corrections.Filters:
     try:
         v = None if version in (None, "", "any") else whole_number(version, "model version")
     except ValueError as exc:
         raise fail(f"the filter's {exc}") from exc
     if strategy and strategy not in (*STRATEGIES, "other"):
         raise fail(f"strategy {strategy!r}: choose one of {', '.join(STRATEGIES)} or other")
-    if review and review not in C.REVIEWS:
-        raise fail(f"review {review!r}: choose one of {', '.join(C.REVIEWS)}")
-    return C.Filters(annotator=(annotator or "").strip(), model_version=v,
+    if review and review not in corrections.REVIEWS:
+        raise fail(f"review {review!r}: choose one of {', '.join(corrections.REVIEWS)}")
+    return corrections.Filters(annotator=(annotator or "").strip(), model_version=v,
                      strategy=strategy or "", review=review or "")
 
 
 def list_corrections(ctx: AppContext, annotator: str = "", version=None, strategy: str = "",
                      review: str = "") -> list[list]:
-    """The corrections table (newest first) as rows of C.COLUMNS."""
-    found = C.rows(ctx.store, filters(annotator, version, strategy, review))
-    return [[r[k] for k in C.COLUMNS] for r in found]
+    """The corrections table (newest first) as rows of corrections.COLUMNS."""
+    found = corrections.rows(ctx.store, filters(annotator, version, strategy, review))
+    return [[r[k] for k in corrections.COLUMNS] for r in found]
 
 
 def record_views(ctx: AppContext, cid: int) -> list[tuple[str, str]]:
     """A saved record's views as (file, caption), for the corrections table's thumbnails."""
-    files = ctx.outbox.hand([ctx.store.view_path(s) for s in C.view_shas(ctx.store, int(cid))])
+    shas = corrections.view_shas(ctx.store, int(cid))
+    files = ctx.outbox.hand([ctx.store.view_path(s) for s in shas])
     return [(f, f"view {k + 1}") for k, f in enumerate(files)]
 
 
 def undo(ctx: AppContext, request, annotator: str) -> str:
     user = identify(ctx, request, annotator)
     try:
-        cid = C.undo_last(ctx.store, user)
+        cid = corrections.undo_last(ctx.store, user)
     except StoreError as exc:
         raise fail(exc) from exc
     return f"Undid record {cid} (the last one {user} saved)."
@@ -358,7 +358,7 @@ def delete(ctx: AppContext, request, annotator: str, cid) -> str:
     user = identify(ctx, request, annotator)
     try:
         _, admin = ctx.identify(request, annotator)
-        C.delete(ctx.store, whole_number(cid, "record id"), user, admin=admin)
+        corrections.delete(ctx.store, whole_number(cid, "record id"), user, admin=admin)
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     return f"Deleted record {int(cid)}."
@@ -367,18 +367,19 @@ def delete(ctx: AppContext, request, annotator: str, cid) -> str:
 def review(ctx: AppContext, request, annotator: str, cid, decision: str) -> str:
     user = identify(ctx, request, annotator)
     try:
-        C.review(ctx.store, whole_number(cid, "record id"), user, decision)
+        corrections.review(ctx.store, whole_number(cid, "record id"), user, decision)
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     return f"Record {int(cid)} marked {decision} by {user}."
 
 
-def export(ctx: AppContext, request, annotator: str, name: str, flt: C.Filters) -> dict:
+def export(ctx: AppContext, request, annotator: str, name: str, flt: corrections.Filters) -> dict:
     """Export matching corrections as a dataset folder, a CSV and a zip in the user's own
     export folder; hands the user copies of the zip and the CSV."""
     user = identify(ctx, request, annotator)
     try:
-        folder, csv_path, zip_path = C.export(ctx.store, (name or "").strip(), flt, user=user)
+        folder, csv_path, zip_path = corrections.export(ctx.store, (name or "").strip(), flt,
+                                                        user=user)
         files = ctx.outbox.hand([zip_path, csv_path])
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc

@@ -25,8 +25,7 @@ from pathlib import Path
 from ..training.fine_tune import FineTuneOptions
 from ..training.regression import REGRESSION_N, Paired, cached_right
 from ..training.retrain import RetrainSpec, child_main, run
-from . import corrections as C
-from . import events
+from . import corrections, events
 from .images import common_size
 from .promotion import decide
 from .store import Store, StoreError
@@ -145,7 +144,7 @@ class Retrainer:
         """Queue a job and start its thread; refuses while another job is live, and (unless
         ``again``) when a finished job already did exactly this."""
         params.check()
-        items = C.training_items(self.store, params.accepted_only)
+        items = corrections.training_items(self.store, params.accepted_only)
         if len(items) < 2:
             which = "accepted " if params.accepted_only else ""
             raise StoreError(f"retraining needs at least 2 {which}corrections; there are "

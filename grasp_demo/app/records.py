@@ -6,8 +6,7 @@ from __future__ import annotations
 import json
 import time
 
-from . import corrections as C
-from . import events
+from . import corrections, events
 from .checks import whole_number
 from .context import AppContext
 from .files import owned_export
@@ -42,7 +41,8 @@ def record_views(ctx: AppContext, request, annotator: str, cid) -> list[str]:
     try:
         if not ctx.store.query("SELECT 1 FROM corrections WHERE id = ?", (rid,)):
             raise StoreError(f"there is no correction {rid}; pick an id from the table")
-        return ctx.outbox.hand([ctx.store.view_path(s) for s in C.view_shas(ctx.store, rid)])
+        shas = corrections.view_shas(ctx.store, rid)
+        return ctx.outbox.hand([ctx.store.view_path(s) for s in shas])
     except StoreError as exc:
         raise fail(exc) from exc
 

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import gradio as gr
 
-from . import records as R
+from . import records
 from .context import AppContext
 
 
@@ -17,7 +17,7 @@ def panel() -> SimpleNamespace:
     with gr.Row():
         w.history_btn = gr.Button("History of the record", elem_id="history-btn")
         w.views_btn = gr.Button("Views of the record", elem_id="record-views-btn")
-    w.history = gr.Dataframe(headers=R.HISTORY_COLUMNS, label="Record history (every save, "
+    w.history = gr.Dataframe(headers=records.HISTORY_COLUMNS, label="Record history (every save, "
                              "review, export, retraining and delete)", elem_id="history",
                              interactive=False, wrap=True)
     with gr.Row():
@@ -32,16 +32,16 @@ def wire(ctx: AppContext, w: SimpleNamespace) -> None:
     """Events of ``panel`` (``w`` also holds the annotator, record id, record views and export
     file boxes)."""
     def history(annotator, record_id, request: gr.Request):
-        return R.record_history(ctx, request, annotator, record_id)
+        return records.record_history(ctx, request, annotator, record_id)
 
     def views(annotator, record_id, request: gr.Request):
-        return R.record_views(ctx, request, annotator, record_id)
+        return records.record_views(ctx, request, annotator, record_id)
 
     def exports(annotator, request: gr.Request):
-        return gr.update(choices=R.export_choices(ctx, request, annotator), value=None)
+        return gr.update(choices=records.export_choices(ctx, request, annotator), value=None)
 
     def download(annotator, export_id, request: gr.Request):
-        return R.download_export(ctx, request, annotator, export_id)
+        return records.download_export(ctx, request, annotator, export_id)
 
     w.history_btn.click(history, [w.annotator, w.record], w.history, api_name="record_history")
     w.views_btn.click(views, [w.annotator, w.record], w.record_views, api_name="record_views")

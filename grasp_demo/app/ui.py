@@ -18,10 +18,7 @@ import gradio as gr
 
 from ..checkpoint import DEFAULT_WEIGHTS
 from ..spec import PRIMITIVES, STRATEGIES
-from . import admin as A
-from . import corrections as C
-from . import guard, records_ui, texts
-from . import handlers as H
+from . import admin, corrections, guard, handlers, records_ui, texts
 from .answer import headline
 from .context import EXAMPLES_DIR, AppContext, User
 from .images import MAX_FILE_BYTES
@@ -54,7 +51,7 @@ def _inputs_panel(ctx: AppContext, w: SimpleNamespace) -> None:
             with gr.Row(elem_id="examples"):
                 w.example_btns = {name: gr.Button(name, elem_id=f"example-{name}", size="sm",
                                                   min_width=60)
-                                  for name in H.examples(ctx)}
+                                  for name in handlers.examples(ctx)}
             w.example = gr.Textbox(visible=False, elem_id="example-name")  # the API's set name
             with gr.Accordion("Decoding options", open=False, elem_id="decoding"):
                 with gr.Row():
@@ -69,7 +66,7 @@ def _inputs_panel(ctx: AppContext, w: SimpleNamespace) -> None:
 def _queue_panel(ctx: AppContext, w: SimpleNamespace) -> None:
     """The Work queue tab: a session, Next / Skip / Back, the progress line, the admin import."""
     with gr.Row(equal_height=True, elem_id="queue-bar"):
-        w.session = gr.Dropdown(A.session_choices(ctx), label="Correction session",
+        w.session = gr.Dropdown(admin.session_choices(ctx), label="Correction session",
                                 elem_id="session", value=None, scale=3, min_width=220,
                                 show_label=False, container=False)
         w.next_btn = gr.Button("Next item (Alt+N)", elem_id="next-btn", variant="primary",
@@ -114,7 +111,7 @@ def _editor(w: SimpleNamespace) -> None:
             w.undo_btn = gr.Button("Undo my last save", elem_id="undo-btn", min_width=100,
                                    size="md")
         with gr.Row(equal_height=True):
-            w.op = gr.Dropdown(list(H.EDIT_OPS), value="replace", label="Edit",
+            w.op = gr.Dropdown(list(handlers.EDIT_OPS), value="replace", label="Edit",
                                elem_id="edit-op", min_width=110)
             w.step = gr.Number(value=1, precision=0, label="Step", elem_id="edit-step",
                                minimum=1, min_width=70)
@@ -136,11 +133,11 @@ def _editor(w: SimpleNamespace) -> None:
 
 
 def _explanations(w: SimpleNamespace) -> None:
-    w.explain_token = gr.Dropdown([H.WHOLE], value=H.WHOLE, elem_id="explain-token",
+    w.explain_token = gr.Dropdown([handlers.WHOLE], value=handlers.WHOLE, elem_id="explain-token",
                                   label="Explain (or click a step)", interactive=True)
     with gr.Tabs(elem_id="explain-tabs"):
         with gr.Tab("Saliency", id="saliency"):
-            w.saliency = gr.Image(label=f"{H.SALIENCY} (for the step chosen under Explain)",
+            w.saliency = gr.Image(label=f"{handlers.SALIENCY} (for the step chosen under Explain)",
                                   elem_id="saliency", format="png", interactive=False,
                                   buttons=["download", "fullscreen"],
                                   alt_text="Each view with a heat map of what moved the answer")
@@ -168,14 +165,14 @@ def _workspace(w: SimpleNamespace) -> None:
                                    columns=3, height="auto", format="png", interactive=False,
                                    object_fit="contain")
         with gr.Column(scale=3, min_width=320, elem_id="answer-col"):
-            w.headline = gr.HTML(headline(None, H.LOW_CONFIDENCE), elem_id="headline")
+            w.headline = gr.HTML(headline(None, handlers.LOW_CONFIDENCE), elem_id="headline")
             _editor(w)
             w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info",
                                  elem_classes=["small-note"])
-            w.steps = gr.Dataframe(headers=H.STEP_COLUMNS, label="Generated sequence",
+            w.steps = gr.Dataframe(headers=handlers.STEP_COLUMNS, label="Generated sequence",
                                    elem_id="steps", interactive=False, wrap=True,
                                    max_height=900, column_widths=["9%", "21%", "52%", "18%"])
-            w.alternatives = gr.Dataframe(headers=H.ALT_COLUMNS, label="Top alternatives",
+            w.alternatives = gr.Dataframe(headers=handlers.ALT_COLUMNS, label="Top alternatives",
                                           elem_id="alternatives", interactive=False, wrap=True,
                                           max_height=900,
                                           column_widths=["9%", "16%", "57%", "18%"])
@@ -191,13 +188,14 @@ def _table_panel(w: SimpleNamespace) -> None:
         w.f_version = gr.Textbox(label="Model version", elem_id="f-version", max_lines=1)
         w.f_strategy = gr.Dropdown(["", *STRATEGIES, "other"], value="", label="Strategy",
                                    elem_id="f-strategy")
-        w.f_review = gr.Dropdown(["", *C.REVIEWS], value="", label="Review", elem_id="f-review")
+        w.f_review = gr.Dropdown(["", *corrections.REVIEWS], value="", label="Review",
+                                 elem_id="f-review")
         w.list_btn = gr.Button("Refresh", elem_id="list-btn")
-    w.table = gr.Dataframe(headers=[TABLE_HEADERS[c] for c in C.COLUMNS],
+    w.table = gr.Dataframe(headers=[TABLE_HEADERS[c] for c in corrections.COLUMNS],
                            label="Saved corrections (click a row to pick it)",
                            elem_id="corrections", interactive=False, wrap=True,
                            max_height=420, pinned_columns=1,
-                           column_widths=[texts.TABLE_WIDTHS[c] for c in C.COLUMNS])
+                           column_widths=[texts.TABLE_WIDTHS[c] for c in corrections.COLUMNS])
     with gr.Row(equal_height=False):
         with gr.Column(scale=2, min_width=260):
             with gr.Row(equal_height=True):
@@ -242,13 +240,14 @@ def _retrain_panel(w: SimpleNamespace) -> None:
     w.retrain_line = gr.Textbox(label="Retraining", elem_id="retrain-status", interactive=False)
     w.loss_plot = gr.LinePlot(x="step", y="loss", title="Training loss", elem_id="loss-plot",
                               height=220, label="Training loss", visible=False)
-    w.comparison = gr.Dataframe(headers=A.COMPARISON_COLUMNS, label="Old vs new model, scene by "
-                                "scene (exact sign test)", elem_id="comparison",
+    w.comparison = gr.Dataframe(headers=admin.COMPARISON_COLUMNS,
+                                label="Old vs new model, scene by scene (exact sign test)",
+                                elem_id="comparison",
                                 interactive=False)
     with gr.Accordion("Job details (JSON)", open=False):
         w.job = gr.JSON(elem_id="job-json", label="Job")
     w.timer = gr.Timer(1.0, active=False)  # polls retrain_status while a job runs
-    w.versions = gr.Dataframe(headers=A.VERSION_COLUMNS, label="Model versions",
+    w.versions = gr.Dataframe(headers=admin.VERSION_COLUMNS, label="Model versions",
                               elem_id="versions", interactive=False, wrap=True,
                               column_widths=[72, 64, 80, 64, 170, 130, 150, 140, 300])
     with gr.Row(equal_height=True) as w.version_form:

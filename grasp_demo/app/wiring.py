@@ -12,9 +12,7 @@ from types import SimpleNamespace
 
 import gradio as gr
 
-from . import admin as A
-from . import handlers as H
-from . import sessions as S
+from . import admin, handlers, sessions
 from .answer import failed, headline, sequence_hint, waiting
 from .context import AppContext
 from .inline import Errors, catching
@@ -22,7 +20,7 @@ from .texts import TABS, VIEWS_CHANGED, clear_answer_js
 
 PRIVATE = dict(api_visibility="private")
 UNDOC = dict(api_visibility="undocumented")
-EMPTY = headline(None, H.LOW_CONFIDENCE)
+EMPTY = headline(None, handlers.LOW_CONFIDENCE)
 PICTURES_AFTER_S = 0.8  # a queue item's explanations are drawn once it is this long unsaved
 
 
@@ -37,8 +35,8 @@ def cleared_answer() -> tuple:
     """The server-side twin of ``clear_answer_js`` (same outputs, same values)."""
     off = gr.update(interactive=False)
     return ("", "", "", None, VIEWS_CHANGED, None,
-            gr.update(value={"headers": H.STEP_COLUMNS, "data": []}),
-            gr.update(value={"headers": H.ALT_COLUMNS, "data": []}), "", None, None, None,
+            gr.update(value={"headers": handlers.STEP_COLUMNS, "data": []}),
+            gr.update(value={"headers": handlers.ALT_COLUMNS, "data": []}), "", None, None, None,
             waiting(), off, off)
 
 
@@ -63,7 +61,7 @@ class Page:
 def _guard(ctx: AppContext, w: SimpleNamespace):
     """Accept and Save are disabled the moment the views change (in the browser, no round
     trip) and armed again only once an answer made on the views now shown is in."""
-    clear_js = clear_answer_js(H.STEP_COLUMNS, H.ALT_COLUMNS, waiting())
+    clear_js = clear_answer_js(handlers.STEP_COLUMNS, handlers.ALT_COLUMNS, waiting())
     cleared = answer_outputs(w)
 
     def clear_on(event_listener) -> None:
@@ -72,7 +70,7 @@ def _guard(ctx: AppContext, w: SimpleNamespace):
     def arm(files, prediction_id):
         if not prediction_id:  # no answer came (an empty queue, no deep link): nothing to arm
             return tuple(gr.skip() for _ in cleared)
-        if H.bound(ctx, files, prediction_id):
+        if handlers.bound(ctx, files, prediction_id):
             on = gr.update(interactive=True)
             return (*(gr.skip() for _ in cleared[:-2]), on, on)
         return cleared_answer()  # the views changed while the model answered
@@ -102,17 +100,17 @@ def _wire_demo(page: Page):
     clear_on, arm_after = _guard(ctx, w)
 
     def predict(files, beam, n_best):
-        o = H.predict(ctx, files, beam, n_best)
+        o = handlers.predict(ctx, files, beam, n_best)
         return (with_ood(o), o["info"], o["steps"], o["alternatives"], o["markov"],
                 o["predicted"], o["predicted"], o["version"],
-                gr.update(choices=o["choices"], value=H.WHOLE), o["prediction_id"])
+                gr.update(choices=o["choices"], value=handlers.WHOLE), o["prediction_id"])
 
     def visualize(files, predicted):
-        o = H.visualize(ctx, files, predicted)
+        o = handlers.visualize(ctx, files, predicted)
         return o["pseudo"], o["saliency"], _effects_plot(o)
 
     def explain(files, predicted, choice):
-        o = H.explain(ctx, files, predicted, choice)
+        o = handlers.explain(ctx, files, predicted, choice)
         return o["saliency"], _effects_plot(o)
 
     # prediction_id last: callers that read the first nine outputs keep working
@@ -135,10 +133,10 @@ def _wire_demo(page: Page):
         if item in (None, "") or not predicted:
             return skip
         time.sleep(PICTURES_AFTER_S)
-        if not S.still_open(ctx.store, item):
+        if not sessions.still_open(ctx.store, item):
             return skip
         out = visualize(files, predicted)
-        return out if S.still_open(ctx.store, item) else skip
+        return out if sessions.still_open(ctx.store, item) else skip
 
     def answer_then_pictures(event, queue_item=None, name: str = "prefill_pictures",
                              arm: bool = True, later: bool = False):
@@ -146,7 +144,7 @@ def _wire_demo(page: Page):
         shown (``arm``: unless the event did both), and its pictures (a second event: the answer
         shows first; ``later``: a queue item's, see ``item_pictures``)."""
         if arm:
-            event.success(lambda result: headline(result, H.LOW_CONFIDENCE), w.result,
+            event.success(lambda result: headline(result, handlers.LOW_CONFIDENCE), w.result,
                           w.headline, queue=False, **PRIVATE)
             arm_after(event)
         if queue_item is None:
@@ -158,7 +156,7 @@ def _wire_demo(page: Page):
                              [w.views, w.predicted, queue_item], pictures,
                              api_name=name, concurrency_limit=4, **UNDOC)
 
-    w.views.change(H.preview, w.views, w.gallery, api_name="preview")
+    w.views.change(handlers.preview, w.views, w.gallery, api_name="preview")
     # what the user does to the views; views the server sets (an example, a queue item) come
     # after a press that cleared already, or with their own answer
     for listener in (w.views.upload, w.views.clear, w.views.delete):
@@ -166,11 +164,11 @@ def _wire_demo(page: Page):
     for btn in (w.next_btn, w.skip_btn, w.back_btn):
         clear_on(btn.click)  # at the press already, before the next item's views arrive
 
-    page.on(w.example.change, lambda name: H.example_files(ctx, name), w.example, w.views,
+    page.on(w.example.change, lambda name: handlers.example_files(ctx, name), w.example, w.views,
             event="example", shown_in=w.headline, fmt=to_headline, api_name="load_example")
     for name, btn in w.example_btns.items():
         clear_on(btn.click)
-        btn.click(lambda n=name: H.example_files(ctx, n), None, w.views,
+        btn.click(lambda n=name: handlers.example_files(ctx, n), None, w.views,
                   api_name=f"example_{name}", **UNDOC)
     cleared = w.predict_btn.click(lambda: (None, None, None), None, pictures, queue=False,
                                   **PRIVATE)
@@ -182,7 +180,7 @@ def _wire_demo(page: Page):
             fmt=_says("Explaining failed"), api_name="explain", concurrency_limit=2)
 
     def explain_row(files, predicted, evt: gr.SelectData):
-        choices = H.token_choices(H.parse_tokens(predicted))
+        choices = handlers.token_choices(handlers.parse_tokens(predicted))
         choice = choices[min(int(evt.index[0]) + 1, len(choices) - 1)]
         return (choice, *explain(files, predicted, choice))
 
@@ -199,7 +197,7 @@ def _filters(w: SimpleNamespace) -> list:
 
 def _queue_line(ctx: AppContext, session_id, trail):
     """Progress and the session list once a save is in (both unchanged for a non-queue save)."""
-    o = A.after_save(ctx, session_id, trail)
+    o = admin.after_save(ctx, session_id, trail)
     if o is None:
         return gr.skip(), gr.skip()
     return o["progress"], gr.update(choices=o["choices"], value=session_id)
@@ -210,25 +208,25 @@ def _wire_correct(page: Page) -> None:
 
     def save(files, predicted, corrected, annotator, note, model_version, item,
              prediction_id=None, request: gr.Request = None):
-        o = H.save_correction(ctx, request, files, predicted, corrected, annotator, note,
+        o = handlers.save_correction(ctx, request, files, predicted, corrected, annotator, note,
                               model_version, item, prediction_id)
         return o["message"], o["id"], None
 
     def listing(annotator, version, strategy, review):
-        return H.list_corrections(ctx, annotator, version, strategy, review)
+        return handlers.list_corrections(ctx, annotator, version, strategy, review)
 
     to_status = _says("Not done")
-    page.on(w.edit_btn.click, H.edit_sequence, [w.corrected, w.op, w.step, w.token],
+    page.on(w.edit_btn.click, handlers.edit_sequence, [w.corrected, w.op, w.step, w.token],
             w.corrected, event="edit", shown_in=w.status, fmt=to_status, api_name="edit_step")
-    page.on(w.strategy.input, H.set_strategy, w.strategy, w.corrected, event="strategy",
+    page.on(w.strategy.input, handlers.set_strategy, w.strategy, w.corrected, event="strategy",
             shown_in=w.status, fmt=to_status, api_name="use_strategy")
     for name, btn in w.strategy_btns.items():  # in the browser: no round trip for a key press
-        btn.click(None, None, w.corrected, js=f"() => {json.dumps(H.set_strategy(name))}",
+        btn.click(None, None, w.corrected, js=f"() => {json.dumps(handlers.set_strategy(name))}",
                   queue=False)
     w.corrected.change(sequence_hint, w.corrected, w.hint, queue=False, **PRIVATE)
 
     def accept(predicted):
-        return " ".join(H.parse_tokens(predicted))
+        return " ".join(handlers.parse_tokens(predicted))
 
     page.on(w.accept_btn.click, accept, w.predicted, w.corrected, event="accept",
             shown_in=w.status, fmt=to_status, api_name="accept")
@@ -252,7 +250,7 @@ def _wire_correct(page: Page) -> None:
             concurrency_limit=8)
 
     def undo(annotator, request: gr.Request):
-        return H.undo(ctx, request, annotator)
+        return handlers.undo(ctx, request, annotator)
 
     page.on(w.undo_btn.click, undo, w.annotator, w.status, event="undo", shown_in=w.status,
             fmt=_says("Nothing undone"), api_name="undo").success(
@@ -265,28 +263,28 @@ def _wire_table(page: Page) -> None:
     ctx, w = page.ctx, page.w
 
     def listing(annotator, version, strategy, review):
-        return H.list_corrections(ctx, annotator, version, strategy, review)
+        return handlers.list_corrections(ctx, annotator, version, strategy, review)
 
     def review(decision):
         def fn(annotator, record_id, request: gr.Request):
-            return H.review(ctx, request, annotator, record_id, decision)
+            return handlers.review(ctx, request, annotator, record_id, decision)
         return fn
 
     def export(annotator, name, filter_annotator, filter_version, filter_strategy,
                filter_review, request: gr.Request):
-        flt = H.filters(filter_annotator, filter_version, filter_strategy, filter_review)
-        o = H.export(ctx, request, annotator, name, flt)
+        flt = handlers.filters(filter_annotator, filter_version, filter_strategy, filter_review)
+        o = handlers.export(ctx, request, annotator, name, flt)
         return o["files"], o["message"]
 
     def delete(annotator, record_id, request: gr.Request):
-        return H.delete(ctx, request, annotator, record_id)
+        return handlers.delete(ctx, request, annotator, record_id)
 
     def pick(evt: gr.SelectData):
         """A click on a row picks its record (its id in Record id, its views beside)."""
         row = evt.row_value or []
         if not row:
             return gr.skip(), gr.skip()
-        return int(row[0]), H.record_views(ctx, int(row[0]))
+        return int(row[0]), handlers.record_views(ctx, int(row[0]))
 
     w.table.select(pick, None, [w.record, w.record_views], queue=False, **PRIVATE)
     to_msg = _says("Not done")
@@ -307,12 +305,13 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
     Accept and Save armed, so views and answer come from one server call (one round trip, and
     bound by construction); the API's next_item / skip_item / back_item return the item only."""
     ctx, w = page.ctx, page.w
-    moves = {"next_item": lambda ann, sid, item, trail, req: A.next_item(ctx, req, ann, sid,
-                                                                         trail),
-             "skip_item": lambda ann, sid, item, trail, req: A.skip_item(ctx, req, ann, sid,
-                                                                         item, trail),
-             "back_item": lambda ann, sid, item, trail, req: A.back_item(ctx, req, ann, sid,
-                                                                         item, trail)}
+    moves = {
+        "next_item": lambda ann, sid, item, trail, req: admin.next_item(ctx, req, ann, sid,
+                                                                        trail),
+        "skip_item": lambda ann, sid, item, trail, req: admin.skip_item(ctx, req, ann, sid,
+                                                                        item, trail),
+        "back_item": lambda ann, sid, item, trail, req: admin.back_item(ctx, req, ann, sid,
+                                                                        item, trail)}
 
     def served(o: dict, session_id) -> tuple:
         return (o["files"], o["item"], o["progress"], o["trail"],
@@ -332,13 +331,13 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
                 return (*served(o, session_id), *(gr.skip() for _ in outs), EMPTY, off, off)
             answer = predict(o["files"], beam, n_best)
             on = gr.update(interactive=True)
-            return (*served(o, session_id), *answer, headline(answer[0], H.LOW_CONFIDENCE),
+            return (*served(o, session_id), *answer, headline(answer[0], handlers.LOW_CONFIDENCE),
                     on, on)
         return fn
 
     def import_session(annotator, folder, name, request: gr.Request,
                        progress=gr.Progress()):
-        o = A.import_session(ctx, request, annotator, folder, name, progress)
+        o = admin.import_session(ctx, request, annotator, folder, name, progress)
         return gr.update(choices=o["choices"], value=o["id"]), o["message"]
 
     # views uploaded by hand are not the queue item any more: saving must not mark it done
@@ -360,8 +359,8 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
 
 
 def _status(ctx: AppContext):
-    o = A.retrain_status(ctx)
-    return (o["line"], o["comparison"], A.versions_table(ctx), o["job"],
+    o = admin.retrain_status(ctx)
+    return (o["line"], o["comparison"], admin.versions_table(ctx), o["job"],
             gr.Timer(active=o["running"]))
 
 
@@ -369,7 +368,7 @@ def _progress(ctx: AppContext):
     """The progress bar (with the time left) and the loss plot of the latest job."""
     import pandas as pd
 
-    o = A.retrain_status(ctx)
+    o = admin.retrain_status(ctx)
     bar = o["bar"]
     if bar is None:
         html = ""
@@ -392,17 +391,17 @@ def _wire_retrain(page: Page) -> None:
 
     def retrain(annotator, epochs, n_generated, accepted_only, lr, again=False,
                 request: gr.Request = None):
-        A.retrain(ctx, request, annotator, epochs, n_generated, accepted_only, lr, again)
+        admin.retrain(ctx, request, annotator, epochs, n_generated, accepted_only, lr, again)
         return _status(ctx)
 
     def promote(annotator, version, confirm=False, request: gr.Request = None):
-        return A.promote(ctx, request, annotator, version, confirm), A.versions_table(ctx)
+        return admin.promote(ctx, request, annotator, version, confirm), admin.versions_table(ctx)
 
     def rollback(annotator, version, request: gr.Request):
-        return A.rollback(ctx, request, annotator, version), A.versions_table(ctx)
+        return admin.rollback(ctx, request, annotator, version), admin.versions_table(ctx)
 
     def cancel(annotator, request: gr.Request):
-        return A.cancel_retrain(ctx, request, annotator)
+        return admin.cancel_retrain(ctx, request, annotator)
 
     status_outs = [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
     bars = [w.retrain_bar, w.loss_plot]
@@ -423,7 +422,7 @@ def _wire_retrain(page: Page) -> None:
         page.on(btn.click, fn, inputs, [w.version_msg, w.versions], event=api,
                 shown_in=w.version_msg, fmt=_says("Not done"), api_name=api).success(
             lambda: _status(ctx), None, status_outs, **PRIVATE)
-    w.versions_btn.click(lambda: A.versions_table(ctx), None, w.versions,
+    w.versions_btn.click(lambda: admin.versions_table(ctx), None, w.versions,
                          api_name="list_versions")
 
 
@@ -463,8 +462,10 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
         query = dict(getattr(request, "query_params", {}) or {})
         tab = query.get("tab") if query.get("tab") in TABS else None
         example = query.get("example")
-        files = (H.example_files(ctx, example) if example in H.examples(ctx) else gr.skip())
-        return (*who, info, H.list_corrections(ctx), gr.update(choices=A.session_choices(ctx)),
+        files = (handlers.example_files(ctx, example) if example in handlers.examples(ctx)
+                 else gr.skip())
+        return (*who, info, handlers.list_corrections(ctx),
+                gr.update(choices=admin.session_choices(ctx)),
                 *_status(ctx), *(gr.update(visible=show_admin) for _ in _admin_only(w)),
                 gr.Tabs(selected=tab) if tab else gr.skip(),
                 gr.update(visible=tab in (None, *TABS[:2])), files)
@@ -477,7 +478,7 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
     def linked(request: gr.Request, files, beam, n_best):
         """A deep link to an example (?example=edge) opens with its answer."""
         query = dict(getattr(request, "query_params", {}) or {})
-        if query.get("example") not in H.examples(ctx) or not files:
+        if query.get("example") not in handlers.examples(ctx) or not files:
             return tuple(gr.skip() for _ in outs)
         return predict(files, beam, n_best)
 
