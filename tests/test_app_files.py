@@ -113,6 +113,7 @@ def test_record_views_are_copies_and_a_deleted_record_loses_its_files(ctx) -> No
     assert len(files()) == 2  # the view b still uses stays
     with pytest.raises(gr.Error, match=f"no correction {a}"):
         R.record_views(ctx, Req("bob"), "", a)
+    assert R.record_views(ctx, None, "", a, check=False) == []  # a stale table row: no views
     H.undo(ctx, Req("bob"), "")
     assert files() == [] and ctx.store.query("SELECT COUNT(*) FROM view_files")[0][0] == 0
     assert b

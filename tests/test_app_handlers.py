@@ -14,6 +14,7 @@ from app_support import EXAMPLE_VIEWS, image_bytes, make_checkpoint, write
 from grasp_demo.app import admin as A
 from grasp_demo.app import corrections as C
 from grasp_demo.app import handlers as H
+from grasp_demo.app import records as R
 from grasp_demo.app.context import AppContext, User
 from grasp_demo.data.dataset_io import read_manifest
 from grasp_demo.spec import MEANINGS, PRIMITIVES
@@ -387,10 +388,10 @@ def test_corrections_show_their_zone_and_a_picked_record_its_views(ctx) -> None:
     H.save_correction(ctx, None, EXAMPLE_VIEWS[:3], TOP, TOP, "ann")
     row = H.list_corrections(ctx)[0]
     assert row[1].endswith(__import__("time").strftime("%Z"))
-    views = H.record_views(ctx, row[0])
-    assert [c for _, c in views] == ["view 1", "view 2", "view 3"]
+    views = R.record_views(ctx, None, "", row[0], check=False)  # what a row click shows
     stored = [ctx.store.view_path(s) for s in C.view_shas(ctx.store, row[0])]
-    for (copy, _), original in zip(views, stored):  # checked copies, never the stored files
+    assert len(views) == len(stored) == 3
+    for copy, original in zip(views, stored):  # checked copies, never the stored files
         assert ctx.store.data_dir not in Path(copy).parents
         assert Path(copy).read_bytes() == original.read_bytes()
 

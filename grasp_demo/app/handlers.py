@@ -338,13 +338,6 @@ def list_corrections(ctx: AppContext, annotator: str = "", version=None, strateg
     return [[r[k] for k in corrections.COLUMNS] for r in found]
 
 
-def record_views(ctx: AppContext, cid: int) -> list[tuple[str, str]]:
-    """A saved record's views as (file, caption), for the corrections table's thumbnails."""
-    shas = corrections.view_shas(ctx.store, int(cid))
-    files = ctx.outbox.hand([ctx.store.view_path(s) for s in shas])
-    return [(f, f"view {k + 1}") for k, f in enumerate(files)]
-
-
 def undo(ctx: AppContext, request, annotator: str) -> str:
     user = identify(ctx, request, annotator)
     try:

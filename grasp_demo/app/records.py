@@ -33,13 +33,18 @@ def record_history(ctx: AppContext, request, annotator: str, cid) -> list[list]:
     return events.table(found)
 
 
-def record_views(ctx: AppContext, request, annotator: str, cid) -> list[str]:
-    """Copies of a record's stored views, in their order (for a reviewer to look at); the
-    record must still exist."""
-    identify(ctx, request, annotator)
+def record_views(ctx: AppContext, request, annotator: str, cid, check: bool = True
+                 ) -> list[str]:
+    """Copies of a record's stored views, in their order (for a reviewer to look at).
+
+    With ``check`` (the Views button) the caller must be logged in and the record must still
+    exist; a click on a row of the corrections table, which everyone may read, passes False
+    (a record deleted since the table was drawn then shows no views)."""
+    if check:
+        identify(ctx, request, annotator)
     rid = _record_id(cid)
     try:
-        if not ctx.store.query("SELECT 1 FROM corrections WHERE id = ?", (rid,)):
+        if check and not ctx.store.query("SELECT 1 FROM corrections WHERE id = ?", (rid,)):
             raise StoreError(f"there is no correction {rid}; pick an id from the table")
         shas = corrections.view_shas(ctx.store, rid)
         return ctx.outbox.hand([ctx.store.view_path(s) for s in shas])

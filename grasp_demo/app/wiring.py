@@ -12,7 +12,7 @@ from types import SimpleNamespace
 
 import gradio as gr
 
-from . import admin, handlers, sessions
+from . import admin, handlers, records, sessions
 from .answer import failed, headline, sequence_hint, waiting
 from .context import AppContext
 from .inline import Errors, catching
@@ -284,7 +284,8 @@ def _wire_table(page: Page) -> None:
         row = evt.row_value or []
         if not row:
             return gr.skip(), gr.skip()
-        return int(row[0]), handlers.record_views(ctx, int(row[0]))
+        files = records.record_views(ctx, None, "", int(row[0]), check=False)
+        return int(row[0]), [(f, f"view {k + 1}") for k, f in enumerate(files)]
 
     w.table.select(pick, None, [w.record, w.record_views], queue=False, **PRIVATE)
     to_msg = _says("Not done")
