@@ -34,7 +34,7 @@ class InputError(ValueError):
     """Views the model cannot take (none, too many, unreadable); the message says why."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class Answer:
     """One answer: tokens, its strategy's name (None if not one of §1's), probabilities."""
 
@@ -48,21 +48,35 @@ class Answer:
                 "token_probs": self.token_probs}
 
 
-@dataclass
+@dataclass(frozen=True)
 class Prediction:
     """The n-best answers, the Markov baseline's answer, timing and the pseudo-coloured views.
 
     ``ood`` says how unlike the training world the views are (``grasp_demo.ood``), None when
-    the checkpoint holds no OOD statistics. ``colored_views`` ((S, S, 3) uint8 each: what the
-    backbone sees) is drawn on first use: a robot asking for an answer does not pay for pictures.
+    the checkpoint holds no OOD statistics; ``version`` is the number the app gave the model
+    that answered (``Predictor(version=...)``; None outside the app). ``colored_views``
+    ((S, S, 3) uint8 each: what the backbone sees) is drawn on first use: a robot asking for an
+    answer does not pay for pictures.
     """
 
     sequences: list[Answer]
     markov: Answer | None
     timing_ms: dict[str, float] = field(default_factory=dict)
     ood: Unusual | None = None
-    inputs: torch.Tensor | None = field(default=None, repr=False)  # (1, V, 1, S, S) model input
-    colorize: Callable[[torch.Tensor], list[np.ndarray]] | None = field(default=None, repr=False)
+    version: int | None = None
+    inputs: torch.Tensor | None = field(default=None, repr=False,  # (1, V, 1, S, S) model input
+                                        compare=False)
+    colorize: Callable[[torch.Tensor], list[np.ndarray]] | None = field(default=None, repr=False,
+                                                                        compare=False)
+
+    @property
+    def best(self) -> Answer:
+        return self.sequences[0]
+
+    @property
+    def ms(self) -> float:
+        """The model's time for this answer (preprocessing and decoding), milliseconds."""
+        return float(self.timing_ms.get("total", 0.0))
 
     @cached_property
     def colored_views(self) -> list[np.ndarray]:
@@ -143,11 +157,14 @@ class Predictor:
     ``mirror`` (default on) encodes the views together with their mirror images and averages the
     two features (``GraspNet.encode``): the same answer for a view set and its mirror image, and
     on the test sets a few errors fewer (docs/model.md). ``explain`` explains that same model.
+    ``version`` (the app's number for this model) is carried on every Prediction.
     """
 
     def __init__(self, weights: str | os.PathLike | Checkpoint = DEFAULT_WEIGHTS,
-                 markov: str | os.PathLike | None = None, mirror: bool = True) -> None:
+                 markov: str | os.PathLike | None = None, mirror: bool = True,
+                 version: int | None = None) -> None:
         self.mirror = mirror
+        self.version = version
         self.ckpt = weights if isinstance(weights, Checkpoint) else load_checkpoint(weights)
         self.model = self.ckpt.model.eval()
         self.size = self.ckpt.config.image_size
@@ -212,7 +229,7 @@ class Predictor:
         t3 = time.perf_counter()
         return Prediction(answers, markov, {"preprocess": 1e3 * (t1 - t0),
                                             "model": 1e3 * (t2 - t1), "total": 1e3 * (t3 - t0)},
-                          ood=ood[0], inputs=x, colorize=self.colorize)
+                          ood=ood[0], version=self.version, inputs=x, colorize=self.colorize)
 
     @torch.inference_mode()
     def predict_many(self, view_sets: list[list[Any]], beam: int = 3, n_best: int = 3
@@ -229,16 +246,13 @@ class Predictor:
         t1 = time.perf_counter()
         hyps, ood = self._decode(x, mask, beam, n_best)
         t2 = time.perf_counter()
-        out = []
-        for xi, hs, verdict in zip(inputs, hyps, ood):
-            timing = {"preprocess": 1e3 * (t1 - t0) / B, "model": 1e3 * (t2 - t1) / B}
-            out.append(Prediction([self._answer(h, self.vocab) for h in hs],
-                                  self._markov_answer(beam), timing, ood=verdict, inputs=xi,
-                                  colorize=self.colorize))
-        total = 1e3 * (time.perf_counter() - t0) / B
-        for p in out:
-            p.timing_ms["total"] = total
-        return out
+        answers = [([self._answer(h, self.vocab) for h in hs], self._markov_answer(beam))
+                   for hs in hyps]
+        timing = {"preprocess": 1e3 * (t1 - t0) / B, "model": 1e3 * (t2 - t1) / B,
+                  "total": 1e3 * (time.perf_counter() - t0) / B}
+        return [Prediction(seqs, markov, dict(timing), ood=verdict, version=self.version,
+                           inputs=xi, colorize=self.colorize)
+                for xi, (seqs, markov), verdict in zip(inputs, answers, ood)]
 
     @torch.no_grad()
     def _color_table(self) -> torch.Tensor:

@@ -51,7 +51,7 @@ def test_predict_answers_as_the_page_does(client, server) -> None:
                         data={"beam": str(beam), "n_best": str(n_best)})
         assert r.status_code == 200, r.text
         got = r.json()
-        want = H.predict(ctx, EXAMPLE_VIEWS, beam, n_best)["result"]
+        want = H.predict(ctx, EXAMPLE_VIEWS, beam, n_best).to_json()
         assert {k: got[k] for k in KEYS} == {k: want[k] for k in KEYS}
         assert len(got["alternatives"]) == min(n_best, beam + 1)
         assert got["ms"] > 0 and got["model_version"] == 1
@@ -60,7 +60,7 @@ def test_predict_answers_as_the_page_does(client, server) -> None:
 
 def test_the_defaults_are_the_pages(client, server) -> None:
     r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:2]))
-    want = H.predict(server[1].grasp_ctx, EXAMPLE_VIEWS[:2])["result"]
+    want = H.predict(server[1].grasp_ctx, EXAMPLE_VIEWS[:2]).to_json()
     assert r.status_code == 200 and r.json()["alternatives"] == want["alternatives"]
 
 
@@ -119,7 +119,7 @@ def test_concurrent_requests_are_batched_with_the_same_answers(client, server) -
     sets = [_views_of(name, n) for name, n in
             (("top", 6), ("side", 5), ("edge", 4), ("wall", 6), ("flip", 3), ("pinch", 1),
              ("fail", 6), ("top", 2))]
-    want = [H.predict(ctx, s)["result"] for s in sets]
+    want = [H.predict(ctx, s).to_json() for s in sets]
     before, submitted = sum(k * v for k, v in batcher.sizes.items() if k > 1), batcher.submitted
     got: list = [None] * len(sets)
 

@@ -18,7 +18,6 @@ from grasp_demo.app.answer import (
 from grasp_demo.app.context import AppContext
 from grasp_demo.app.images import read_view
 from grasp_demo.app.inline import UNKNOWN, Errors, catching
-from grasp_demo.app.wiring import with_ood
 from grasp_demo.spec import STRATEGIES
 
 EDGE = list(STRATEGIES["EDGE"])
@@ -52,10 +51,6 @@ def test_unusual_input_is_warned_about_whatever_the_ood_details() -> None:
     full = headline(_result(unusual=True, ood={"score": 41.5, "percentile": 99.7,
                                                "threshold": 30.0}), 0.7)
     assert "more unusual than 99.7 %" in full and "41.50" in full and "30.00" in full
-    # the verdict may sit beside the JSON result; the page moves it in
-    assert with_ood({"result": {"prob": 1.0}, "unusual": True, "ood": {"score": 1}}) == {
-        "prob": 1.0, "unusual": True, "ood": {"score": 1}}
-    assert with_ood({"result": {"prob": 1.0}}) == {"prob": 1.0}
 
 
 def test_headline_escapes_what_users_control() -> None:
@@ -80,11 +75,11 @@ def test_predict_reports_the_notes_and_the_page_shows_them(tmp_path) -> None:
     ctx = AppContext.create(tmp_path / "data", make_checkpoint(tmp_path / "w.pt"))  # 32 px
     files = [write(tmp_path / "wide.png", image_bytes(size=(300, 100))),
              write(tmp_path / "tiny.png", image_bytes(size=(8, 8)))]
-    result = H.predict(ctx, files)["result"]
+    result = H.predict(ctx, files).to_json()
     assert len(result["input_notes"]) == 2
     page = headline(result, H.LOW_CONFIDENCE)
     assert "What was done to the views" in page and "not square" in page and "8×8" in page
-    assert H.predict(ctx, EXAMPLE_VIEWS[:2])["result"]["input_notes"] == []
+    assert H.predict(ctx, EXAMPLE_VIEWS[:2]).to_json()["input_notes"] == []
 
 
 def test_the_corrected_sequence_says_which_strategy_it_is() -> None:

@@ -37,8 +37,8 @@ def test_an_existing_database_gains_the_tables_and_keeps_its_records(tmp_path, m
     assert row["corrected"] == TOP and row["predicted_prob"] is None
     out = H.predict(ctx, EXAMPLE_VIEWS[:2])
     H.save_correction(ctx, None, EXAMPLE_VIEWS[:2], "", TOP, "ann", "", None, None,
-                      out["prediction_id"])
-    assert H.list_corrections(ctx)[0][-1] == round(out["result"]["prob"], 4)
+                      out.prediction_id)
+    assert H.list_corrections(ctx)[0][-1] == round(out.to_json()["prob"], 4)
 
 
 def test_a_prediction_survives_a_restart_and_lapses_after_its_time(tmp_path, weights,
@@ -46,9 +46,9 @@ def test_a_prediction_survives_a_restart_and_lapses_after_its_time(tmp_path, wei
     out = H.predict(AppContext.create(tmp_path / "d", weights), EXAMPLE_VIEWS[:2])
     restarted = AppContext.create(tmp_path / "d", weights)
     msg = H.save_correction(restarted, None, EXAMPLE_VIEWS[:2], "", TOP, "ann", "", None,
-                            None, out["prediction_id"])["message"]
+                            None, out.prediction_id)["message"]
     assert msg.startswith("ann ")
-    late = H.predict(restarted, EXAMPLE_VIEWS[:1])["prediction_id"]
+    late = H.predict(restarted, EXAMPLE_VIEWS[:1]).prediction_id
     monkeypatch.setattr(P, "TTL_S", -1.0)  # as if a week had passed
     with pytest.raises(gr.Error, match="older than"):
         H.save_correction(restarted, None, EXAMPLE_VIEWS[:1], "", TOP, "ann", "", None, None,

@@ -221,7 +221,7 @@ def _bound_records(ctx) -> list[dict]:
         rec = P.lookup(ctx.store, r["prediction_id"])
         assert rec.views == shas and rec.sequence == r["predicted"].split(), dict(r)
         again = H.predict(ctx, [str(ctx.store.view_path(s)) for s in shas], 3, 3)
-        assert again["predicted"] == r["predicted"], (dict(r), again["predicted"])
+        assert again.predicted == r["predicted"], (dict(r), again.predicted)
         if r["session_item"] is not None:
             item = ctx.store.query("SELECT views FROM session_items WHERE id = ?",
                                    (r["session_item"],))[0]
@@ -240,7 +240,7 @@ def test_race_example_edge_then_side_then_save(tmp_path) -> None:
 
     url, demo = launch("race-example", tmp_path / "data", SHIPPED)
     ctx = demo.grasp_ctx
-    answer = {n: H.predict(ctx, H.example_files(ctx, n))["predicted"] for n in ("edge", "side")}
+    answer = {n: H.predict(ctx, H.example_files(ctx, n)).predicted for n in ("edge", "side")}
     assert answer["edge"] != answer["side"]
     count = "SELECT COUNT(*) FROM corrections"
     with sync_playwright() as p:

@@ -91,10 +91,10 @@ def test_a_full_or_read_only_store_says_so_and_keeps_reading(ctx, refusing, erro
     first = H.save_correction(ctx, None, EXAMPLE_VIEWS, "reach:top fail", TOP, "ann", "", 1)
     refusing(error)
     out = H.predict(ctx, EXAMPLE_VIEWS)  # predictions keep working
-    assert out["result"]["sequence"] and out["prediction_id"]
+    assert out.to_json()["sequence"] and out.prediction_id
     folder = str(ctx.store.data_dir)
     saves = [lambda: H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", None,
-                                       None, out["prediction_id"]),
+                                       None, out.prediction_id),
              lambda: H.save_correction(ctx, None, EXAMPLE_VIEWS[:2], "reach:top fail", TOP,
                                        "ann", "", 1),
              lambda: H.review(ctx, None, "bob", first["id"], "accepted"),
@@ -110,7 +110,7 @@ def test_a_full_or_read_only_store_says_so_and_keeps_reading(ctx, refusing, erro
             con.execute("INSERT INTO settings (key, value) VALUES ('k', '1')")
     assert [r[0] for r in H.list_corrections(ctx)] == [first["id"]]  # reading works
     assert A.retrain_status(ctx)["state"] == "none" and A.versions_table(ctx)
-    assert H.visualize(ctx, EXAMPLE_VIEWS, out["predicted"])["shares"]
+    assert H.visualize(ctx, EXAMPLE_VIEWS, out.predicted)["shares"]
 
 
 FULL_DISK_SCRIPT = textwrap.dedent("""

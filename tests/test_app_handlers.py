@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -41,20 +42,25 @@ class Req:
 
 def test_predict_returns_consistent_probabilities(ctx) -> None:
     out = H.predict(ctx, EXAMPLE_VIEWS, beam=3, n_best=3)
-    r = out["result"]
+    r = out.to_json()
     assert r["views"] == 6 and r["model_version"] == 1
     assert all(t in PRIMITIVES for t in r["sequence"])
     assert math.isclose(np.prod(r["token_probs"]) * r["eos_prob"], r["prob"], rel_tol=1e-5)
     probs = [a["prob"] for a in r["alternatives"]]
     assert probs == sorted(probs, reverse=True) and len(probs) == 3
     assert r["markov"] is not None and r["markov"]["sequence"]
-    assert [row[1] for row in out["steps"]] == r["sequence"] + ["<eos>"]
-    assert out["steps"][0][2] == MEANINGS[r["sequence"][0]]
-    assert out["choices"][0] == H.WHOLE and len(out["choices"]) == len(r["sequence"]) + 2
-    assert "model version 1" in out["info"]
-    assert not {"pseudo", "saliency", "share"} & set(out)  # pictures are visualize's job
+    steps, info = H.step_rows(out.best), H.info_line(out)
+    assert [row[1] for row in steps] == r["sequence"] + ["<eos>"]
+    assert steps[0][2] == MEANINGS[r["sequence"][0]]
+    choices = H.token_choices(out.best.tokens)
+    assert choices[0] == H.WHOLE and len(choices) == len(r["sequence"]) + 2
+    assert [row[2] for row in H.alternative_rows(out.prediction)] == [
+        " ".join(a["sequence"]) for a in r["alternatives"]]
+    assert "model version 1" in info and "6 view(s)" in info
+    assert "colored_views" not in vars(out.prediction)  # pictures are visualize's job
     assert r["low_confidence"] is (r["prob"] < H.LOW_CONFIDENCE)
-    assert ("Low confidence" in out["info"]) is r["low_confidence"]
+    assert ("Low confidence" in info) is r["low_confidence"]
+    json.dumps(r)  # plain data, as the page's JSON component and /predict need
 
 
 def test_confidence_note_flags_only_answers_below_the_threshold() -> None:
@@ -64,7 +70,7 @@ def test_confidence_note_flags_only_answers_below_the_threshold() -> None:
 
 
 def test_visualize_draws_pseudo_colour_saliency_and_shares(ctx) -> None:
-    seq = H.predict(ctx, EXAMPLE_VIEWS)["predicted"]
+    seq = H.predict(ctx, EXAMPLE_VIEWS).predicted
     out = H.visualize(ctx, EXAMPLE_VIEWS, seq)
     assert math.isclose(sum(out["shares"]), 1.0, rel_tol=1e-5) and len(out["shares"]) == 6
     # one picture per panel: six 256-px cells (32-px inputs upscaled), three to a row
@@ -83,20 +89,21 @@ def test_visualize_draws_pseudo_colour_saliency_and_shares(ctx) -> None:
 
 def test_explain_one_token_gives_other_maps(ctx) -> None:
     out = H.predict(ctx, EXAMPLE_VIEWS[:2])
-    one = H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], out["choices"][1])
+    choices = H.token_choices(out.best.tokens)
+    one = H.explain(ctx, EXAMPLE_VIEWS[:2], out.predicted, choices[1])
     assert one["saliency"].shape[1] < 3 * 256 and "token 1." in one["saliency_label"]
-    whole = H.visualize(ctx, EXAMPLE_VIEWS[:2], out["predicted"])["saliency"]
+    whole = H.visualize(ctx, EXAMPLE_VIEWS[:2], out.predicted)["saliency"]
     assert not np.array_equal(one["saliency"], whole) \
-        or len(out["choices"]) == 2  # a one-token answer explains the same score
+        or len(choices) == 2  # a one-token answer explains the same score
     with pytest.raises(gr.Error, match="not a step"):
-        H.explain(ctx, EXAMPLE_VIEWS[:2], out["predicted"], "7. flip")
+        H.explain(ctx, EXAMPLE_VIEWS[:2], out.predicted, "7. flip")
 
 
 def test_any_mode_and_size_can_be_predicted(ctx, tmp_path) -> None:
     files = [write(tmp_path / "a.tif", image_bytes("TIFF", "I;16", size=(300, 90))),
              write(tmp_path / "b.png", image_bytes("PNG", "P", size=(50, 50))),
              write(tmp_path / "c.webp", image_bytes("WEBP", "RGBA", size=(64, 80)))]
-    assert H.predict(ctx, files)["result"]["views"] == 3
+    assert H.predict(ctx, files).to_json()["views"] == 3
 
 
 def test_edit_sequence_only_allows_vocabulary_tokens() -> None:
@@ -213,7 +220,7 @@ def test_versions_promote_and_rollback(ctx, tmp_path) -> None:
     before = ctx.registry.engine
     assert "version 2" in A.promote(ctx, None, "admin", vid)
     assert ctx.registry.engine is not before and ctx.registry.engine.version == 2
-    assert H.predict(ctx, EXAMPLE_VIEWS[:1])["result"]["model_version"] == 2
+    assert H.predict(ctx, EXAMPLE_VIEWS[:1]).to_json()["model_version"] == 2
     with pytest.raises(gr.Error, match="earlier version"):
         A.rollback(ctx, None, "admin", 3)
     assert "version 1" in A.rollback(ctx, None, "admin", None)  # back to the parent
@@ -245,13 +252,13 @@ def test_predict_records_the_views_answer_probability_and_version(ctx) -> None:
     from grasp_demo.app.store import sha256_bytes
 
     out = H.predict(ctx, EXAMPLE_VIEWS[:3])
-    pid = out["prediction_id"]
-    assert pid and out["result"]["prediction_id"] == pid
+    pid = out.prediction_id
+    assert pid and out.to_json()["prediction_id"] == pid
     rec = P.lookup(ctx.store, pid)
     assert rec.views == [sha256_bytes(open(p, "rb").read()) for p in EXAMPLE_VIEWS[:3]]
-    assert rec.sequence == out["result"]["sequence"] and rec.model_version == 1
-    assert math.isclose(rec.prob, out["result"]["prob"])
-    assert H.predict(ctx, EXAMPLE_VIEWS[:3])["prediction_id"] != pid  # one id per answer
+    assert rec.sequence == out.to_json()["sequence"] and rec.model_version == 1
+    assert math.isclose(rec.prob, out.to_json()["prob"])
+    assert H.predict(ctx, EXAMPLE_VIEWS[:3]).prediction_id != pid  # one id per answer
 
 
 def test_race_predict_edge_pick_side_save_is_refused(ctx) -> None:
@@ -259,14 +266,14 @@ def test_race_predict_edge_pick_side_save_is_refused(ctx) -> None:
     edge, side = H.example_files(ctx, "edge"), H.example_files(ctx, "side")
     out = H.predict(ctx, edge)
     with pytest.raises(gr.Error, match="not the ones the answer was predicted on"):
-        H.save_correction(ctx, None, side, out["predicted"], out["predicted"], "ann", "",
-                          out["version"], None, out["prediction_id"])
+        H.save_correction(ctx, None, side, out.predicted, out.predicted, "ann", "",
+                          out.version, None, out.prediction_id)
     with pytest.raises(gr.Error, match="view\\(s\\) 1, 2"):  # says which views differ
-        H.save_correction(ctx, None, side[:2] + edge[2:], out["predicted"], out["predicted"],
-                          "ann", "", 1, None, out["prediction_id"])
+        H.save_correction(ctx, None, side[:2] + edge[2:], out.predicted, out.predicted,
+                          "ann", "", 1, None, out.prediction_id)
     with pytest.raises(gr.Error, match="6 view\\(s\\) against 5"):
         H.save_correction(ctx, None, side[:6], "", TOP, "ann", "", 1, None,
-                          H.predict(ctx, side[:5])["prediction_id"])
+                          H.predict(ctx, side[:5]).prediction_id)
     assert _stored(ctx) == []
 
 
@@ -274,20 +281,20 @@ def test_a_bound_save_takes_answer_probability_and_version_from_the_server(ctx) 
     out = H.predict(ctx, EXAMPLE_VIEWS)
     # a client that lies about the prediction and the version is not believed
     saved = H.save_correction(ctx, None, EXAMPLE_VIEWS, "fail", TOP, "ann", "", 99, None,
-                              out["prediction_id"])
+                              out.prediction_id)
     row = _stored(ctx)[0]
-    assert row["predicted"] == out["predicted"] and row["model_version"] == 1
-    assert math.isclose(row["predicted_prob"], out["result"]["prob"])
-    assert row["prediction_id"] == out["prediction_id"]
+    assert row["predicted"] == out.predicted and row["model_version"] == 1
+    assert math.isclose(row["predicted_prob"], out.to_json()["prob"])
+    assert row["prediction_id"] == out.prediction_id
     listed = dict(zip(H.corrections.COLUMNS, H.list_corrections(ctx)[0]))
-    assert listed["predicted_prob"] == round(out["result"]["prob"], 4)
+    assert listed["predicted_prob"] == round(out.to_json()["prob"], 4)
     # the same answer is saved once; an undo frees it
     with pytest.raises(gr.Error, match=f"already saved as record {saved['id']}"):
         H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", 1, None,
-                          out["prediction_id"])
+                          out.prediction_id)
     H.undo(ctx, None, "ann")
     H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", 1, None,
-                      out["prediction_id"])
+                      out.prediction_id)
     with pytest.raises(gr.Error, match="there is no prediction 'nope'"):
         H.save_correction(ctx, None, EXAMPLE_VIEWS, "", TOP, "ann", "", 1, None, "nope")
     assert len(_stored(ctx)) == 1
@@ -308,36 +315,36 @@ def test_race_next_accept_save_never_stores_the_previous_answer(ctx, tiny_datase
     sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     first = A.next_item(ctx, None, "ann", sid)
     p1 = H.predict(ctx, first["files"])
-    H.save_correction(ctx, None, first["files"], p1["predicted"], p1["predicted"], "ann", "",
-                      1, first["item"], p1["prediction_id"])
+    H.save_correction(ctx, None, first["files"], p1.predicted, p1.predicted, "ann", "",
+                      1, first["item"], p1.prediction_id)
     second = A.next_item(ctx, None, "ann", sid)
     assert second["files"] != first["files"]
-    stale = (p1["predicted"], p1["predicted"], "ann", "", 1)
+    stale = (p1.predicted, p1.predicted, "ann", "", 1)
     with pytest.raises(gr.Error, match="not the ones the answer was predicted on"):
         H.save_correction(ctx, None, second["files"], *stale, second["item"],
-                          p1["prediction_id"])
+                          p1.prediction_id)
     with pytest.raises(gr.Error, match=f"not the views of work-queue item {second['item']}"):
         H.save_correction(ctx, None, first["files"], *stale, second["item"])
     with pytest.raises(gr.Error, match="already saved"):  # Save pressed twice (no item then)
-        H.save_correction(ctx, None, first["files"], *stale, None, p1["prediction_id"])
+        H.save_correction(ctx, None, first["files"], *stale, None, p1.prediction_id)
     with pytest.raises(gr.Error, match="no work-queue item 999"):
         H.save_correction(ctx, None, first["files"], *stale, 999)
     assert len(_stored(ctx)) == 1
     p2 = H.predict(ctx, second["files"])  # the answer for the second item arrives
-    H.save_correction(ctx, None, second["files"], "", p2["predicted"], "ann", "", 1,
-                      second["item"], p2["prediction_id"])
+    H.save_correction(ctx, None, second["files"], "", p2.predicted, "ann", "", 1,
+                      second["item"], p2.prediction_id)
     rows = ctx.store.query("SELECT i.id, i.views, c.predicted FROM session_items i JOIN "
                            "corrections c ON c.id = i.correction_id ORDER BY c.id")
     assert [(r["id"], r["predicted"]) for r in rows] == [
-        (first["item"], p1["predicted"]), (second["item"], p2["predicted"])]
+        (first["item"], p1.predicted), (second["item"], p2.predicted)]
 
 
 def test_bound_tells_the_page_when_to_arm_accept_and_save(ctx) -> None:
     out = H.predict(ctx, EXAMPLE_VIEWS[:2])
-    assert H.bound(ctx, EXAMPLE_VIEWS[:2], out["prediction_id"])
-    assert not H.bound(ctx, EXAMPLE_VIEWS[1:3], out["prediction_id"])
+    assert H.bound(ctx, EXAMPLE_VIEWS[:2], out.prediction_id)
+    assert not H.bound(ctx, EXAMPLE_VIEWS[1:3], out.prediction_id)
     assert not H.bound(ctx, EXAMPLE_VIEWS[:2], "")
-    assert not H.bound(ctx, None, out["prediction_id"])
+    assert not H.bound(ctx, None, out.prediction_id)
 
 
 def test_skip_releases_the_item_and_back_returns_to_it(ctx, tiny_dataset) -> None:
@@ -397,7 +404,7 @@ def test_corrections_show_their_zone_and_a_picked_record_its_views(ctx) -> None:
 
 
 def test_one_view_has_no_view_effects(ctx) -> None:
-    seq = H.predict(ctx, EXAMPLE_VIEWS[:1])["predicted"]
+    seq = H.predict(ctx, EXAMPLE_VIEWS[:1]).predicted
     out = H.visualize(ctx, EXAMPLE_VIEWS[:1], seq)
     assert out["effects"] is None and out["effects_label"].startswith("One view")
     assert len(out["share"]) == 0
@@ -450,6 +457,6 @@ def test_a_queue_items_pictures_are_drawn_only_while_it_is_open(ctx, tiny_datase
     second = A.skip_item(ctx, None, "ann", sid, first["item"], first["trail"])
     assert not S.still_open(ctx.store, first["item"])  # skipped: released, no pictures
     answer = H.predict(ctx, second["files"])
-    H.save_correction(ctx, None, second["files"], answer["predicted"], answer["predicted"],
-                      "ann", "", None, second["item"], answer["prediction_id"])
+    H.save_correction(ctx, None, second["files"], answer.predicted, answer.predicted,
+                      "ann", "", None, second["item"], answer.prediction_id)
     assert not S.still_open(ctx.store, second["item"])  # saved: no pictures

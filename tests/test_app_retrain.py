@@ -79,7 +79,7 @@ def test_tiny_retrain_registers_a_version_without_changing_the_active_one(isolat
     scores = sorted(p.name for p in (ctx.store.data_dir / "scores").glob("*.json"))
     assert len(scores) == 2 and scores[0].startswith("v1_") and scores[1].startswith("v2_")
     A.promote(ctx, None, "admin", 2, confirm=True)
-    assert H.predict(ctx, EXAMPLE_VIEWS[:2])["result"]["model_version"] == 2
+    assert H.predict(ctx, EXAMPLE_VIEWS[:2]).to_json()["model_version"] == 2
     rows = A.versions_table(ctx)
     assert [r[0] for r in rows] == [1, 2] and rows[1][1] == "yes"
 

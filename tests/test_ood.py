@@ -207,12 +207,12 @@ def test_app_predict_result_carries_the_verdict(fitted, tmp_path):
 
     _, stats, path = fitted
     out = H.predict(AppContext.create(tmp_path / "data", path), EXAMPLE_VIEWS)
-    res = out["result"]
+    res = out.to_json()
     assert isinstance(res["unusual"], bool) and set(res["ood"]) == {"score", "percentile",
                                                                     "threshold"}
     assert res["ood"]["threshold"] == stats.threshold
     assert res["unusual"] == (res["ood"]["score"] > stats.threshold)
-    assert out["unusual"] == res["unusual"] and out["ood"] == res["ood"]
+    assert res["unusual"] == out.prediction.ood.unusual
     json.dumps(res)  # what /predict returns as JSON
 
 

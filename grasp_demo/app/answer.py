@@ -1,12 +1,23 @@
-"""The answer as a person reads it: one headline, notes on what was done to unusual views, and
-the warnings (low confidence, unusual input). Pure functions of a predict result; HTML escaped."""
+"""The answer as the app serves it (:class:`Answered`: the model's prediction and what the app
+adds, turned into the page's and the API's JSON by ``to_json``) and as a person reads it: one
+headline, notes on what was done to unusual views, and the warnings (low confidence, unusual
+input). The headline is a pure function of that JSON (what the page's Result holds); HTML
+escaped."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from html import escape
 
+from ..inference import Answer, Prediction, ood_dict
 from ..spec import strategy_name
 from .images import View
+
+# Below this probability the answer is flagged for checking. Measured with the shipped weights
+# (`evaluate --calibration`, beam 3, mirror averaging; docs/model.md, "Calibration"): the answers
+# given with p >= 0.7 were valid at 0.979 on both test sets (88 % and 86 % of the scenes), those
+# below it at 0.82 and 0.81.
+LOW_CONFIDENCE = 0.7
 
 # The seven strategies in words (spec §1), for the headline
 STRATEGY_WORDS: dict[str, str] = {
@@ -18,6 +29,53 @@ STRATEGY_WORDS: dict[str, str] = {
     "FLIP": "press one end down so the other flips up, then pinch it",
     "FAIL": "no grasp: this hand cannot pick it up",
 }
+
+
+@dataclass(frozen=True)
+class Answered:
+    """One answer on its way from the model to the page and the API.
+
+    ``prediction`` is the Predictor's (answers, baseline, model version, model time, OOD
+    verdict); the app adds the id the answer was recorded under (None: not recorded, as by the
+    API), how many views it read and the notes on them, and the whole call's time.
+    """
+
+    prediction: Prediction
+    views: int
+    total_ms: float                  # the whole call (upload checks, model, recording), ms
+    prediction_id: str | None = None
+    input_notes: tuple[str, ...] = ()
+
+    @property
+    def best(self) -> Answer:
+        return self.prediction.best
+
+    @property
+    def version(self) -> int | None:
+        return self.prediction.version
+
+    @property
+    def predicted(self) -> str:
+        """The best sequence as the Predicted box shows it."""
+        return " ".join(self.best.tokens)
+
+    def to_json(self) -> dict:
+        """Plain data: the page's Result (the Gradio /predict output); the API's answer is a
+        part of it."""
+        p, best = self.prediction, self.best
+        return {
+            "sequence": list(best.tokens), "strategy": best.strategy,
+            "token_probs": best.token_probs[:-1], "eos_prob": best.token_probs[-1],
+            "prob": best.prob, "low_confidence": best.prob < LOW_CONFIDENCE,
+            "alternatives": [{"sequence": list(a.tokens), "strategy": a.strategy, "prob": a.prob}
+                             for a in p.sequences],
+            "markov": (None if p.markov is None else
+                       {"sequence": list(p.markov.tokens), "prob": p.markov.prob}),
+            "model_version": p.version,
+            "unusual": None if p.ood is None else bool(p.ood.unusual), "ood": ood_dict(p.ood),
+            "model_ms": round(p.ms, 1), "total_ms": round(self.total_ms, 1),
+            "views": self.views, "prediction_id": self.prediction_id,
+            "input_notes": list(self.input_notes)}
 
 
 def _views(ks: list[int]) -> str:

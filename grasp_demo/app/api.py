@@ -29,12 +29,12 @@ from pydantic import BaseModel, Field
 from starlette.datastructures import UploadFile
 from starlette.routing import Mount
 
-from ..spec import MAX_VIEWS, strategy_name
+from ..spec import MAX_VIEWS
+from .answer import LOW_CONFIDENCE, Answered
 from .auth import login_client
 from .batching import Batcher
 from .context import AppContext
 from .engine import MAX_BEAM, Engine
-from .handlers import LOW_CONFIDENCE
 from .images import MAX_FILE_BYTES, UploadError, View, check_count, check_size, view_of_bytes
 
 PREFIX = "/api/v1"
@@ -227,22 +227,18 @@ def build_api(ctx: AppContext) -> FastAPI:
         views, engine = await run_in_threadpool(_checked, blobs)
         pred = await asyncio.wrap_future(
             batcher.submit(engine, [v.gray for v in views], beam, n_best))
-        return answer(pred, 1e3 * (time.perf_counter() - t0))
+        return answer(Answered(pred, views=len(views), total_ms=1e3 * (time.perf_counter() - t0)))
 
     return api
 
 
-def answer(pred, ms: float) -> dict:
-    """An ``engine.Prediction`` as the API's JSON (``PredictOut``)."""
-    best = pred.best
-    ood = getattr(pred, "ood", None)
-    return {"sequence": best.tokens, "strategy": strategy_name(best.tokens), "prob": best.prob,
-            "alternatives": [{"sequence": a.tokens, "strategy": strategy_name(a.tokens),
-                              "prob": a.prob} for a in pred.alternatives],
-            "low_confidence": best.prob < LOW_CONFIDENCE, "model_version": pred.version,
-            "ms": round(ms, 2),
-            "unusual": None if ood is None else bool(ood.unusual),
-            "ood_score": None if ood is None else float(ood.score)}
+def answer(a: Answered) -> dict:
+    """An answer as the API's JSON (``PredictOut``, in its order): the keys it shares with the
+    page's JSON (``Answered.to_json``), the request's time (``ms``) and the OOD score."""
+    ood = a.prediction.ood
+    out = {**a.to_json(), "ms": round(a.total_ms, 2),
+           "ood_score": None if ood is None else float(ood.score)}
+    return {k: out[k] for k in PredictOut.model_fields}
 
 
 def mount(ctx: AppContext) -> Mount:

@@ -46,7 +46,7 @@ class Batcher:
         self._start_lock = threading.Lock()
 
     def submit(self, engine: Engine, grays: list[np.ndarray], beam: int, n_best: int) -> Future:
-        """Queue one prediction; the future gets its ``engine.Prediction`` (or the error)."""
+        """Queue one prediction; the future gets its ``inference.Prediction`` (or the error)."""
         job = _Job(engine, grays, beam, n_best)
         with self._start_lock:
             self.submitted += 1

@@ -1,7 +1,8 @@
 """The model as the app uses it: one loaded version, swapped under a lock on promotion.
 
 A thin adapter over the model engineer's :class:`grasp_demo.inference.Predictor` (which loads the
-checkpoint once and does the preprocessing, beam search, pseudo-colouring, baseline and Grad-CAM):
+checkpoint once and does the preprocessing, beam search, pseudo-colouring, baseline and Grad-CAM,
+and whose :class:`grasp_demo.inference.Prediction` carries the answer to the page and the API):
 it adds the version number, a lock (autograd through one module is not re-entrant across
 threads) and the square model-input views the saliency is drawn on.
 """
@@ -9,46 +10,20 @@ threads) and the square model-input views the saliency is drawn on.
 from __future__ import annotations
 
 import threading
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from ..checkpoint import Checkpoint, load_checkpoint
-from ..inference import Predictor, to_gray_square
+from ..inference import Prediction, Predictor, to_gray_square
 from ..model.markov import MarkovModel
-from ..ood import Unusual
 
 MAX_BEAM = 8
 
 # Older checkpoints store torch.__version__, a TorchVersion (a str subclass) that
 # torch.load(weights_only=True) refuses; allow-listing that one harmless class reads them too.
 torch.serialization.add_safe_globals([torch.torch_version.TorchVersion])
-
-
-@dataclass
-class Alternative:
-    """One decoded sequence: its tokens, each token's probability and the sequence's."""
-
-    tokens: list[str]
-    token_probs: list[float]  # one per token, then the probability of stopping (<eos>)
-    prob: float
-
-
-@dataclass
-class Prediction:
-    """What one predict call returns."""
-
-    alternatives: list[Alternative]
-    markov: Alternative | None      # the image-blind baseline's answer
-    version: int | None
-    ms: float                       # model time (preprocess + decoding), milliseconds
-    ood: Unusual | None = None      # how unlike the training world (None: no statistics)
-
-    @property
-    def best(self) -> Alternative:
-        return self.alternatives[0]
 
 
 def markov_for(ckpt: Checkpoint) -> MarkovModel | None:
@@ -69,11 +44,6 @@ def limits(beam: int, n_best: int) -> tuple[int, int]:
     return beam, int(min(max(1, n_best), beam + 1))
 
 
-def _alt(answer) -> Alternative:
-    return Alternative(tokens=list(answer.tokens), token_probs=list(answer.token_probs),
-                       prob=float(answer.prob))
-
-
 class Engine:
     """One loaded model version; ``predict`` and ``explain`` are safe to call from many threads."""
 
@@ -81,7 +51,7 @@ class Engine:
         self.path = Path(path)
         self.version = version
         self.ckpt = load_checkpoint(self.path)
-        self.predictor = Predictor(self.ckpt)
+        self.predictor = Predictor(self.ckpt, version=version)
         self.predictor.markov = markov_for(self.ckpt)
         self.size = int(self.ckpt.config.image_size)
         self._lock = threading.Lock()
@@ -98,8 +68,7 @@ class Engine:
         """Beam search's n_best sequences and the baseline's answer (pictures: ``colorize``)."""
         beam, n_best = limits(beam, n_best)
         with self._lock:
-            p = self.predictor.predict(grays, beam=beam, n_best=n_best)
-        return self._prediction(p)
+            return self.predictor.predict(grays, beam=beam, n_best=n_best)
 
     def predict_many(self, view_sets: list[list[np.ndarray]], beam: int = 3, n_best: int = 3
                      ) -> list[Prediction]:
@@ -107,14 +76,7 @@ class Engine:
         batches concurrent requests so); the same answers up to float rounding."""
         beam, n_best = limits(beam, n_best)
         with self._lock:
-            ps = self.predictor.predict_many(view_sets, beam=beam, n_best=n_best)
-        return [self._prediction(p) for p in ps]
-
-    def _prediction(self, p) -> Prediction:
-        return Prediction(alternatives=[_alt(a) for a in p.sequences],
-                          markov=_alt(p.markov) if p.markov is not None else None,
-                          version=self.version, ms=float(p.timing_ms.get("total", 0.0)),
-                          ood=p.ood)
+            return self.predictor.predict_many(view_sets, beam=beam, n_best=n_best)
 
     def colorize(self, grays: list[np.ndarray]) -> list[np.ndarray]:
         """The input stage's output per view, (S, S, 3) uint8 RGB (what the backbone sees)."""

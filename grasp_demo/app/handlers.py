@@ -1,6 +1,7 @@
 """The app's handlers as plain functions of an :class:`AppContext` (unit-testable by import).
 
-Each returns plain data (dicts keyed by output name); ``ui.py`` maps them onto components. User
+Each returns plain data (dicts keyed by output name), ``predict`` its typed
+:class:`~grasp_demo.app.answer.Answered`; ``wiring.py`` maps them onto components. User
 mistakes raise ``gr.Error`` with a message saying what was wrong and what to do.
 """
 
@@ -11,13 +12,13 @@ import time
 import gradio as gr
 import numpy as np
 
-from ..inference import ood_dict
-from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_name
+from ..inference import Answer, Prediction
+from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES
 from . import corrections, predictions, render
-from .answer import input_notes, not_a_strategy
+from .answer import LOW_CONFIDENCE, Answered, input_notes, not_a_strategy
 from .checks import whole_number
 from .context import AppContext
-from .engine import Engine, Prediction
+from .engine import Engine
 from .images import UploadError, View, read_views
 from .store import StoreError
 
@@ -82,8 +83,8 @@ def preview(files) -> list[tuple[np.ndarray, str]]:
             for k, v in enumerate(views)]
 
 
-def _steps(pred: Prediction) -> list[list]:
-    best = pred.best
+def step_rows(best: Answer) -> list[list]:
+    """The Generated sequence table: one row per step, then the stop decision."""
     rows = [[k + 1, t, MEANINGS[t], f"{p:.1%}"]
             for k, (t, p) in enumerate(zip(best.tokens, best.token_probs))]
     rows.append([len(best.tokens) + 1, "<eos>", "stop: the strategy is complete",
@@ -91,9 +92,26 @@ def _steps(pred: Prediction) -> list[list]:
     return rows
 
 
-def _alternatives(pred: Prediction) -> list[list]:
-    return [[k + 1, strategy_name(a.tokens) or "other", " ".join(a.tokens), f"{a.prob:.1%}"]
-            for k, a in enumerate(pred.alternatives)]
+def alternative_rows(pred: Prediction) -> list[list]:
+    """The Top alternatives table, best first."""
+    return [[k + 1, a.strategy or "other", " ".join(a.tokens), f"{a.prob:.1%}"]
+            for k, a in enumerate(pred.sequences)]
+
+
+def baseline_line(base: Answer | None) -> str:
+    """The line under the alternatives: the image-blind baseline's answer."""
+    base_txt = ("no baseline is stored with this model" if base is None else
+                f"**{' '.join(base.tokens)}** ({base.strategy or 'other'}, "
+                f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
+                "is using them")
+    return f"Image-blind baseline: {base_txt}"
+
+
+def info_line(a: Answered) -> str:
+    """The info line: which model version answered, how fast, and a low-confidence warning."""
+    return (f"Answered by **model version {a.version}** in {a.prediction.ms:.0f} ms of model "
+            f"time ({a.total_ms:.0f} ms in all) for {a.views} view(s)."
+            + confidence_note(a.best.prob))
 
 
 def _saliency(grays: list[np.ndarray], heat: list[np.ndarray]) -> np.ndarray:
@@ -109,13 +127,6 @@ def token_choices(tokens: list[str]) -> list[str]:
         [f"{len(tokens) + 1}. <eos> (stop)"]
 
 
-# Below this probability the answer is flagged for checking. Measured with the shipped weights
-# (`evaluate --calibration`, beam 3, mirror averaging; docs/model.md, "Calibration"): the answers
-# given with p >= 0.7 were valid at 0.979 on both test sets (88 % and 86 % of the scenes), those
-# below it at 0.82 and 0.81.
-LOW_CONFIDENCE = 0.7
-
-
 def confidence_note(prob: float) -> str:
     """A warning for the info line when the answer's probability is below LOW_CONFIDENCE."""
     if prob >= LOW_CONFIDENCE:
@@ -125,8 +136,9 @@ def confidence_note(prob: float) -> str:
             "this answer and its alternatives against the views before accepting it.")
 
 
-def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
-    """Run the model on 1..12 views: the sequence, its alternatives and the baseline's answer.
+def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> Answered:
+    """Run the model on 1..12 views: the sequence, its alternatives and the baseline's answer,
+    recorded server-side under the answer's ``prediction_id``.
 
     The pictures (pseudo-colour, saliency, view shares) come from :func:`visualize`, which the
     page runs right after: an API caller who wants the answer does not pay for drawing them.
@@ -136,36 +148,12 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
     engine = engine_of(ctx)
     pred = engine.predict([v.gray for v in views], beam=int(beam or 3), n_best=int(n_best or 3))
     best = pred.best
-    base = pred.markov
     try:  # remembered server-side, so a save can be bound to exactly these views
         pid = predictions.record(ctx.store, views, best.tokens, best.prob, pred.version)
     except StoreError as exc:
         raise fail(exc) from exc
-    total_ms = (time.perf_counter() - t0) * 1000
-    result = {
-        "sequence": best.tokens, "strategy": strategy_name(best.tokens),
-        "token_probs": best.token_probs[:-1], "eos_prob": best.token_probs[-1],
-        "prob": best.prob, "low_confidence": best.prob < LOW_CONFIDENCE,
-        "alternatives": [{"sequence": a.tokens, "strategy": strategy_name(a.tokens),
-                          "prob": a.prob} for a in pred.alternatives],
-        "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
-        "model_version": pred.version,
-        "unusual": pred.ood.unusual if pred.ood else None, "ood": ood_dict(pred.ood),
-        "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views),
-        "prediction_id": pid, "input_notes": input_notes(views, engine.size)}
-    base_txt = ("no baseline is stored with this model" if base is None else
-                f"**{' '.join(base.tokens)}** ({strategy_name(base.tokens) or 'other'}, "
-                f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
-                "is using them")
-    return {
-        "steps": _steps(pred), "alternatives": _alternatives(pred),
-        "markov": f"Image-blind baseline: {base_txt}",
-        "info": (f"Answered by **model version {pred.version}** in {pred.ms:.0f} ms of model "
-                 f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."
-                 + confidence_note(best.prob)),
-        "result": result, "unusual": result["unusual"], "ood": result["ood"],
-        "predicted": " ".join(best.tokens),
-        "version": pred.version, "choices": token_choices(best.tokens), "prediction_id": pid}
+    return Answered(pred, views=len(views), total_ms=(time.perf_counter() - t0) * 1000,
+                    prediction_id=pid, input_notes=tuple(input_notes(views, engine.size)))
 
 
 def bound(ctx: AppContext, files, prediction_id: str | None) -> bool:

@@ -19,7 +19,7 @@ import gradio as gr
 from ..checkpoint import DEFAULT_WEIGHTS
 from ..spec import PRIMITIVES, STRATEGIES
 from . import admin, corrections, guard, handlers, records_ui, texts
-from .answer import headline
+from .answer import LOW_CONFIDENCE, headline
 from .context import EXAMPLES_DIR, AppContext, User
 from .images import MAX_FILE_BYTES
 from .texts import CSS, HOW_TO_READ, INTRO, SHORTCUTS, STRATEGY_KEYS, TABLE_HEADERS, TABS
@@ -165,7 +165,7 @@ def _workspace(w: SimpleNamespace) -> None:
                                    columns=3, height="auto", format="png", interactive=False,
                                    object_fit="contain")
         with gr.Column(scale=3, min_width=320, elem_id="answer-col"):
-            w.headline = gr.HTML(headline(None, handlers.LOW_CONFIDENCE), elem_id="headline")
+            w.headline = gr.HTML(headline(None, LOW_CONFIDENCE), elem_id="headline")
             _editor(w)
             w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info",
                                  elem_classes=["small-note"])

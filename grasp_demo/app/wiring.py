@@ -13,14 +13,14 @@ from types import SimpleNamespace
 import gradio as gr
 
 from . import admin, handlers, records, sessions
-from .answer import failed, headline, sequence_hint, waiting
+from .answer import LOW_CONFIDENCE, Answered, failed, headline, sequence_hint, waiting
 from .context import AppContext
 from .inline import Errors, catching
 from .texts import TABS, VIEWS_CHANGED, clear_answer_js
 
 PRIVATE = dict(api_visibility="private")
 UNDOC = dict(api_visibility="undocumented")
-EMPTY = headline(None, handlers.LOW_CONFIDENCE)
+EMPTY = headline(None, LOW_CONFIDENCE)
 PICTURES_AFTER_S = 0.8  # a queue item's explanations are drawn once it is this long unsaved
 
 
@@ -86,13 +86,13 @@ def _effects_plot(o: dict):
     return gr.BarPlot(value=o["share"], title=o["effects_label"], sort=order or None)
 
 
-def with_ood(o: dict) -> dict:
-    """The JSON result, with the unusual-input verdict wherever ``predict`` put it."""
-    result = dict(o["result"])
-    for key in ("unusual", "ood"):
-        if key in o and key not in result:
-            result[key] = o[key]
-    return result
+def shown(a: Answered) -> tuple:
+    """One answer as the predict event's outputs (``outs`` of ``_wire_demo``, in order)."""
+    return (a.to_json(), handlers.info_line(a), handlers.step_rows(a.best),
+            handlers.alternative_rows(a.prediction), handlers.baseline_line(a.prediction.markov),
+            a.predicted, a.predicted, a.version,
+            gr.update(choices=handlers.token_choices(a.best.tokens), value=handlers.WHOLE),
+            a.prediction_id)
 
 
 def _wire_demo(page: Page):
@@ -100,10 +100,7 @@ def _wire_demo(page: Page):
     clear_on, arm_after = _guard(ctx, w)
 
     def predict(files, beam, n_best):
-        o = handlers.predict(ctx, files, beam, n_best)
-        return (with_ood(o), o["info"], o["steps"], o["alternatives"], o["markov"],
-                o["predicted"], o["predicted"], o["version"],
-                gr.update(choices=o["choices"], value=handlers.WHOLE), o["prediction_id"])
+        return shown(handlers.predict(ctx, files, beam, n_best))
 
     def visualize(files, predicted):
         o = handlers.visualize(ctx, files, predicted)
@@ -144,7 +141,7 @@ def _wire_demo(page: Page):
         shown (``arm``: unless the event did both), and its pictures (a second event: the answer
         shows first; ``later``: a queue item's, see ``item_pictures``)."""
         if arm:
-            event.success(lambda result: headline(result, handlers.LOW_CONFIDENCE), w.result,
+            event.success(lambda result: headline(result, LOW_CONFIDENCE), w.result,
                           w.headline, queue=False, **PRIVATE)
             arm_after(event)
         if queue_item is None:
@@ -332,7 +329,7 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
                 return (*served(o, session_id), *(gr.skip() for _ in outs), EMPTY, off, off)
             answer = predict(o["files"], beam, n_best)
             on = gr.update(interactive=True)
-            return (*served(o, session_id), *answer, headline(answer[0], handlers.LOW_CONFIDENCE),
+            return (*served(o, session_id), *answer, headline(answer[0], LOW_CONFIDENCE),
                     on, on)
         return fn
 
