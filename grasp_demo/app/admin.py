@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -286,7 +285,3 @@ def rollback(ctx: AppContext, request, annotator: str, version=None) -> str:
         raise fail(f"rollback goes to an earlier version than {active.id}; use promote for "
                    f"version {target}")
     return _activate(ctx, target, user, "rollback")
-
-
-def job_json(ctx: AppContext) -> str:
-    return json.dumps(retrain_status(ctx)["job"], default=str)

@@ -26,11 +26,6 @@ def fit(gray: np.ndarray, side: int = 2 * DISPLAY) -> np.ndarray:
     return gray if k <= 1 else np.asarray(Image.fromarray(gray).reduce(k))
 
 
-def gray_rgb(gray: np.ndarray) -> np.ndarray:
-    """(H, W) uint8 -> (H', W', 3) uint8, upscaled for display."""
-    return upscale(np.repeat(gray[..., None], 3, axis=2))
-
-
 def overlay(gray: np.ndarray, heat: np.ndarray, alpha: float = 0.8,
             gamma: float = 0.6) -> np.ndarray:
     """A view with its heat map on top: (H, W) uint8 + (H, W) [0, 1] -> (H', W', 3) uint8.
@@ -108,9 +103,6 @@ def grid(images: list[np.ndarray], captions: list[str], cols: int | None = None,
     if strip:
         canvas.paste(strip, (pad, rows * (h + bar + pad) + pad))
     return np.asarray(canvas)
-
-
-EFFECT_COLOURS = {"supported it": "#4c72b0", "argued against it": "#dd8452"}
 
 
 def effects_frame(effects: np.ndarray | None):

@@ -20,24 +20,11 @@ from .loop import KEEPS, FitOptions, fit, fit_markov
 
 REPLAYS = ("parent", "plain")  # replay drawn like the parent's training data, or any family plain
 TRAINS = ("all", "top")  # every weight, or only the last convolution stage and the head
-# The most a correction's views may be perturbed while its label stays exact (spec §3): noise of
-# sigma 0.03, blur of 1 px, and a zoom within what the camera distance jitter (R 0.60 +- 0.05)
-# gives. Mirroring is exact (a mirrored scene has the same w, l, h, e, g: ``augment.geometric``).
-SPEC_NOISE, SPEC_BLUR, SPEC_SCALE = 0.03, 1.0, 0.05 / 0.60
-
-
-def beyond_spec(augment: AugmentConfig | None) -> list[str]:
-    """The ranges of ``augment`` that could take a view outside spec §3's bounds (none: [])."""
-    if augment is None:
-        return []
-    limits = {"noise": SPEC_NOISE, "blur": SPEC_BLUR, "scale": SPEC_SCALE}
-    return [f"{k} {getattr(augment, k)} > {v:.3g}" for k, v in limits.items()
-            if getattr(augment, k) > v]
-
-
 def _augment() -> AugmentConfig:
     """The corrections' and replay's augmentation: the shipped training's (mirror, faint noise,
-    a small zoom and shift, mild photometric changes), within ``SPEC_*``."""
+    a small zoom and shift, mild photometric changes), within what keeps a correction's label
+    exact (spec §3): noise up to sigma 0.03, blur up to 1 px, a zoom within what the camera
+    distance jitter (R 0.60 +- 0.05) gives; mirroring is exact (``augment.geometric``)."""
     return AugmentConfig(brightness=0.25, contrast=0.1, gamma=0.1, noise=0.01, blur=0.0,
                          shift=0.03, scale=0.02, hflip=0.5)
 
