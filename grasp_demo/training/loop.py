@@ -227,7 +227,6 @@ class FitOptions:
     eval_every: int = 300          # steps between validations (and at each epoch's end)
     patience: int = 8              # validations without improvement before stopping
     keep: str = "best"             # weights the fit ends with: "best" validated, or "last"
-    beam: int = 1                  # decoding used for validation
     budget_s: float | None = None  # wall-clock budget of the loop
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
     precision: str = "fp32"        # "bf16": forward under bf16 autocast (see ``autocast``)
@@ -314,8 +313,9 @@ class _Loop:
         return self.ema.module if self.ema is not None else self.net
 
     def _evaluate(self, model: torch.nn.Module) -> dict:
-        """The validation metrics; under torchrun each rank decodes its share of the scenes."""
-        return evaluate(model, self.val, beam=self.opts.beam, device=self.d.device,
+        """The validation metrics (greedy decoding); under torchrun each rank decodes its share
+        of the scenes."""
+        return evaluate(model, self.val, beam=1, device=self.d.device,
                         rank=self.d.rank, world=self.d.world)
 
     def validate(self, state: TrainState) -> bool:
