@@ -1,6 +1,7 @@
 """The app's handlers as plain functions of an :class:`AppContext` (unit-testable by import).
 
-Each returns plain data (dicts keyed by output name); ``ui.py`` maps them onto components. User
+Each returns plain data (dicts keyed by output name), ``predict`` its typed
+:class:`~grasp_demo.app.answer.Answered`; ``wiring.py`` maps them onto components. User
 mistakes raise ``gr.Error`` with a message saying what was wrong and what to do.
 """
 
@@ -11,15 +12,13 @@ import time
 import gradio as gr
 import numpy as np
 
-from ..inference import ood_dict
-from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES, strategy_name
-from . import corrections as C
-from . import predictions as P
-from . import render
-from .answer import input_notes, not_a_strategy
+from ..inference import Answer, Prediction
+from ..spec import MAX_PRIMITIVES, MEANINGS, PRIMITIVES, STRATEGIES
+from . import corrections, predictions, render
+from .answer import LOW_CONFIDENCE, Answered, input_notes, not_a_strategy
 from .checks import whole_number
 from .context import AppContext
-from .engine import Engine, Prediction
+from .engine import Engine
 from .images import UploadError, View, read_views
 from .store import StoreError
 
@@ -39,7 +38,7 @@ def parse_tokens(text: str | list | None, what: str = "the corrected sequence") 
     """A sequence given as "tok tok" (or a list) -> checked tokens; raises gr.Error."""
     toks = text if isinstance(text, list) else str(text or "").split()
     try:
-        return C.check_tokens([str(t) for t in toks], what)
+        return corrections.check_tokens([str(t) for t in toks], what)
     except ValueError as exc:
         raise fail(exc) from exc
 
@@ -84,8 +83,8 @@ def preview(files) -> list[tuple[np.ndarray, str]]:
             for k, v in enumerate(views)]
 
 
-def _steps(pred: Prediction) -> list[list]:
-    best = pred.best
+def step_rows(best: Answer) -> list[list]:
+    """The Generated sequence table: one row per step, then the stop decision."""
     rows = [[k + 1, t, MEANINGS[t], f"{p:.1%}"]
             for k, (t, p) in enumerate(zip(best.tokens, best.token_probs))]
     rows.append([len(best.tokens) + 1, "<eos>", "stop: the strategy is complete",
@@ -93,9 +92,26 @@ def _steps(pred: Prediction) -> list[list]:
     return rows
 
 
-def _alternatives(pred: Prediction) -> list[list]:
-    return [[k + 1, strategy_name(a.tokens) or "other", " ".join(a.tokens), f"{a.prob:.1%}"]
-            for k, a in enumerate(pred.alternatives)]
+def alternative_rows(pred: Prediction) -> list[list]:
+    """The Top alternatives table, best first."""
+    return [[k + 1, a.strategy or "other", " ".join(a.tokens), f"{a.prob:.1%}"]
+            for k, a in enumerate(pred.sequences)]
+
+
+def baseline_line(base: Answer | None) -> str:
+    """The line under the alternatives: the image-blind baseline's answer."""
+    base_txt = ("no baseline is stored with this model" if base is None else
+                f"**{' '.join(base.tokens)}** ({base.strategy or 'other'}, "
+                f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
+                "is using them")
+    return f"Image-blind baseline: {base_txt}"
+
+
+def info_line(a: Answered) -> str:
+    """The info line: which model version answered, how fast, and a low-confidence warning."""
+    return (f"Answered by **model version {a.version}** in {a.prediction.ms:.0f} ms of model "
+            f"time ({a.total_ms:.0f} ms in all) for {a.views} view(s)."
+            + confidence_note(a.best.prob))
 
 
 def _saliency(grays: list[np.ndarray], heat: list[np.ndarray]) -> np.ndarray:
@@ -111,13 +127,6 @@ def token_choices(tokens: list[str]) -> list[str]:
         [f"{len(tokens) + 1}. <eos> (stop)"]
 
 
-# Below this probability the answer is flagged for checking. Measured with the shipped weights
-# (`evaluate --calibration`, beam 3, mirror averaging; docs/model.md, "Calibration"): the answers
-# given with p >= 0.7 were valid at 0.979 on both test sets (88 % and 86 % of the scenes), those
-# below it at 0.82 and 0.81.
-LOW_CONFIDENCE = 0.7
-
-
 def confidence_note(prob: float) -> str:
     """A warning for the info line when the answer's probability is below LOW_CONFIDENCE."""
     if prob >= LOW_CONFIDENCE:
@@ -127,8 +136,9 @@ def confidence_note(prob: float) -> str:
             "this answer and its alternatives against the views before accepting it.")
 
 
-def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
-    """Run the model on 1..12 views: the sequence, its alternatives and the baseline's answer.
+def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> Answered:
+    """Run the model on 1..12 views: the sequence, its alternatives and the baseline's answer,
+    recorded server-side under the answer's ``prediction_id``.
 
     The pictures (pseudo-colour, saliency, view shares) come from :func:`visualize`, which the
     page runs right after: an API caller who wants the answer does not pay for drawing them.
@@ -138,36 +148,12 @@ def predict(ctx: AppContext, files, beam: int = 3, n_best: int = 3) -> dict:
     engine = engine_of(ctx)
     pred = engine.predict([v.gray for v in views], beam=int(beam or 3), n_best=int(n_best or 3))
     best = pred.best
-    base = pred.markov
     try:  # remembered server-side, so a save can be bound to exactly these views
-        pid = P.record(ctx.store, views, best.tokens, best.prob, pred.version)
+        pid = predictions.record(ctx.store, views, best.tokens, best.prob, pred.version)
     except StoreError as exc:
         raise fail(exc) from exc
-    total_ms = (time.perf_counter() - t0) * 1000
-    result = {
-        "sequence": best.tokens, "strategy": strategy_name(best.tokens),
-        "token_probs": best.token_probs[:-1], "eos_prob": best.token_probs[-1],
-        "prob": best.prob, "low_confidence": best.prob < LOW_CONFIDENCE,
-        "alternatives": [{"sequence": a.tokens, "strategy": strategy_name(a.tokens),
-                          "prob": a.prob} for a in pred.alternatives],
-        "markov": None if base is None else {"sequence": base.tokens, "prob": base.prob},
-        "model_version": pred.version,
-        "unusual": pred.ood.unusual if pred.ood else None, "ood": ood_dict(pred.ood),
-        "model_ms": round(pred.ms, 1), "total_ms": round(total_ms, 1), "views": len(views),
-        "prediction_id": pid, "input_notes": input_notes(views, engine.size)}
-    base_txt = ("no baseline is stored with this model" if base is None else
-                f"**{' '.join(base.tokens)}** ({strategy_name(base.tokens) or 'other'}, "
-                f"p = {base.prob:.1%}); it never looks at the images, so a model that beats it "
-                "is using them")
-    return {
-        "steps": _steps(pred), "alternatives": _alternatives(pred),
-        "markov": f"Image-blind baseline: {base_txt}",
-        "info": (f"Answered by **model version {pred.version}** in {pred.ms:.0f} ms of model "
-                 f"time ({total_ms:.0f} ms in all) for {len(views)} view(s)."
-                 + confidence_note(best.prob)),
-        "result": result, "unusual": result["unusual"], "ood": result["ood"],
-        "predicted": " ".join(best.tokens),
-        "version": pred.version, "choices": token_choices(best.tokens), "prediction_id": pid}
+    return Answered(pred, views=len(views), total_ms=(time.perf_counter() - t0) * 1000,
+                    prediction_id=pid, input_notes=tuple(input_notes(views, engine.size)))
 
 
 def bound(ctx: AppContext, files, prediction_id: str | None) -> bool:
@@ -177,7 +163,7 @@ def bound(ctx: AppContext, files, prediction_id: str | None) -> bool:
         views = read_views(files)
     except UploadError:
         return False
-    return P.matches(ctx.store, prediction_id, views)
+    return predictions.matches(ctx.store, prediction_id, views)
 
 
 def _explained(ctx: AppContext, files, sequence: str, choice: str | None,
@@ -302,14 +288,14 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     prob = None
     try:
         if pid:  # the server's record decides; the caller's version is ignored
-            rec = P.check(ctx.store, pid, views)
+            rec = predictions.check(ctx.store, pid, views)
             pred, prob, version = rec.sequence, rec.prob, rec.model_version
         else:
             version = (None if model_version in (None, "") else
                        ctx.registry.get(whole_number(model_version, "model version")).id)
         if session_item is not None:
-            P.check_item(ctx.store, int(session_item), views)
-        cid = C.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user,
+            predictions.check_item(ctx.store, int(session_item), views)
+        cid = corrections.save(ctx.store, views, predicted=pred, corrected=corr, annotator=user,
                      note=note, model_version=version, session_item=session_item,
                      predicted_prob=prob, prediction_id=pid)
     except (StoreError, ValueError) as exc:
@@ -319,36 +305,31 @@ def save_correction(ctx: AppContext, request, files, predicted: str, corrected: 
     return {"id": cid, "message": f"{user} {verb} as record {cid}." + (f" {warn}" if warn else "")}
 
 
-def filters(annotator: str = "", version=None, strategy: str = "", review: str = "") -> C.Filters:
+def filters(annotator: str = "", version=None, strategy: str = "", review: str = ""
+            ) -> corrections.Filters:
     try:
         v = None if version in (None, "", "any") else whole_number(version, "model version")
     except ValueError as exc:
         raise fail(f"the filter's {exc}") from exc
     if strategy and strategy not in (*STRATEGIES, "other"):
         raise fail(f"strategy {strategy!r}: choose one of {', '.join(STRATEGIES)} or other")
-    if review and review not in C.REVIEWS:
-        raise fail(f"review {review!r}: choose one of {', '.join(C.REVIEWS)}")
-    return C.Filters(annotator=(annotator or "").strip(), model_version=v,
+    if review and review not in corrections.REVIEWS:
+        raise fail(f"review {review!r}: choose one of {', '.join(corrections.REVIEWS)}")
+    return corrections.Filters(annotator=(annotator or "").strip(), model_version=v,
                      strategy=strategy or "", review=review or "")
 
 
 def list_corrections(ctx: AppContext, annotator: str = "", version=None, strategy: str = "",
                      review: str = "") -> list[list]:
-    """The corrections table (newest first) as rows of C.COLUMNS."""
-    found = C.rows(ctx.store, filters(annotator, version, strategy, review))
-    return [[r[k] for k in C.COLUMNS] for r in found]
-
-
-def record_views(ctx: AppContext, cid: int) -> list[tuple[str, str]]:
-    """A saved record's views as (file, caption), for the corrections table's thumbnails."""
-    files = ctx.outbox.hand([ctx.store.view_path(s) for s in C.view_shas(ctx.store, int(cid))])
-    return [(f, f"view {k + 1}") for k, f in enumerate(files)]
+    """The corrections table (newest first) as rows of corrections.COLUMNS."""
+    found = corrections.rows(ctx.store, filters(annotator, version, strategy, review))
+    return [[r[k] for k in corrections.COLUMNS] for r in found]
 
 
 def undo(ctx: AppContext, request, annotator: str) -> str:
     user = identify(ctx, request, annotator)
     try:
-        cid = C.undo_last(ctx.store, user)
+        cid = corrections.undo_last(ctx.store, user)
     except StoreError as exc:
         raise fail(exc) from exc
     return f"Undid record {cid} (the last one {user} saved)."
@@ -358,7 +339,7 @@ def delete(ctx: AppContext, request, annotator: str, cid) -> str:
     user = identify(ctx, request, annotator)
     try:
         _, admin = ctx.identify(request, annotator)
-        C.delete(ctx.store, whole_number(cid, "record id"), user, admin=admin)
+        corrections.delete(ctx.store, whole_number(cid, "record id"), user, admin=admin)
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     return f"Deleted record {int(cid)}."
@@ -367,18 +348,19 @@ def delete(ctx: AppContext, request, annotator: str, cid) -> str:
 def review(ctx: AppContext, request, annotator: str, cid, decision: str) -> str:
     user = identify(ctx, request, annotator)
     try:
-        C.review(ctx.store, whole_number(cid, "record id"), user, decision)
+        corrections.review(ctx.store, whole_number(cid, "record id"), user, decision)
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
     return f"Record {int(cid)} marked {decision} by {user}."
 
 
-def export(ctx: AppContext, request, annotator: str, name: str, flt: C.Filters) -> dict:
+def export(ctx: AppContext, request, annotator: str, name: str, flt: corrections.Filters) -> dict:
     """Export matching corrections as a dataset folder, a CSV and a zip in the user's own
     export folder; hands the user copies of the zip and the CSV."""
     user = identify(ctx, request, annotator)
     try:
-        folder, csv_path, zip_path = C.export(ctx.store, (name or "").strip(), flt, user=user)
+        folder, csv_path, zip_path = corrections.export(ctx.store, (name or "").strip(), flt,
+                                                        user=user)
         files = ctx.outbox.hand([zip_path, csv_path])
     except (StoreError, ValueError) as exc:
         raise fail(exc) from exc
