@@ -178,11 +178,10 @@ def _explained(ctx: AppContext, files, sequence: str, choice: str | None,
         raise fail(f"{choice!r} is not a step of {' '.join(tokens)}; pick one from the list")
     index = None if choice == WHOLE else choices.index(choice) - 1
     engine = engine_of(ctx)
-    grays = [v.gray for v in views]
-    heat, share = engine.explain(grays, tokens, index)
+    inputs = engine.inputs([v.gray for v in views])  # cropped and resized once for the event
+    heat, share = engine.explain(inputs, tokens, index)
     label = WHOLE if index is None else f"token {choice}"
-    inputs = engine.inputs(grays)
-    effects = engine.view_effects(grays, tokens, index)
+    effects = engine.view_effects(inputs, tokens, index)
     what = "the whole sequence" if index is None else choice.split(". ", 1)[1].split(" ")[0]
     out = {"saliency": _saliency(inputs, heat), "saliency_label": f"{SALIENCY}: {label}",
            "share": render.effects_frame(effects),
@@ -191,7 +190,7 @@ def _explained(ctx: AppContext, files, sequence: str, choice: str | None,
                              is not None else "One view: there is no other view to leave out"),
            "shares": [float(s) for s in share]}
     if pseudo:
-        colored = engine.colorize(grays)
+        colored = engine.colorize(inputs)
         out["pseudo"] = render.grid([render.upscale(p) for p in colored],
                                     [f"view {k + 1}" for k in range(len(colored))])
     return out
