@@ -143,6 +143,10 @@ def main(argv: list[str] | None = None) -> int:
       help="start from FineTuneOptions' defaults, or from the recipe before them ('before')")
     a("--set", action="append", default=[], metavar="KEY=VALUE",
       help="a FineTuneOptions field (aug.KEY=V for an augmentation range)")
+    a("--pseudo", type=int, default=0,
+      help="unlabelled scenes of the shift (seed 20901 + run) added with the parent's own answer "
+           "as their label where its probability is at least --pseudo-min-p (self-training)")
+    a("--pseudo-min-p", type=float, default=0.9)
     a("--threads", type=int, default=1)
     a("--cache", type=Path, default=Path(tempfile.gettempdir()) / "grasp_demo_finetune_cache")
     a("--label", default="", help="a name for the row")
@@ -173,6 +177,19 @@ def main(argv: list[str] | None = None) -> int:
         k = args.holdout_every
         train = [c for i, c in enumerate(corr) if not k or i % k != 1]
         opts = dataclasses.replace(options, seed=options.seed + run)
+        n_pseudo = 0
+        if args.pseudo:  # corrections keep their repeats; pseudo-labelled scenes come once
+            pool, raw = scene_set(args.pseudo, 20901 + run, SamplerOptions(**shift), args.cache,
+                                  size)
+            out = predict_scenes(load_checkpoint(args.weights).model, pool, beam=BEAM,
+                                 mirror=True)
+            sure = [i for i, p in enumerate(out.probs) if p >= args.pseudo_min_p]
+            n_pseudo = len(sure)
+            ok = answered_right([out.preds[i] for i in sure], [pool.valids[i] for i in sure])
+            print(f"pseudo-labels: {n_pseudo} of {len(pool)} at p >= {args.pseudo_min_p}, "
+                  f"{sum(ok) / max(1, n_pseudo):.3f} of them valid")
+            train = train * opts.repeat + [(raw[i][0], out.preds[i]) for i in sure]
+            opts = dataclasses.replace(opts, repeat=1)
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
             path, metrics = fine_tune(args.weights, train, out=Path(tmp) / "ft.pt", options=opts)
@@ -181,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
         s, r = compare(old_test, right(new, test)), compare(old_iid, right(new, iid))
         row = {"label": args.label, "run": run, "shift": s, "iid": r, "gain": s["new"] - s["old"],
                "loss": r["old"] - r["new"], "seconds": round(seconds, 1),
-               "steps": metrics["steps"], "trained_on": len(train), "options": opts.to_dict(),
+               "steps": metrics["steps"], "trained_on": len(train), "pseudo": n_pseudo,
+               "options": opts.to_dict(),
                "argv": sys.argv[1:] if argv is None else argv, "date": time.strftime("%Y-%m-%d")}
         rows.append(row)
         print(f"run {run}: shift {s['old']:.3f} -> {s['new']:.3f} (gain {row['gain']:+.3f}, "
