@@ -47,7 +47,7 @@ class FineTuneOptions:
     pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
     ema: float = 0.0               # decay of a moving average of the weights (0: off)
     keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
-    blend: float = 0.8             # share of the fine-tuned weights in the result, the rest the
+    blend: float = 0.6             # share of the fine-tuned weights in the result, the rest the
     #                                parent's (weight-space ensembling, as WiSE-FT; 1: off)
     augment: AugmentConfig | None = field(default_factory=_augment)
     seed: int = 0
