@@ -34,8 +34,10 @@ class Primitive(ABC):
     radius: float
 
     @abstractmethod
-    def hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest positive distance (N,) (inf for a miss) and unit normal (N, 3) of rays."""
+    def hit(self, o: np.ndarray, d: np.ndarray, normals: bool = True
+            ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Nearest positive distance (N,) (inf for a miss) and unit normal (N, 3) of rays;
+        ``normals`` False skips the normals (None), for shadow rays, which need only t."""
 
     @abstractmethod
     def moved(self, rot: np.ndarray, shift: np.ndarray) -> "Primitive":
@@ -95,7 +97,7 @@ class Polytope(Primitive):
     def points(self) -> np.ndarray:
         return self.verts
 
-    def hit(self, o, d):
+    def hit(self, o, d, normals=True):
         denom = d @ self.normals.T                        # (N, K)
         num = self.offsets[None, :] - o @ self.normals.T  # (N, K): > 0 inside that half-space
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -105,11 +107,14 @@ class Polytope(Primitive):
         t_out = np.where(denom > 0, t, np.inf)
         # A ray parallel to a face and outside it misses.
         outside_parallel = ((denom == 0) & (num < 0)).any(axis=1)
-        k_in = t_in.argmax(axis=1)
-        t_enter = t_in[np.arange(len(o)), k_in]
+        if normals:
+            k_in = t_in.argmax(axis=1)
+            t_enter = t_in[np.arange(len(o)), k_in]
+        else:
+            t_enter = t_in.max(axis=1)  # the same value as at the argmax
         t_exit = t_out.min(axis=1)
         ok = (t_enter <= t_exit) & (t_enter > EPS) & ~outside_parallel
-        return np.where(ok, t_enter, np.inf), self.normals[k_in]
+        return np.where(ok, t_enter, np.inf), self.normals[k_in] if normals else None
 
 
 @dataclass
@@ -134,7 +139,7 @@ class Ellipsoid(Primitive):
         local = np.concatenate([ring, poles]) * self.radii
         return local @ self.rot.T + self.c
 
-    def hit(self, o, d):
+    def hit(self, o, d, normals=True):
         ol = ((o - self.c) @ self.rot) / self.radii
         dl = (d @ self.rot) / self.radii
         a = (dl * dl).sum(1)
@@ -145,6 +150,8 @@ class Ellipsoid(Primitive):
         t0, t1 = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
         t = np.where(t0 > EPS, t0, np.where(t1 > EPS, t1, np.inf))
         t = np.where(disc >= 0, t, np.inf)
+        if not normals:
+            return t, None
         p = ol + np.where(np.isfinite(t), t, 0)[:, None] * dl
         n = (p / self.radii) @ self.rot.T
         n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
@@ -177,7 +184,7 @@ class Frustum(Primitive):
                 for r, z in ((self.r0, -self.hz), (self.r1, self.hz))]
         return np.concatenate(rims) @ self.rot.T + self.c
 
-    def hit(self, o, d):
+    def hit(self, o, d, normals=True):
         ol, dl = (o - self.c) @ self.rot, d @ self.rot
         rm, k = (self.r0 + self.r1) / 2, (self.r1 - self.r0) / (2 * self.hz)
         q = rm + k * ol[:, 2]
@@ -200,6 +207,8 @@ class Frustum(Primitive):
             ok = (tc > EPS) & (px * px + py * py <= rc * rc) & (tc < best)
             best = np.where(ok, tc, best)
             side &= ~ok
+        if not normals:
+            return best, None
         p = ol + np.where(np.isfinite(best), best, 0)[:, None] * dl
         rho = np.hypot(p[:, 0], p[:, 1]) + 1e-12
         n_side = np.stack([p[:, 0] / rho, p[:, 1] / rho, np.full(len(o), -k)], 1)

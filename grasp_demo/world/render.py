@@ -7,6 +7,7 @@ directional light with ambient term and cast shadows, faint texture, noise and b
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -22,14 +23,32 @@ SHADOW_BIAS = 1e-4
 OBJECT, TABLE, WALL, FLOOR = 0, 1, 2, 3  # surface roles, for albedo and texture
 
 
+@dataclass
+class _Bound:
+    center: np.ndarray
+    radius: float
+
+
+def lay_bound(prims: list[Primitive]) -> _Bound:
+    """A sphere around all primitives (for culling rays before testing each one)."""
+    centre = np.mean([p.center for p in prims], axis=0)
+    radius = max(np.linalg.norm(p.center - centre) + p.radius for p in prims)
+    return _Bound(centre, float(radius))
+
+
 @dataclass(frozen=True)
 class Layout:
-    """The world-frame geometry of a scene."""
+    """The world-frame geometry of a scene; ``bound`` is ``lay_bound(object_prims)``, made once."""
 
     object_prims: list[Primitive]
     y_edge: float
     y_wall: float | None
     thickness: float
+    bound: _Bound | None = None
+
+    def __post_init__(self) -> None:
+        if self.bound is None:
+            object.__setattr__(self, "bound", lay_bound(self.object_prims))
 
 
 def object_extents(prims: list[Primitive]) -> tuple[float, float]:
@@ -73,36 +92,65 @@ def env_hit(o, d, lay: Layout, want_floor: bool = True):
 
 
 def _env_hit(o, d, lay: Layout, want_floor: bool):
+    # Faces are tested in order, each taking the rays it meets nearer than the best so far. Where
+    # a direction component is one scalar (the light), a face turned away from it is skipped: its
+    # test would be false for every ray.
     ox, oy, oz = o
     dx, dy, dz = d
     ye = lay.y_edge
     t = -oz / dz                                   # table top, z = 0, y >= y_edge
-    top = (t > 1e-7) & (oy + t * dy >= ye)
+    top = t > 1e-7
+    top &= oy + t * dy >= ye
     best = np.where(top, t, np.inf)
-    face = np.where(top, 0, -1).astype(np.int8)
-    t = (ye - oy) / dy                             # front face of the table
-    z = oz + t * dz
-    hit = ~top & (t > 1e-7) & (dy > 0) & (z <= 0) & (z >= -lay.thickness)
-    best, face = np.where(hit, t, best), np.where(hit, 1, face)
+    face = top.astype(np.int8)
+    face -= 1
+    if not _false(dy > 0):
+        t = (ye - oy) / dy                         # front face of the table
+        z = oz + t * dz
+        hit = t > 1e-7
+        hit &= dy > 0
+        hit &= z <= 0
+        hit &= z >= -lay.thickness
+        hit &= ~top
+        np.copyto(best, t, where=hit)
+        np.copyto(face, 1, where=hit)
     if want_floor:
         t = (FLOOR_Z - oz) / dz                    # the floor meets only what the table misses
-        hit = ~np.isfinite(best) & (t > 1e-7)
-        best, face = np.where(hit, t, best), np.where(hit, 2, face)
+        hit = t > 1e-7
+        hit &= ~np.isfinite(best)
+        np.copyto(best, t, where=hit)
+        np.copyto(face, 2, where=hit)
     if lay.y_wall is not None:
         yw, yb = lay.y_wall, lay.y_wall + WALL_THICKNESS
         for k, value, facing in ((3, yw, dy > 0), (4, yb, dy < 0)):
+            if _false(facing):
+                continue
             t = (value - oy) / dy                  # front and back faces of the wall
             z = oz + t * dz
-            hit = facing & (t > 1e-7) & (z >= 0) & (z <= WALL_HEIGHT) & (t < best)
-            best, face = np.where(hit, t, best), np.where(hit, k, face)
+            hit = t > 1e-7
+            hit &= facing
+            hit &= z >= 0
+            hit &= z <= WALL_HEIGHT
+            hit &= t < best
+            np.copyto(best, t, where=hit)
+            np.copyto(face, k, where=hit)
         t = (WALL_HEIGHT - oz) / dz                # its top
         y = oy + t * dy
-        hit = (t > 1e-7) & (y >= yw) & (y <= yb) & (t < best)
-        best, face = np.where(hit, t, best), np.where(hit, 5, face)
+        hit = t > 1e-7
+        hit &= y >= yw
+        hit &= y <= yb
+        hit &= t < best
+        np.copyto(best, t, where=hit)
+        np.copyto(face, 5, where=hit)
     return best, face
 
 
-def _near_sphere(o: np.ndarray, d: np.ndarray, prim: Primitive) -> np.ndarray:
+def _false(test) -> bool:
+    """Whether a test is one scalar False (a face turned away from one shared direction)."""
+    return np.ndim(test) == 0 and not test
+
+
+def _near_sphere(o: np.ndarray, d: np.ndarray, prim) -> np.ndarray:
     """Rays that pass within the primitive's bounding sphere and not wholly behind it. ``o`` and
     ``d`` are (N, 3) arrays, or one of them a (3,) vector shared by all rays."""
     rel = prim.center - o
@@ -115,51 +163,68 @@ def _near_sphere(o: np.ndarray, d: np.ndarray, prim: Primitive) -> np.ndarray:
     return (rel2 - along ** 2 <= prim.radius ** 2 * 1.0001) & (along > -prim.radius)
 
 
-def object_hit(o: np.ndarray, d: np.ndarray, prims: list[Primitive], any_hit: bool = False):
+def object_hit(o: np.ndarray, d: np.ndarray, prims: list[Primitive], any_hit: bool = False,
+               bound: _Bound | None = None, normals: bool = True):
     """Nearest object hit of rays: distance (N,) and normal (N, 3). ``o`` and ``d`` are (N, 3)
-    arrays, or one of them a (3,) vector shared by all rays."""
+    arrays, or one of them a (3,) vector shared by all rays. ``bound`` is ``lay_bound(prims)``
+    where the caller has it; ``normals`` False gives None for the normals (not computed)."""
     n = len(d) if d.ndim == 2 else len(o)
     best = np.full(n, np.inf)
-    normal = np.zeros((n, 3))
-    near = np.nonzero(_near_sphere(o, d, lay_bound(prims)))[0]  # one test for the whole object
+    normal = np.zeros((n, 3)) if normals else None
+    near = np.nonzero(_near_sphere(o, d, lay_bound(prims) if bound is None else bound))[0]
     if len(near) == 0:
         return best, normal
-    o_n = (o[near] if o.ndim == 2 else np.broadcast_to(o, (len(near), 3))).astype(np.float64)
+    # float64 (N, 3) rows for the primitives; a shared origin stays one broadcast row (it is
+    # only subtracted from and indexed, which give the same values as from a copy)
+    o_n = (o[near] if o.ndim == 2 else np.broadcast_to(o, (len(near), 3))).astype(
+        np.float64, copy=False)
     d_n = (d[near] if d.ndim == 2 else np.broadcast_to(d, (len(near), 3))).astype(np.float64)
     sub_best = np.full(len(near), np.inf)
+    sub_normal = np.zeros((len(near), 3)) if normals else None
     for prim in prims:
-        idx = np.nonzero(_near_sphere(o_n, d_n, prim) & ~(any_hit & np.isfinite(sub_best)))[0]
+        close = _near_sphere(o_n, d_n, prim)
+        if any_hit:
+            close &= ~np.isfinite(sub_best)
+        idx = np.nonzero(close)[0]
         if len(idx) == 0:
             continue
-        t, nrm = prim.hit(o_n[idx], d_n[idx])
+        t, nrm = prim.hit(o_n[idx], d_n[idx], normals)
         closer = t < sub_best[idx]
-        sub_best[idx[closer]] = t[closer]
-        normal[near[idx[closer]]] = nrm[closer]
+        won = idx[closer]
+        sub_best[won] = t[closer]
+        if normals:
+            sub_normal[won] = nrm[closer]
     best[near] = sub_best
+    if normals:
+        normal[near] = sub_normal
     return best, normal
 
 
-@dataclass
-class _Bound:
-    center: np.ndarray
-    radius: float
-
-
-def lay_bound(prims: list[Primitive]) -> _Bound:
-    """A sphere around all primitives (for culling rays before testing each one)."""
-    centre = np.mean([p.center for p in prims], axis=0)
-    radius = max(np.linalg.norm(p.center - centre) + p.radius for p in prims)
-    return _Bound(centre, float(radius))
+@lru_cache(maxsize=64)
+def _texture_waves(seed: int) -> tuple[tuple[float, float, float], ...]:
+    """The texture's three plane waves (kx, ky, phase), drawn from ``texture_seed``."""
+    rng = np.random.default_rng(seed)
+    k = rng.normal(size=(3, 2)) * rng.uniform(15, 90, size=(3, 1))
+    phase = rng.uniform(0, 2 * np.pi, size=3)
+    return tuple((float(k[i, 0]), float(k[i, 1]), float(phase[i])) for i in range(3))
 
 
 def _texture(x: np.ndarray, y: np.ndarray, app: Appearance) -> np.ndarray:
     """A faint multiplicative texture in world x, y: 1 + amplitude * (mean of sinusoids)."""
-    rng = np.random.default_rng(app.texture_seed)
-    k = rng.normal(size=(3, 2)) * rng.uniform(15, 90, size=(3, 1))
-    phase = rng.uniform(0, 2 * np.pi, size=3)
-    field = sum(np.sin(float(k[i, 0]) * x + float(k[i, 1]) * y + float(phase[i]))
-                for i in range(3)) / 3
-    return 1 + app.texture * field
+    field = None
+    for kx, ky, phase in _texture_waves(app.texture_seed):
+        arg = kx * x
+        arg += ky * y
+        arg += phase
+        wave = np.sin(arg)
+        if field is None:
+            field = wave
+        else:
+            field += wave
+    field /= 3
+    field *= app.texture
+    field += 1
+    return field
 
 
 def light_direction(app: Appearance) -> np.ndarray:
@@ -172,9 +237,27 @@ def _near_bound_soa(px, py, pz, direction, bound: "_Bound") -> np.ndarray:
     from one origin (scalars px, py, pz) in many directions (arrays in ``direction``)."""
     rx, ry, rz = bound.center[0] - px, bound.center[1] - py, bound.center[2] - pz
     dx, dy, dz = direction
-    along = rx * dx + ry * dy + rz * dz
-    return (rx * rx + ry * ry + rz * rz - along * along <= bound.radius ** 2 * 1.0001) & \
-        (along > -bound.radius)
+    limit = bound.radius ** 2 * 1.0001
+    along = rx * dx
+    along += ry * dy
+    along += rz * dz
+    ahead = along > -bound.radius
+    if np.ndim(rx) == 0:         # one origin: |rel|^2 is one number
+        rel2 = rx * rx + ry * ry + rz * rz
+        along *= along
+        np.subtract(rel2, along, out=along)
+        out = along <= limit
+    else:
+        rx *= rx
+        ry *= ry
+        rx += ry
+        rz *= rz
+        rx += rz
+        along *= along
+        rx -= along
+        out = rx <= limit
+    out &= ahead
+    return out
 
 
 def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
@@ -185,10 +268,14 @@ def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
     px, py, pz = px + SHADOW_BIAS * L[0], py + SHADOW_BIAS * L[1], pz + SHADOW_BIAS * L[2]
     t, _ = env_hit((px, py, pz), L, lay, want_floor=False)
     blocked = np.isfinite(t)
-    cand = np.nonzero(~blocked & _near_bound_soa(px, py, pz, L, lay_bound(lay.object_prims)))[0]
+    free = _near_bound_soa(px, py, pz, L, lay.bound)
+    free &= ~blocked
+    cand = np.nonzero(free)[0]
     if len(cand):
-        origins = np.stack([px[cand], py[cand], pz[cand]], axis=1).astype(np.float64)
-        t_obj, _ = object_hit(origins, light, lay.object_prims, any_hit=True)
+        origins = np.empty((len(cand), 3))
+        origins[:, 0], origins[:, 1], origins[:, 2] = px[cand], py[cand], pz[cand]
+        t_obj, _ = object_hit(origins, light, lay.object_prims, any_hit=True, bound=lay.bound,
+                              normals=False)
         blocked[cand[np.isfinite(t_obj)]] = True
     return blocked
 
@@ -202,29 +289,35 @@ def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = Fals
     ox, oy, oz = map(float, cam.centre)
     light = light_direction(app)
     t, face = env_hit((ox, oy, oz), (dx, dy, dz), lay)
-    near = np.nonzero(_near_bound_soa(ox, oy, oz, (dx, dy, dz), lay_bound(lay.object_prims)))[0]
+    near = np.nonzero(_near_bound_soa(ox, oy, oz, (dx, dy, dz), lay.bound))[0]
     ndotl = np.maximum(0.0, FACE_NORMAL @ light).astype(np.float32)[face]
     if len(near):
-        d_near = np.stack([dx[near], dy[near], dz[near]], axis=1).astype(np.float64)
-        t_obj, n_obj = object_hit(cam.centre, d_near, lay.object_prims)
+        d_near = np.empty((len(near), 3))
+        d_near[:, 0], d_near[:, 1], d_near[:, 2] = dx[near], dy[near], dz[near]
+        t_obj, n_obj = object_hit(cam.centre, d_near, lay.object_prims, bound=lay.bound)
         closer = t_obj < t[near]
         obj = near[closer]
         t[obj], face[obj] = t_obj[closer], OBJ_FACE
         ndotl[obj] = np.maximum(0.0, n_obj[closer] @ light)
     hit = face >= 0
-    t = np.where(hit, t, 0.0).astype(np.float32)
+    miss = ~hit
+    t = t.astype(np.float32, copy=False)
+    np.copyto(t, 0.0, where=miss)
     px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
     if app.shadows:
         lit = np.nonzero(ndotl > 0)[0]
         ndotl[lit[in_shadow(px[lit], py[lit], pz[lit], light, lay)]] = 0.0
-    role = FACE_ROLE[face]
     albedo = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
-                       app.albedo_floor], dtype=np.float32)[role]
+                       app.albedo_floor], dtype=np.float32)[FACE_ROLE][face]
     if app.texture > 0:
-        env = np.nonzero(hit if object_texture else hit & (role != OBJECT))[0]
+        # the environment's faces are 0 .. OBJ_FACE - 1 (a miss, -1, reads as 255)
+        env = np.nonzero(hit if object_texture else face.view(np.uint8) < OBJ_FACE)[0]
         albedo[env] *= _texture(px[env], py[env] + pz[env], app)
-    out = albedo * (app.ambient + (1 - app.ambient) * ndotl)
-    out[~hit] = app.albedo_background
+    out = ndotl
+    out *= 1 - app.ambient
+    out += app.ambient
+    out *= albedo
+    np.copyto(out, app.albedo_background, where=miss)
     return out.reshape(cam.size, cam.size)
 
 
