@@ -72,10 +72,18 @@ def look_at_camera(azimuth_deg: float, size: int, elevation_deg: float = ELEVATI
     offset = np.array([np.cos(el) * np.sin(phi), -np.cos(el) * np.cos(phi), np.sin(el)])
     centre = target + radius * offset
     forward = (target - centre) / np.linalg.norm(target - centre)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right = _cross(forward, (0.0, 0.0, 1.0))
     right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
+    up = _cross(right, forward)
     return Camera(centre, forward, right, up, size)
+
+
+def _cross(a, b) -> np.ndarray:
+    """``np.cross`` of two 3-vectors, by the same products and differences, without its
+    overhead (tens of microseconds a call)."""
+    a0, a1, a2 = map(float, a)
+    b0, b1, b2 = map(float, b)
+    return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
 
 
 def ring(n_views: int, size: int, rng: np.random.Generator | None = None) -> list[Camera]:

@@ -322,18 +322,48 @@ def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = Fals
 
 
 def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
-    """Separable Gaussian blur of (..., H, W) with edge padding."""
+    """Separable Gaussian blur of (..., H, W) with edge padding (a new array; ``img`` is kept).
+
+    Each pass adds the weighted taps in order, the sum of ``weight * shifted image`` from the
+    first tap to the last, accumulated in place."""
     if sigma <= 0:
         return img
     rad = max(1, int(np.ceil(3 * sigma)))
     x = np.arange(-rad, rad + 1)
     k = np.exp(-0.5 * (x / sigma) ** 2)
     k /= k.sum()
-    h, w = img.shape[-2:]
-    padded = np.pad(img, [(0, 0)] * (img.ndim - 2) + [(0, 0), (rad, rad)], mode="edge")
-    img = sum(float(wt) * padded[..., :, i:i + w] for i, wt in enumerate(k))
-    padded = np.pad(img, [(0, 0)] * (img.ndim - 2) + [(rad, rad), (0, 0)], mode="edge")
-    return sum(float(wt) * padded[..., i:i + h, :] for i, wt in enumerate(k))
+    weights = [float(wt) for wt in k]
+    img = _taps(_edge_padded(img, rad, axis=-1), weights, axis=-1)
+    return _taps(_edge_padded(img, rad, axis=-2), weights, axis=-2)
+
+
+def _edge_padded(img: np.ndarray, rad: int, axis: int) -> np.ndarray:
+    """``img`` with its first and last row (axis -2) or column (axis -1) repeated ``rad`` times
+    on either side, as ``np.pad(mode="edge")`` gives."""
+    shape = list(img.shape)
+    n = shape[axis]
+    shape[axis] = n + 2 * rad
+    out = np.empty(shape, dtype=img.dtype)
+    if axis == -1:
+        out[..., rad:rad + n] = img
+        out[..., :rad] = img[..., :1]
+        out[..., rad + n:] = img[..., -1:]
+    else:
+        out[..., rad:rad + n, :] = img
+        out[..., :rad, :] = img[..., :1, :]
+        out[..., rad + n:, :] = img[..., -1:, :]
+    return out
+
+
+def _taps(padded: np.ndarray, weights: list[float], axis: int) -> np.ndarray:
+    n = padded.shape[axis] - len(weights) + 1
+    window = (lambda i: padded[..., i:i + n]) if axis == -1 else (lambda i: padded[..., i:i + n, :])
+    acc = weights[0] * window(0)
+    term = np.empty_like(acc)
+    for i, wt in enumerate(weights[1:], start=1):
+        np.multiply(window(i), wt, out=term)
+        acc += term
+    return acc
 
 
 def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool = False,
@@ -364,7 +394,12 @@ def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool =
     if supersample > 1:
         V, k = img.shape[0], supersample
         img = img.reshape(V, size, k, size, k).mean(axis=(2, 4))
-    img = gaussian_blur(img, app.blur_sigma)
+    img = gaussian_blur(img, app.blur_sigma)  # a new array from here on: updated in place
     if app.noise_sigma > 0:
-        img = img + app.noise_sigma * rng.standard_normal(size=img.shape, dtype=np.float32)
-    return np.clip(np.round(img * 255), 0, 255).astype(np.uint8)
+        noise = rng.standard_normal(size=img.shape, dtype=np.float32)
+        noise *= app.noise_sigma
+        img += noise
+    img *= 255
+    np.round(img, out=img)
+    np.clip(img, 0, 255, out=img)
+    return img.astype(np.uint8)
