@@ -152,14 +152,18 @@ def _false(test) -> bool:
 
 def _near_sphere(o: np.ndarray, d: np.ndarray, prim) -> np.ndarray:
     """Rays that pass within the primitive's bounding sphere and not wholly behind it. ``o`` and
-    ``d`` are (N, 3) arrays, or one of them a (3,) vector shared by all rays."""
+    ``d`` are (N, 3) arrays, or one of them a (3,) vector shared by all rays; (N, 3) origins
+    broadcast from one vector (stride 0) are one camera's, whose |rel|^2 is one number."""
     rel = prim.center - o
     if rel.ndim == 1:            # one origin (a camera), many directions
         along, rel2 = d @ rel, rel @ rel
     elif d.ndim == 1:            # many origins, one direction (the light)
         along, rel2 = rel @ d, np.einsum("ij,ij->i", rel, rel)
     else:
-        along, rel2 = np.einsum("ij,ij->i", rel, d), np.einsum("ij,ij->i", rel, rel)
+        along = np.einsum("ij,ij->i", rel, d)
+        # einsum sums each row on its own: two equal rows give the bits of N equal rows
+        head = rel[:2] if len(o) > 1 and o.strides[0] == 0 else rel
+        rel2 = np.einsum("ij,ij->i", head, head)[:len(head) if head is rel else 1]
     return (rel2 - along ** 2 <= prim.radius ** 2 * 1.0001) & (along > -prim.radius)
 
 
@@ -174,26 +178,39 @@ def object_hit(o: np.ndarray, d: np.ndarray, prims: list[Primitive], any_hit: bo
     near = np.nonzero(_near_sphere(o, d, lay_bound(prims) if bound is None else bound))[0]
     if len(near) == 0:
         return best, normal
-    # float64 (N, 3) rows for the primitives; a shared origin stays one broadcast row (it is
-    # only subtracted from and indexed, which give the same values as from a copy)
-    o_n = (o[near] if o.ndim == 2 else np.broadcast_to(o, (len(near), 3))).astype(
-        np.float64, copy=False)
-    d_n = (d[near] if d.ndim == 2 else np.broadcast_to(d, (len(near), 3))).astype(np.float64)
+    # float64 (N, 3) rows for the primitives. A shared vector goes to them broadcast (stride 0),
+    # which they compute with once (``geometry._once``); the sphere tests take the directions
+    # as a copy (einsum is given the same layout as ever).
+    o_1 = o.astype(np.float64, copy=False) if o.ndim == 1 else None
+    d_1 = d.astype(np.float64, copy=False) if d.ndim == 1 else None
+    o_n = o[near].astype(np.float64, copy=False) if o_1 is None else \
+        np.broadcast_to(o_1, (len(near), 3))
+    d_n = d[near].astype(np.float64, copy=False) if d_1 is None else \
+        np.broadcast_to(d_1, (len(near), 3)).copy()
     sub_best = np.full(len(near), np.inf)
     sub_normal = np.zeros((len(near), 3)) if normals else None
+    pool = np.arange(len(near))  # the rays still to test (any_hit: those not yet blocked)
     for prim in prims:
-        close = _near_sphere(o_n, d_n, prim)
-        if any_hit:
-            close &= ~np.isfinite(sub_best)
-        idx = np.nonzero(close)[0]
+        if any_hit and len(pool) < len(near):
+            close = _near_sphere(o_n[pool] if o_1 is None else o_n[:len(pool)], d_n[pool],
+                                 prim)
+        else:
+            close = _near_sphere(o_n, d_n, prim)
+        idx = pool[close] if len(pool) < len(near) else np.nonzero(close)[0]
         if len(idx) == 0:
             continue
-        t, nrm = prim.hit(o_n[idx], d_n[idx], normals)
+        o_i = o_n[idx] if o_1 is None else np.broadcast_to(o_1, (len(idx), 3))
+        d_i = d_n[idx] if d_1 is None else np.broadcast_to(d_1, (len(idx), 3))
+        t, nrm = prim.hit(o_i, d_i, normals)
         closer = t < sub_best[idx]
         won = idx[closer]
         sub_best[won] = t[closer]
         if normals:
             sub_normal[won] = nrm[closer]
+        if any_hit:
+            pool = pool[~np.isfinite(sub_best[pool])]
+            if len(pool) == 0:
+                break
     best[near] = sub_best
     if normals:
         normal[near] = sub_normal
