@@ -104,7 +104,7 @@ def _env_hit(o, d, lay: Layout, want_floor: bool):
     best = np.where(top, t, np.inf)
     face = top.astype(np.int8)
     face -= 1
-    if not _false(dy > 0):
+    if not _away(dy, positive=True):
         t = (ye - oy) / dy                         # front face of the table
         z = oz + t * dz
         hit = t > 1e-7
@@ -122,13 +122,13 @@ def _env_hit(o, d, lay: Layout, want_floor: bool):
         np.copyto(face, 2, where=hit)
     if lay.y_wall is not None:
         yw, yb = lay.y_wall, lay.y_wall + WALL_THICKNESS
-        for k, value, facing in ((3, yw, dy > 0), (4, yb, dy < 0)):
-            if _false(facing):
+        for k, value, positive in ((3, yw, True), (4, yb, False)):
+            if _away(dy, positive):
                 continue
             t = (value - oy) / dy                  # front and back faces of the wall
             z = oz + t * dz
             hit = t > 1e-7
-            hit &= facing
+            hit &= dy > 0 if positive else dy < 0
             hit &= z >= 0
             hit &= z <= WALL_HEIGHT
             hit &= t < best
@@ -145,9 +145,12 @@ def _env_hit(o, d, lay: Layout, want_floor: bool):
     return best, face
 
 
-def _false(test) -> bool:
-    """Whether a test is one scalar False (a face turned away from one shared direction)."""
-    return np.ndim(test) == 0 and not test
+def _away(component, positive: bool) -> bool:
+    """Whether a direction component is one scalar (the light) that is not > 0 (``positive``)
+    or not < 0: a face that needs it so is met by no ray. Arrays (camera rays) are not tested."""
+    if np.ndim(component) != 0:
+        return False
+    return not (component > 0 if positive else component < 0)
 
 
 def _near_sphere(o: np.ndarray, d: np.ndarray, prim) -> np.ndarray:
@@ -297,6 +300,15 @@ def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
     return blocked
 
 
+def _by_face(values: np.ndarray) -> np.ndarray:
+    """A per-face table (OBJ_FACE + 1 values) indexed by ``face.view(np.uint8)``: entry 255,
+    a miss (face -1), holds the last value, as ``values[-1]`` gave."""
+    out = np.zeros(256, dtype=values.dtype)
+    out[:len(values)] = values
+    out[255] = values[-1]
+    return out
+
+
 def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = False) -> np.ndarray:
     """Brightness in [0, 1] of every pixel of one view (§3 Lambertian model, shadows).
 
@@ -306,11 +318,15 @@ def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = Fals
     ox, oy, oz = map(float, cam.centre)
     light = light_direction(app)
     t, face = env_hit((ox, oy, oz), (dx, dy, dz), lay)
-    near = np.nonzero(_near_bound_soa(ox, oy, oz, (dx, dy, dz), lay.bound))[0]
-    ndotl = np.maximum(0.0, FACE_NORMAL @ light).astype(np.float32)[face]
+    # the sphere test runs in float64 (the bound's centre is): cast the directions once
+    d64 = tuple(c.astype(np.float64) for c in (dx, dy, dz))
+    near = np.nonzero(_near_bound_soa(ox, oy, oz, d64, lay.bound))[0]
+    face_index = face.view(np.uint8)  # faces 0 .. OBJ_FACE; a miss (-1) reads as 255
+    ndotl = np.take(_by_face(np.maximum(0.0, FACE_NORMAL @ light).astype(np.float32)),
+                    face_index)
     if len(near):
         d_near = np.empty((len(near), 3))
-        d_near[:, 0], d_near[:, 1], d_near[:, 2] = dx[near], dy[near], dz[near]
+        d_near[:, 0], d_near[:, 1], d_near[:, 2] = d64[0][near], d64[1][near], d64[2][near]
         t_obj, n_obj = object_hit(cam.centre, d_near, lay.object_prims, bound=lay.bound)
         closer = t_obj < t[near]
         obj = near[closer]
@@ -324,11 +340,11 @@ def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = Fals
     if app.shadows:
         lit = np.nonzero(ndotl > 0)[0]
         ndotl[lit[in_shadow(px[lit], py[lit], pz[lit], light, lay)]] = 0.0
-    albedo = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
-                       app.albedo_floor], dtype=np.float32)[FACE_ROLE][face]
+    albedo = np.take(_by_face(np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
+                                        app.albedo_floor], dtype=np.float32)[FACE_ROLE]),
+                     face_index)
     if app.texture > 0:
-        # the environment's faces are 0 .. OBJ_FACE - 1 (a miss, -1, reads as 255)
-        env = np.nonzero(hit if object_texture else face.view(np.uint8) < OBJ_FACE)[0]
+        env = np.nonzero(hit if object_texture else face_index < OBJ_FACE)[0]
         albedo[env] *= _texture(px[env], py[env] + pz[env], app)
     out = ndotl
     out *= 1 - app.ambient
