@@ -344,8 +344,10 @@ def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = Fals
                                         app.albedo_floor], dtype=np.float32)[FACE_ROLE]),
                      face_index)
     if app.texture > 0:
-        env = np.nonzero(hit if object_texture else face_index < OBJ_FACE)[0]
-        albedo[env] *= _texture(px[env], py[env] + pz[env], app)
+        # computed for every pixel and applied where textured: each pixel's value is the same
+        # (elementwise, numpy's float32 sin included), without gathering the textured ones
+        env = hit if object_texture else face_index < OBJ_FACE
+        np.multiply(albedo, _texture(px, py + pz, app), out=albedo, where=env)
     out = ndotl
     out *= 1 - app.ambient
     out += app.ambient
