@@ -175,49 +175,109 @@ def object_hit(o: np.ndarray, d: np.ndarray, prims: list[Primitive], any_hit: bo
     """Nearest object hit of rays: distance (N,) and normal (N, 3). ``o`` and ``d`` are (N, 3)
     arrays, or one of them a (3,) vector shared by all rays. ``bound`` is ``lay_bound(prims)``
     where the caller has it; ``normals`` False gives None for the normals (not computed)."""
-    n = len(d) if d.ndim == 2 else len(o)
-    best = np.full(n, np.inf)
-    normal = np.zeros((n, 3)) if normals else None
-    near = np.nonzero(_near_sphere(o, d, lay_bound(prims) if bound is None else bound))[0]
-    if len(near) == 0:
-        return best, normal
-    # float64 (N, 3) rows for the primitives. A shared vector goes to them broadcast (stride 0),
-    # which they compute with once (``geometry._once``); the sphere tests take the directions
-    # as a copy (einsum is given the same layout as ever).
-    o_1 = o.astype(np.float64, copy=False) if o.ndim == 1 else None
-    d_1 = d.astype(np.float64, copy=False) if d.ndim == 1 else None
-    o_n = o[near].astype(np.float64, copy=False) if o_1 is None else \
-        np.broadcast_to(o_1, (len(near), 3))
-    d_n = d[near].astype(np.float64, copy=False) if d_1 is None else \
-        np.broadcast_to(d_1, (len(near), 3)).copy()
-    sub_best = np.full(len(near), np.inf)
-    sub_normal = np.zeros((len(near), 3)) if normals else None
-    pool = np.arange(len(near))  # the rays still to test (any_hit: those not yet blocked)
+    return object_hits([(o, d)], prims, any_hit, bound, normals)[0]
+
+
+def object_hits(bundles: list[tuple[np.ndarray, np.ndarray]], prims: list[Primitive],
+                any_hit: bool = False, bound: _Bound | None = None, normals: bool = True):
+    """``object_hit`` of several ray bundles (o, d) at once (a scene's views), to the bit: each
+    bundle meets the object's sphere on its own, as ``object_hit`` does, and the primitives then
+    take the rays of all bundles together, except that a bundle with one ray alone for a
+    primitive is given to it alone (a one-row product goes another way than a row of many; every
+    other step computes each ray on its own). Returns [(t, normal)] per bundle."""
+    bound = lay_bound(prims) if bound is None else bound
+    sizes, nears = [], []
+    for o, d in bundles:
+        sizes.append(len(d) if d.ndim == 2 else len(o))
+        nears.append(np.nonzero(_near_sphere(o, d, bound))[0])
+    counts = [len(near) for near in nears]
+    total = sum(counts)
+    sub_best = np.full(total, np.inf)
+    sub_normal = np.zeros((total, 3)) if normals else None
+    if total:
+        o_1, d_1, o_n, d_n = _bundle_rows(bundles, nears)
+        group = np.repeat(np.arange(len(bundles)), counts) if len(bundles) > 1 else None
+        _prims_hit(o_1, d_1, o_n, d_n, group, prims, any_hit, sub_best, sub_normal)
+    out, start = [], 0
+    for n, near in zip(sizes, nears):
+        best = np.full(n, np.inf)
+        normal = np.zeros((n, 3)) if normals else None
+        if len(near):
+            best[near] = sub_best[start:start + len(near)]
+            if normals:
+                normal[near] = sub_normal[start:start + len(near)]
+        out.append((best, normal))
+        start += len(near)
+    return out
+
+
+def _bundle_rows(bundles, nears):
+    """The near rays of all bundles as float64 (M, 3) origins and directions for the primitives.
+    A vector that every ray shares (one bundle's camera centre, or one light for all) comes back
+    alone as well (o_1 / d_1), for the primitives to compute with once (``geometry._once``); the
+    directions are always rows (for the sphere tests' einsum, in the layout it always had)."""
+    live = [(o, d, near) for (o, d), near in zip(bundles, nears) if len(near)]
+    o_1 = d_1 = None
+    if len(live) == 1 and live[0][0].ndim == 1:
+        o_1 = live[0][0].astype(np.float64, copy=False)
+    if all(d.ndim == 1 for _, d, _ in live) and all(
+            np.array_equal(d, live[0][1]) for _, d, _ in live):
+        d_1 = live[0][1].astype(np.float64, copy=False)
+
+    def rows(x, near):
+        if x.ndim == 2:
+            return x[near].astype(np.float64, copy=False)
+        return np.broadcast_to(x.astype(np.float64, copy=False), (len(near), 3))
+
+    if o_1 is not None:
+        o_n = np.broadcast_to(o_1, (len(live[0][2]), 3))
+    else:
+        o_n = np.concatenate([rows(o, near) for o, _, near in live])
+    d_n = np.concatenate([rows(d, near) for _, d, near in live])
+    return o_1, d_1, o_n, d_n
+
+
+def _prims_hit(o_1, d_1, o_n, d_n, group, prims, any_hit, sub_best, sub_normal) -> None:
+    """The primitives' nearest hits of rays (o_n, d_n), into ``sub_best`` and ``sub_normal``
+    (None: no normals); ``group`` gives each ray's bundle (None: one bundle)."""
+    normals = sub_normal is not None
+    m = len(d_n)
+    pool = np.arange(m)  # the rays still to test (any_hit: those not yet blocked)
     for prim in prims:
-        if any_hit and len(pool) < len(near):
+        if any_hit and len(pool) < m:
             close = _near_sphere(o_n[pool] if o_1 is None else o_n[:len(pool)], d_n[pool],
                                  prim)
         else:
             close = _near_sphere(o_n, d_n, prim)
-        idx = pool[close] if len(pool) < len(near) else np.nonzero(close)[0]
-        if len(idx) == 0:
-            continue
-        o_i = o_n[idx] if o_1 is None else np.broadcast_to(o_1, (len(idx), 3))
-        d_i = d_n[idx] if d_1 is None else np.broadcast_to(d_1, (len(idx), 3))
-        t, nrm = prim.hit(o_i, d_i, normals)
-        closer = t < sub_best[idx]
-        won = idx[closer]
-        sub_best[won] = t[closer]
-        if normals:
-            sub_normal[won] = nrm[closer]
+        idx = pool[close] if len(pool) < m else np.nonzero(close)[0]
+        for sel in _by_row_count(idx, group):
+            o_i = o_n[sel] if o_1 is None else np.broadcast_to(o_1, (len(sel), 3))
+            d_i = d_n[sel] if d_1 is None else np.broadcast_to(d_1, (len(sel), 3))
+            t, nrm = prim.hit(o_i, d_i, normals)
+            closer = t < sub_best[sel]
+            won = sel[closer]
+            sub_best[won] = t[closer]
+            if normals:
+                sub_normal[won] = nrm[closer]
         if any_hit:
             pool = pool[~np.isfinite(sub_best[pool])]
             if len(pool) == 0:
                 break
-    best[near] = sub_best
-    if normals:
-        normal[near] = sub_normal
-    return best, normal
+
+
+def _by_row_count(idx: np.ndarray, group: np.ndarray | None) -> list[np.ndarray]:
+    """``idx`` as the index sets to hit at once: all of them, but where ``group`` is given, a
+    bundle with a single ray in ``idx`` has it in a set of its own."""
+    if len(idx) == 0:
+        return []
+    if group is None:
+        return [idx]
+    g = group[idx]
+    lone = np.bincount(g)[g] == 1
+    if not lone.any():
+        return [idx]
+    sets = [idx[~lone]] if not lone.all() else []
+    return sets + [idx[i:i + 1] for i in np.nonzero(lone)[0]]
 
 
 @lru_cache(maxsize=64)
@@ -283,7 +343,17 @@ def _near_bound_soa(px, py, pz, direction, bound: "_Bound") -> np.ndarray:
 def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
     """True where the ray from surface points (px, py, pz) towards the light meets the object,
     the wall or the table (the floor is below everything and casts nothing)."""
+    return in_shadow_sets([(px, py, pz)], light, lay)[0]
+
+
+def in_shadow_sets(points: list[tuple], light: np.ndarray, lay: Layout) -> list[np.ndarray]:
+    """``in_shadow`` of several sets of surface points (a scene's views) at once, to the bit:
+    the plane and sphere tests are elementwise, and the object's is ``object_hits`` with one
+    bundle per set."""
     L = tuple(map(float, light))
+    sizes = [len(p[0]) for p in points]
+    px, py, pz = (np.concatenate([p[k] for p in points]) if len(points) > 1 else points[0][k]
+                  for k in range(3))
     # Step off the surface towards the light, so a surface does not shadow itself.
     px, py, pz = px + SHADOW_BIAS * L[0], py + SHADOW_BIAS * L[1], pz + SHADOW_BIAS * L[2]
     t, _ = env_hit((px, py, pz), L, lay, want_floor=False)
@@ -291,13 +361,24 @@ def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
     free = _near_bound_soa(px, py, pz, L, lay.bound)
     free &= ~blocked
     cand = np.nonzero(free)[0]
-    if len(cand):
-        origins = np.empty((len(cand), 3))
-        origins[:, 0], origins[:, 1], origins[:, 2] = px[cand], py[cand], pz[cand]
-        t_obj, _ = object_hit(origins, light, lay.object_prims, any_hit=True, bound=lay.bound,
-                              normals=False)
-        blocked[cand[np.isfinite(t_obj)]] = True
-    return blocked
+    ends = np.cumsum(sizes)
+    starts = ends - sizes
+    split = np.searchsorted(cand, np.concatenate([starts, ends[-1:]]))
+    sets = [cand[a:b] for a, b in zip(split[:-1], split[1:])]
+    bundles = []
+    for c in sets:
+        if len(c):
+            origins = np.empty((len(c), 3))
+            origins[:, 0], origins[:, 1], origins[:, 2] = px[c], py[c], pz[c]
+            bundles.append((origins, light))
+    if bundles:
+        hits = iter(object_hits(bundles, lay.object_prims, any_hit=True, bound=lay.bound,
+                                normals=False))
+        for c in sets:
+            if len(c):
+                t_obj, _ = next(hits)
+                blocked[c[np.isfinite(t_obj)]] = True
+    return [blocked[a:b] for a, b in zip(starts, ends)]
 
 
 def _by_face(values: np.ndarray) -> np.ndarray:
@@ -314,46 +395,83 @@ def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = Fals
 
     The faint texture lies on the table, the wall and the floor; ``object_texture`` lays it on
     the object too (a renderer variant: §3 does not say which surfaces may be textured)."""
-    dx, dy, dz = cam.rays_soa()  # float32 for the planes; objects are hit in float64
-    ox, oy, oz = map(float, cam.centre)
-    light = light_direction(app)
-    t, face = env_hit((ox, oy, oz), (dx, dy, dz), lay)
-    # the sphere test runs in float64 (the bound's centre is): cast the directions once
-    d64 = tuple(c.astype(np.float64) for c in (dx, dy, dz))
-    near = np.nonzero(_near_bound_soa(ox, oy, oz, d64, lay.bound))[0]
-    face_index = face.view(np.uint8)  # faces 0 .. OBJ_FACE; a miss (-1) reads as 255
-    ndotl = np.take(_by_face(np.maximum(0.0, FACE_NORMAL @ light).astype(np.float32)),
-                    face_index)
-    if len(near):
-        d_near = np.empty((len(near), 3))
-        d_near[:, 0], d_near[:, 1], d_near[:, 2] = d64[0][near], d64[1][near], d64[2][near]
-        t_obj, n_obj = object_hit(cam.centre, d_near, lay.object_prims, bound=lay.bound)
-        closer = t_obj < t[near]
+    return shade_views([cam], lay, app, object_texture)[0]
+
+
+class _View:
+    """One camera's rays and what they meet: the planes first, then the object."""
+
+    def __init__(self, cam: Camera, lay: Layout, light: np.ndarray) -> None:
+        self.cam = cam
+        self.d = cam.rays_soa()  # float32 for the planes; objects are hit in float64
+        self.o = tuple(map(float, cam.centre))
+        self.t, self.face = env_hit(self.o, self.d, lay)
+        # the sphere test runs in float64 (the bound's centre is): cast the directions once
+        d64 = tuple(c.astype(np.float64) for c in self.d)
+        self.near = np.nonzero(_near_bound_soa(*self.o, d64, lay.bound))[0]
+        self.face_index = self.face.view(np.uint8)  # faces 0 .. OBJ_FACE; a miss (-1): 255
+        self.ndotl = np.take(_by_face(np.maximum(0.0, FACE_NORMAL @ light).astype(np.float32)),
+                             self.face_index)
+        self.d_near = np.empty((len(self.near), 3))
+        for k in range(3):
+            self.d_near[:, k] = d64[k][self.near]
+
+    def take_object(self, t_obj: np.ndarray, n_obj: np.ndarray, light: np.ndarray) -> None:
+        """The object's hits of the near rays, where nearer than the planes."""
+        near = self.near
+        closer = t_obj < self.t[near]
         obj = near[closer]
-        t[obj], face[obj] = t_obj[closer], OBJ_FACE
-        ndotl[obj] = np.maximum(0.0, n_obj[closer] @ light)
-    hit = face >= 0
-    miss = ~hit
-    t = t.astype(np.float32, copy=False)
-    np.copyto(t, 0.0, where=miss)
-    px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+        self.t[obj], self.face[obj] = t_obj[closer], OBJ_FACE
+        self.ndotl[obj] = np.maximum(0.0, n_obj[closer] @ light)
+
+    def points(self) -> None:
+        """The surface points the rays meet (the camera's centre where they meet nothing)."""
+        self.hit = self.face >= 0
+        self.miss = ~self.hit
+        t = self.t.astype(np.float32, copy=False)
+        np.copyto(t, 0.0, where=self.miss)
+        (ox, oy, oz), (dx, dy, dz) = self.o, self.d
+        self.p = (ox + t * dx, oy + t * dy, oz + t * dz)
+
+    def brightness(self, app: Appearance, object_texture: bool) -> np.ndarray:
+        px, py, pz = self.p
+        albedo = np.take(_by_face(np.array([app.albedo_object, app.albedo_table,
+                                            app.albedo_wall, app.albedo_floor],
+                                           dtype=np.float32)[FACE_ROLE]), self.face_index)
+        if app.texture > 0:
+            # computed for every pixel and applied where textured: each pixel's value is the
+            # same (elementwise, numpy's float32 sin included), without gathering them
+            env = self.hit if object_texture else self.face_index < OBJ_FACE
+            np.multiply(albedo, _texture(px, py + pz, app), out=albedo, where=env)
+        out = self.ndotl
+        out *= 1 - app.ambient
+        out += app.ambient
+        out *= albedo
+        np.copyto(out, app.albedo_background, where=self.miss)
+        return out.reshape(self.cam.size, self.cam.size)
+
+
+def shade_views(cams: list[Camera], lay: Layout, app: Appearance,
+                object_texture: bool = False) -> list[np.ndarray]:
+    """``shade`` of several views of one scene, the same bits view by view: the object's hits
+    and the shadows of all views are cast together (``object_hits``, ``in_shadow_sets``)."""
+    light = light_direction(app)
+    views = [_View(cam, lay, light) for cam in cams]
+    with_near = [v for v in views if len(v.near)]
+    if with_near:
+        hits = object_hits([(v.cam.centre, v.d_near) for v in with_near], lay.object_prims,
+                           bound=lay.bound)
+        for v, (t_obj, n_obj) in zip(with_near, hits):
+            v.take_object(t_obj, n_obj, light)
+    for v in views:
+        v.points()
     if app.shadows:
-        lit = np.nonzero(ndotl > 0)[0]
-        ndotl[lit[in_shadow(px[lit], py[lit], pz[lit], light, lay)]] = 0.0
-    albedo = np.take(_by_face(np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
-                                        app.albedo_floor], dtype=np.float32)[FACE_ROLE]),
-                     face_index)
-    if app.texture > 0:
-        # computed for every pixel and applied where textured: each pixel's value is the same
-        # (elementwise, numpy's float32 sin included), without gathering the textured ones
-        env = hit if object_texture else face_index < OBJ_FACE
-        np.multiply(albedo, _texture(px, py + pz, app), out=albedo, where=env)
-    out = ndotl
-    out *= 1 - app.ambient
-    out += app.ambient
-    out *= albedo
-    np.copyto(out, app.albedo_background, where=miss)
-    return out.reshape(cam.size, cam.size)
+        lits = [np.nonzero(v.ndotl > 0)[0] for v in views]
+        shadowed = in_shadow_sets([tuple(c[lit] for c in v.p) for v, lit in zip(views, lits)],
+                                  light, lay)
+        for v, lit, blocked in zip(views, lits, shadowed):
+            v.ndotl[lit[blocked]] = 0.0
+    return [v.brightness(app, object_texture) for v in views]
 
 
 def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
@@ -425,7 +543,7 @@ def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool =
         cameras = ring(n_views, size * supersample, rng if jitter else None)
     lay = layout(scene, facets)
     app = scene.appearance
-    img = np.stack([shade(cam, lay, app, object_texture) for cam in cameras])
+    img = np.stack(shade_views(cameras, lay, app, object_texture))
     if supersample > 1:
         V, k = img.shape[0], supersample
         img = img.reshape(V, size, k, size, k).mean(axis=(2, 4))
