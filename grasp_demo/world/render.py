@@ -347,38 +347,31 @@ def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
 
 
 def in_shadow_sets(points: list[tuple], light: np.ndarray, lay: Layout) -> list[np.ndarray]:
-    """``in_shadow`` of several sets of surface points (a scene's views) at once, to the bit:
-    the plane and sphere tests are elementwise, and the object's is ``object_hits`` with one
-    bundle per set."""
+    """``in_shadow`` of several sets of surface points (a scene's views), to the bit: the plane
+    and sphere tests run set by set (arrays that stay in cache), the object's for all sets at
+    once (``object_hits``, one bundle per set)."""
     L = tuple(map(float, light))
-    sizes = [len(p[0]) for p in points]
-    px, py, pz = (np.concatenate([p[k] for p in points]) if len(points) > 1 else points[0][k]
-                  for k in range(3))
-    # Step off the surface towards the light, so a surface does not shadow itself.
-    px, py, pz = px + SHADOW_BIAS * L[0], py + SHADOW_BIAS * L[1], pz + SHADOW_BIAS * L[2]
-    t, _ = env_hit((px, py, pz), L, lay, want_floor=False)
-    blocked = np.isfinite(t)
-    free = _near_bound_soa(px, py, pz, L, lay.bound)
-    free &= ~blocked
-    cand = np.nonzero(free)[0]
-    ends = np.cumsum(sizes)
-    starts = ends - sizes
-    split = np.searchsorted(cand, np.concatenate([starts, ends[-1:]]))
-    sets = [cand[a:b] for a, b in zip(split[:-1], split[1:])]
-    bundles = []
-    for c in sets:
-        if len(c):
-            origins = np.empty((len(c), 3))
-            origins[:, 0], origins[:, 1], origins[:, 2] = px[c], py[c], pz[c]
+    out, cands, bundles = [], [], []
+    for px, py, pz in points:
+        # Step off the surface towards the light, so a surface does not shadow itself.
+        px, py, pz = px + SHADOW_BIAS * L[0], py + SHADOW_BIAS * L[1], pz + SHADOW_BIAS * L[2]
+        t, _ = env_hit((px, py, pz), L, lay, want_floor=False)
+        blocked = np.isfinite(t)
+        free = _near_bound_soa(px, py, pz, L, lay.bound)
+        free &= ~blocked
+        cand = np.nonzero(free)[0]
+        if len(cand):
+            origins = np.empty((len(cand), 3))
+            origins[:, 0], origins[:, 1], origins[:, 2] = px[cand], py[cand], pz[cand]
             bundles.append((origins, light))
+            cands.append((blocked, cand))
+        out.append(blocked)
     if bundles:
-        hits = iter(object_hits(bundles, lay.object_prims, any_hit=True, bound=lay.bound,
-                                normals=False))
-        for c in sets:
-            if len(c):
-                t_obj, _ = next(hits)
-                blocked[c[np.isfinite(t_obj)]] = True
-    return [blocked[a:b] for a, b in zip(starts, ends)]
+        hits = object_hits(bundles, lay.object_prims, any_hit=True, bound=lay.bound,
+                           normals=False)
+        for (blocked, cand), (t_obj, _) in zip(cands, hits):
+            blocked[cand[np.isfinite(t_obj)]] = True
+    return out
 
 
 def _by_face(values: np.ndarray) -> np.ndarray:
