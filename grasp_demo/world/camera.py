@@ -40,7 +40,13 @@ class Camera:
         """The same directions as three contiguous float32 arrays (x, y, z components)."""
         a, u, v = _pixel_grid(self.size, self.vfov_deg)
         f, r, dn = self.forward, self.right, -self.up
-        return tuple(float(f[k]) * a + float(r[k]) * u + float(dn[k]) * v for k in range(3))
+        out, term = [], np.empty_like(a)
+        for k in range(3):  # f a + r u + dn v, summed left to right, in place
+            comp = float(f[k]) * a
+            comp += np.multiply(u, float(r[k]), out=term)
+            comp += np.multiply(v, float(dn[k]), out=term)
+            out.append(comp)
+        return tuple(out)
 
     def project(self, pts: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) as (column, row) of world points (N, 3), continuous, with
