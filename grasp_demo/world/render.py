@@ -164,9 +164,12 @@ def _near_sphere(o: np.ndarray, d: np.ndarray, prim) -> np.ndarray:
         along, rel2 = rel @ d, np.einsum("ij,ij->i", rel, rel)
     else:
         along = np.einsum("ij,ij->i", rel, d)
-        # einsum sums each row on its own: two equal rows give the bits of N equal rows
-        head = rel[:2] if len(o) > 1 and o.strides[0] == 0 else rel
-        rel2 = np.einsum("ij,ij->i", head, head)[:len(head) if head is rel else 1]
+        if len(o) > 1 and o.strides[0] == 0:
+            # one camera's rays: einsum sums each row on its own, so two equal rows give the
+            # bits of N, and |rel|^2 is one number
+            rel2 = np.einsum("ij,ij->i", rel[:2], rel[:2])[:1]
+        else:
+            rel2 = np.einsum("ij,ij->i", rel, rel)
     return (rel2 - along ** 2 <= prim.radius ** 2 * 1.0001) & (along > -prim.radius)
 
 
@@ -250,7 +253,7 @@ def _prims_hit(o_1, d_1, o_n, d_n, group, prims, any_hit, sub_best, sub_normal) 
         else:
             close = _near_sphere(o_n, d_n, prim)
         idx = pool[close] if len(pool) < m else np.nonzero(close)[0]
-        for sel in _by_row_count(idx, group):
+        for sel in _chunks(_by_row_count(idx, group)):
             o_i = o_n[sel] if o_1 is None else np.broadcast_to(o_1, (len(sel), 3))
             d_i = d_n[sel] if d_1 is None else np.broadcast_to(d_1, (len(sel), 3))
             t, nrm = prim.hit(o_i, d_i, normals)
@@ -263,6 +266,24 @@ def _prims_hit(o_1, d_1, o_n, d_n, group, prims, any_hit, sub_best, sub_normal) 
             pool = pool[~np.isfinite(sub_best[pool])]
             if len(pool) == 0:
                 break
+
+
+CHUNK = 4096  # rays a primitive takes at once: larger temporaries fall out of the cache
+
+
+def _chunks(sets: list[np.ndarray]) -> list[np.ndarray]:
+    """The index sets cut into pieces of about CHUNK rays, none of them a single ray where the
+    set had more (each ray of a product of two or more rows gets the same bits)."""
+    out = []
+    for sel in sets:
+        if len(sel) <= CHUNK + 1:
+            out.append(sel)
+            continue
+        cuts = list(range(CHUNK, len(sel), CHUNK))
+        if len(sel) - cuts[-1] == 1:
+            cuts.pop()  # the last ray joins the piece before it
+        out.extend(np.split(sel, cuts))
+    return out
 
 
 def _by_row_count(idx: np.ndarray, group: np.ndarray | None) -> list[np.ndarray]:
