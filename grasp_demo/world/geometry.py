@@ -34,8 +34,10 @@ class Primitive(ABC):
     radius: float
 
     @abstractmethod
-    def hit(self, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest positive distance (N,) (inf for a miss) and unit normal (N, 3) of rays."""
+    def hit(self, o: np.ndarray, d: np.ndarray, normals: bool = True
+            ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Nearest positive distance (N,) (inf for a miss) and unit normal (N, 3) of rays;
+        ``normals`` False skips the normals (None), for shadow rays, which need only t."""
 
     @abstractmethod
     def moved(self, rot: np.ndarray, shift: np.ndarray) -> "Primitive":
@@ -95,9 +97,12 @@ class Polytope(Primitive):
     def points(self) -> np.ndarray:
         return self.verts
 
-    def hit(self, o, d):
-        denom = d @ self.normals.T                        # (N, K)
-        num = self.offsets[None, :] - o @ self.normals.T  # (N, K): > 0 inside that half-space
+    def hit(self, o, d, normals=True):
+        o, d = _one_shared(o, d)
+        denom = _once(d, lambda v: v @ self.normals.T)                       # (N, K)
+        num = self.offsets[None, :] - _once(o, lambda v: v @ self.normals.T)  # > 0: inside
+        if len(denom) == 1 < len(o):
+            return self._hit_one_direction(num, denom[0], normals)
         with np.errstate(divide="ignore", invalid="ignore"):
             t = num / denom
         entering = denom < 0
@@ -105,11 +110,60 @@ class Polytope(Primitive):
         t_out = np.where(denom > 0, t, np.inf)
         # A ray parallel to a face and outside it misses.
         outside_parallel = ((denom == 0) & (num < 0)).any(axis=1)
-        k_in = t_in.argmax(axis=1)
-        t_enter = t_in[np.arange(len(o)), k_in]
+        if normals:
+            k_in = t_in.argmax(axis=1)
+            t_enter = t_in[np.arange(len(t_in)), k_in]
+        else:
+            t_enter = t_in.max(axis=1)  # the same value as at the argmax
         t_exit = t_out.min(axis=1)
         ok = (t_enter <= t_exit) & (t_enter > EPS) & ~outside_parallel
-        return np.where(ok, t_enter, np.inf), self.normals[k_in]
+        return np.where(ok, t_enter, np.inf), self.normals[k_in] if normals else None
+
+    def _hit_one_direction(self, num, denom, normals):
+        """``hit`` for rays that share one direction: each face is entered, left or parallel
+        for all of them, so each test runs on its own faces' columns only (the same values)."""
+        n = len(num)
+        k_in, k_out = np.nonzero(denom < 0)[0], np.nonzero(denom > 0)[0]
+        outside_parallel = (num[:, denom == 0] < 0).any(axis=1)
+        t_enter, t_exit = np.full(n, -np.inf), np.full(n, np.inf)
+        face = np.zeros(n, dtype=np.intp)  # argmax of an all -inf row
+        if len(k_in):
+            t_in = num[:, k_in] / denom[k_in]
+            if normals:
+                j = t_in.argmax(axis=1)
+                t_enter, face = t_in[np.arange(n), j], k_in[j]
+            else:
+                t_enter = t_in.max(axis=1)
+        if len(k_out):
+            t_exit = (num[:, k_out] / denom[k_out]).min(axis=1)
+        ok = (t_enter <= t_exit) & (t_enter > EPS) & ~outside_parallel
+        return np.where(ok, t_enter, np.inf), self.normals[face] if normals else None
+
+
+def _one_shared(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rays' (N, 3) origins and directions, with at most one of them marked as shared (a
+    stride-0 broadcast of one vector, which ``_once`` computes with once): if both are, the
+    directions are copied (a product of rays that are all the same is then one of N rows)."""
+    if _shared(o) and _shared(d):
+        d = np.ascontiguousarray(d)
+    return o, d
+
+
+def _shared(x: np.ndarray) -> bool:
+    """Whether (N, 3) ``x`` is one vector broadcast to N >= 2 rows (stride 0)."""
+    return x.ndim == 2 and len(x) > 1 and x.strides[0] == 0
+
+
+def _once(x: np.ndarray, f):
+    """``f(x)`` for rays' (N, 3) origins or directions ``x`` (f made of matrix products with
+    (3, K) matrices and elementwise operations). Where ``x`` is one vector broadcast to all rows
+    (``_shared``), f runs on a copy of its first two rows and the first row of the result comes
+    back, (1, ...), broadcasting like the full result, to the bit: a BLAS product of two or more
+    rows computes each row on its own, the same for every such row (one row alone goes another
+    way, which is why two are kept). Else f runs on ``x`` (made contiguous, as a copy would)."""
+    if _shared(x):
+        return f(np.ascontiguousarray(x[:2]))[:1]
+    return f(np.ascontiguousarray(x))
 
 
 @dataclass
@@ -134,9 +188,10 @@ class Ellipsoid(Primitive):
         local = np.concatenate([ring, poles]) * self.radii
         return local @ self.rot.T + self.c
 
-    def hit(self, o, d):
-        ol = ((o - self.c) @ self.rot) / self.radii
-        dl = (d @ self.rot) / self.radii
+    def hit(self, o, d, normals=True):
+        o, d = _one_shared(o, d)
+        ol = _once(o, lambda v: ((v - self.c) @ self.rot) / self.radii)
+        dl = _once(d, lambda v: (v @ self.rot) / self.radii)
         a = (dl * dl).sum(1)
         b = 2 * (ol * dl).sum(1)
         c = (ol * ol).sum(1) - 1
@@ -145,6 +200,8 @@ class Ellipsoid(Primitive):
         t0, t1 = (-b - sq) / (2 * a), (-b + sq) / (2 * a)
         t = np.where(t0 > EPS, t0, np.where(t1 > EPS, t1, np.inf))
         t = np.where(disc >= 0, t, np.inf)
+        if not normals:
+            return t, None
         p = ol + np.where(np.isfinite(t), t, 0)[:, None] * dl
         n = (p / self.radii) @ self.rot.T
         n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
@@ -177,8 +234,9 @@ class Frustum(Primitive):
                 for r, z in ((self.r0, -self.hz), (self.r1, self.hz))]
         return np.concatenate(rims) @ self.rot.T + self.c
 
-    def hit(self, o, d):
-        ol, dl = (o - self.c) @ self.rot, d @ self.rot
+    def hit(self, o, d, normals=True):
+        o, d = _one_shared(o, d)
+        ol, dl = _once(o, lambda v: (v - self.c) @ self.rot), _once(d, lambda v: v @ self.rot)
         rm, k = (self.r0 + self.r1) / 2, (self.r1 - self.r0) / (2 * self.hz)
         q = rm + k * ol[:, 2]
         a = dl[:, 0] ** 2 + dl[:, 1] ** 2 - (k * dl[:, 2]) ** 2
@@ -200,6 +258,8 @@ class Frustum(Primitive):
             ok = (tc > EPS) & (px * px + py * py <= rc * rc) & (tc < best)
             best = np.where(ok, tc, best)
             side &= ~ok
+        if not normals:
+            return best, None
         p = ol + np.where(np.isfinite(best), best, 0)[:, None] * dl
         rho = np.hypot(p[:, 0], p[:, 1]) + 1e-12
         n_side = np.stack([p[:, 0] / rho, p[:, 1] / rho, np.full(len(o), -k)], 1)
