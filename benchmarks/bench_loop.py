@@ -179,7 +179,9 @@ def main(argv: list[str] | None = None) -> int:
                 "iid (seed 10001)": _scenes(args.n_iid, 10001, iid, size)}
         res = score(args.weights, child, sets)
     shift_r, iid_r = res["shift (held out)"], res["iid (seed 10001)"]
-    gain, loss = shift_r["new"] - shift_r["old"], iid_r["old"] - iid_r["new"]
+    # rounded: the rates are counts over n, and 0.971 - 0.966 is not 0.005 in floats
+    gain = round(shift_r["new"] - shift_r["old"], 9)
+    loss = round(iid_r["old"] - iid_r["new"], 9)
     ratio = statistics.median(during) / statistics.median(idle)
     checks = {"gain": gain >= TARGETS["gain"],
               "loss": loss <= TARGETS["loss"] and not (iid_r["only_old"] > iid_r["only_new"]
