@@ -74,7 +74,7 @@ def test_the_regression_set_is_generated_once_then_read_back(tmp_path, monkeypat
 
     r = RegressionRecipe(("box", "sphere"), n=6, n_views=2)
     fresh = r.scenes(32)
-    (tmp_path / f".{r.key}.partial-dead").mkdir()  # what a terminated job leaves
+    (tmp_path / f".{r.key}_px32.partial-dead").mkdir()  # what a terminated job leaves
     first = r.scenes(32, cache=tmp_path)
     assert not list(tmp_path.glob(".*partial*"))
 
@@ -84,6 +84,8 @@ def test_the_regression_set_is_generated_once_then_read_back(tmp_path, monkeypat
     again = r.scenes(32, cache=tmp_path)
     for s in (first, again):
         assert torch.equal(s.views, fresh.views) and s.valids == fresh.valids
-    (tmp_path / r.key / "manifest.jsonl").write_text("{not json\n")  # damaged: made again
+    (tmp_path / f"{r.key}_px32" / "manifest.jsonl").write_text("{not json\n")  # damaged
     monkeypatch.undo()
     assert torch.equal(r.scenes(32, cache=tmp_path).views, fresh.views)
+    # another model's image size gets its own folder, drawn at that size
+    assert torch.equal(r.scenes(24, cache=tmp_path).views, r.scenes(24).views)

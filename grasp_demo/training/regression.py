@@ -51,7 +51,7 @@ class RegressionRecipe:
 
     def scenes(self, size: int, workers: int = 1, cache: Path | None = None) -> SceneSet:
         """The set's scenes; with ``cache``, written there as a dataset folder the first time
-        (``<cache>/<key>``) and read back afterwards, a few seconds instead of generating
+        (``<cache>/<key>_px<size>``) and read back afterwards, a few seconds instead of generating
         them again (a damaged folder is made again)."""
         from ..data.dataset_io import DatasetError
         from ..data.generate import generate_dataset
@@ -62,7 +62,7 @@ class RegressionRecipe:
             return generated_scene_set(self.n, self.seed, size=size, n_views=self.n_views,
                                        families=self.families, jitter=True, margins=True,
                                        balanced=True, workers=workers, progress=False)
-        folder = Path(cache) / self.key
+        folder = Path(cache) / f"{self.key}_px{size}"  # drawn at this size, not resized
         if folder.is_dir():
             try:
                 scenes = load_scene_set(folder, size)
