@@ -14,6 +14,7 @@ import os
 import re
 import shutil
 import time
+from contextlib import contextmanager
 
 import pytest
 from app_support import EXAMPLE_VIEWS, REPO, launch, make_checkpoint
@@ -26,6 +27,19 @@ pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
                                 reason="Debian's chromium is not installed (.ci/run installs it)")
 
 
+@contextmanager
+def browser_page(width: int, height: int):
+    """A fresh page of that size in Debian's Chromium, closed afterwards."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            yield browser.new_page(viewport={"width": width, "height": height})
+        finally:
+            browser.close()
+
+
 def _value(page, elem_id: str) -> str:
     return page.locator(f"#{elem_id} textarea, #{elem_id} input").first.input_value()
 
@@ -36,97 +50,92 @@ def _pick(page, elem_id: str, option: str) -> None:
 
 
 def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     weights = os.environ.get("APP_WEIGHTS") or make_checkpoint(tmp_path / "w.pt")
     url, _ = launch("browser", tmp_path / "data", weights)
     shot = os.environ.get("APP_SCREENSHOT") or str(tmp_path / "app.png")
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.goto(url)
-            # a refused Predict: the message is written where the answer goes, and stays;
-            # no "Error" pill covers the controls
-            page.locator("#predict-btn").click()
-            expect(page.locator("#headline")).to_contain_text("Predict failed: no views",
-                                                              timeout=15_000)
-            time.sleep(0.5)
-            assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
-            expect(page.locator(".toast-body")).to_have_count(0)  # no toast over the corner
-            expect(page.locator("#headline")).to_contain_text("Predict failed")
+    with browser_page(1280, 900) as page:
+        page.goto(url)
+        # a refused Predict: the message is written where the answer goes, and stays;
+        # no "Error" pill covers the controls
+        page.locator("#predict-btn").click()
+        expect(page.locator("#headline")).to_contain_text("Predict failed: no views",
+                                                          timeout=15_000)
+        time.sleep(0.5)
+        assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
+        expect(page.locator(".toast-body")).to_have_count(0)  # no toast over the corner
+        expect(page.locator("#headline")).to_contain_text("Predict failed")
 
-            page.locator("#annotator textarea, #annotator input").first.fill("alice")
-            page.locator("#views input[type=file]").set_input_files(EXAMPLE_VIEWS[:2])
-            expect(page.locator("#views tr")).to_have_count(2, timeout=15_000)
-            expect(page.locator("#input-gallery img")).to_have_count(2, timeout=15_000)
-            expect(page.locator("#input-gallery")).to_contain_text("view 1 · 128×128")
-            page.locator("#predict-btn").click()
-            expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
-            assert page.locator("#saliency img").get_attribute("alt")  # not empty
-            expect(page.locator("#info")).to_contain_text("model version 1")
-            expect(page.locator("#steps")).to_contain_text("<eos>")
-            predicted = _value(page, "predicted")
-            assert predicted and _value(page, "corrected") == predicted
-            prob = page.locator("#alternatives").get_by_role("gridcell").nth(3).inner_text()
-            expect(page.locator("#headline .answer-prob")).to_have_text(prob)  # the headline
-            first = predicted.split()[0]
-            page.locator("#steps").get_by_role("gridcell", name=first, exact=True).first.click()
-            expect(page.locator("#explain-token input")).to_have_value(f"1. {first}",
-                                                                      timeout=15_000)
-            page.locator("#explain-tabs").get_by_role("tab", name="View effects").click()
-            expect(page.locator("#share")).to_contain_text(f"Drop in log p({first})",
-                                                           timeout=15_000)
-            expect(page.locator("#share canvas, #share svg").first).to_be_visible()
+        page.locator("#annotator textarea, #annotator input").first.fill("alice")
+        page.locator("#views input[type=file]").set_input_files(EXAMPLE_VIEWS[:2])
+        expect(page.locator("#views tr")).to_have_count(2, timeout=15_000)
+        expect(page.locator("#input-gallery img")).to_have_count(2, timeout=15_000)
+        expect(page.locator("#input-gallery")).to_contain_text("view 1 · 128×128")
+        page.locator("#predict-btn").click()
+        expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
+        assert page.locator("#saliency img").get_attribute("alt")  # not empty
+        expect(page.locator("#info")).to_contain_text("model version 1")
+        expect(page.locator("#steps")).to_contain_text("<eos>")
+        predicted = _value(page, "predicted")
+        assert predicted and _value(page, "corrected") == predicted
+        prob = page.locator("#alternatives").get_by_role("gridcell").nth(3).inner_text()
+        expect(page.locator("#headline .answer-prob")).to_have_text(prob)  # the headline
+        first = predicted.split()[0]
+        page.locator("#steps").get_by_role("gridcell", name=first, exact=True).first.click()
+        expect(page.locator("#explain-token input")).to_have_value(f"1. {first}",
+                                                                  timeout=15_000)
+        page.locator("#explain-tabs").get_by_role("tab", name="View effects").click()
+        expect(page.locator("#share")).to_contain_text(f"Drop in log p({first})",
+                                                       timeout=15_000)
+        expect(page.locator("#share canvas, #share svg").first).to_be_visible()
 
-            new_first = "flip" if not predicted.startswith("flip") else "fail"
-            _pick(page, "edit-token", new_first)
-            page.locator("#edit-btn").click()
-            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
-                " ".join([new_first, *predicted.split()[1:]]), timeout=10_000)
-            page.keyboard.press("Alt+a")  # shortcut: accept the prediction as right
-            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
-                predicted, timeout=10_000)
-            page.locator("#edit-btn").click()  # correct step 1 again
-            corrected = " ".join([new_first, *predicted.split()[1:]])
-            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
-                corrected, timeout=10_000)
-            expect(page.locator("#corrected-hint")).to_contain_text(
-                "none of the seven strategies")  # flip or fail first is no strategy
-            page.locator("#note textarea").fill("<b>not bold</b>")
-            page.keyboard.press("Alt+s")  # shortcut: save
-            expect(page.locator("#status textarea, #status input").first).to_have_value(
-                re.compile(r"^alice saved a correction as record 1\. .*none of the seven"),
-                timeout=15_000)
-            page.keyboard.press("Alt+4")  # a whole strategy from the keyboard
-            expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
-                "reach:top slide:edge edge-grasp", timeout=10_000)
-            expect(page.locator("#corrected-hint")).to_contain_text("EDGE")
-            page.get_by_role("tab", name="Corrections").click()
-            assert "tab=corrections" in page.url  # the open tab is kept in the address
-            table = page.locator("#corrections")
-            expect(table.get_by_role("gridcell", name="alice")).to_have_count(1, timeout=10_000)
-            expect(table).to_contain_text(corrected)
-            expect(table).to_contain_text("<b>not bold</b>")  # the note is text, not HTML
-            expect(table).to_contain_text("accepted as is")  # headers in words
-            assert table.locator("b").count() == 0
-            table.get_by_role("gridcell", name="alice").click()  # a row picks its record
-            expect(page.locator("#record-id input")).to_have_value("1", timeout=10_000)
-            expect(page.locator("#record-views img")).to_have_count(2, timeout=10_000)
-            page.get_by_role("tab", name="Predict").click()
-            time.sleep(0.5)  # let the plot finish drawing before the screenshot
-            page.screenshot(path=shot, full_page=True)
-            page.locator("#example-top").click()  # one click loads an example set
-            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
-        finally:
-            browser.close()
+        new_first = "flip" if not predicted.startswith("flip") else "fail"
+        _pick(page, "edit-token", new_first)
+        page.locator("#edit-btn").click()
+        expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+            " ".join([new_first, *predicted.split()[1:]]), timeout=10_000)
+        page.keyboard.press("Alt+a")  # shortcut: accept the prediction as right
+        expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+            predicted, timeout=10_000)
+        page.locator("#edit-btn").click()  # correct step 1 again
+        corrected = " ".join([new_first, *predicted.split()[1:]])
+        expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+            corrected, timeout=10_000)
+        expect(page.locator("#corrected-hint")).to_contain_text(
+            "none of the seven strategies")  # flip or fail first is no strategy
+        page.locator("#note textarea").fill("<b>not bold</b>")
+        page.keyboard.press("Alt+s")  # shortcut: save
+        expect(page.locator("#status textarea, #status input").first).to_have_value(
+            re.compile(r"^alice saved a correction as record 1\. .*none of the seven"),
+            timeout=15_000)
+        page.keyboard.press("Alt+4")  # a whole strategy from the keyboard
+        expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
+            "reach:top slide:edge edge-grasp", timeout=10_000)
+        expect(page.locator("#corrected-hint")).to_contain_text("EDGE")
+        page.get_by_role("tab", name="Corrections").click()
+        assert "tab=corrections" in page.url  # the open tab is kept in the address
+        table = page.locator("#corrections")
+        expect(table.get_by_role("gridcell", name="alice")).to_have_count(1, timeout=10_000)
+        expect(table).to_contain_text(corrected)
+        expect(table).to_contain_text("<b>not bold</b>")  # the note is text, not HTML
+        expect(table).to_contain_text("accepted as is")  # headers in words
+        assert table.locator("b").count() == 0
+        table.get_by_role("gridcell", name="alice").click()  # a row picks its record
+        expect(page.locator("#record-id input")).to_have_value("1", timeout=10_000)
+        expect(page.locator("#record-views img")).to_have_count(2, timeout=10_000)
+        page.get_by_role("tab", name="Predict").click()
+        time.sleep(0.5)  # let the plot finish drawing before the screenshot
+        page.screenshot(path=shot, full_page=True)
+        page.locator("#example-top").click()  # one click loads an example set
+        expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
     assert os.path.getsize(shot) > 10_000
 
 
 def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
     """An imported session: Alt+N loads the least-confident item pre-filled, Alt+A, Alt+S, Alt+N;
     Alt+K skips (the claim is released), Alt+B goes back; the counts follow every save."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     from grasp_demo.app import admin as A
 
@@ -135,62 +144,57 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
     sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     progress = "#progress textarea, #progress input"
     claimed = "SELECT claimed_by FROM session_items WHERE id = ?"
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1024, "height": 768})  # a laptop
-            page.goto(url)
-            page.locator("#annotator textarea, #annotator input").first.fill("quinn")
-            page.get_by_role("tab", name="Work queue").click()
-            # a failed import: its message stays in Progress; no pill covers the session list
-            page.get_by_text("Admin: import a dataset folder as a session").click()
-            _field(page, "import-folder").fill("/no/such/folder")
-            page.locator("#import-btn").click()
-            expect(page.locator(progress).first).to_have_value(
-                re.compile(r"^Not imported: '/no/such/folder' is not a folder"), timeout=15_000)
-            time.sleep(0.5)
-            pill = page.locator("#session [data-testid=status-tracker] .error")
-            assert not pill.first.is_visible()
-            expect(page.locator("#session input")).not_to_have_value("Error")
-            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")  # clickable at once
-            expect(page.locator(progress).first).to_have_value(re.compile(r"^Not imported"))
-            page.keyboard.press("Alt+n")
-            expect(page.locator(progress).first).to_have_value(
-                re.compile(r"^0 of 8 done\. Now: scene s\d+"), timeout=15_000)
-            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
-            expect(page.locator("#predicted textarea, #predicted input").first).not_to_have_value(
-                "", timeout=20_000)
-            expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)  # armed: answer in
-            for btn, key in (("next-btn", "N"), ("skip-btn", "K"), ("back-btn", "B"),
-                             ("accept-btn", "A"), ("save-btn", "S"), ("predict-btn", "P"),
-                             ("strategy-EDGE", "4")):
-                expect(page.locator(f"#{btn}")).to_contain_text(f"(Alt+{key})")
-            page.keyboard.press("Alt+a")
-            page.keyboard.press("Alt+s")
-            expect(page.locator("#status textarea, #status input").first).to_have_value(
-                re.compile(r"^quinn accepted the prediction as record 1\."), timeout=15_000)
-            expect(page.locator(progress).first).to_have_value(  # counted at once
-                re.compile(r"^1 of 8 done\. Saved as record 1"), timeout=15_000)
-            expect(page.locator("#session input")).to_have_value(f"{sid}: tiny (1 of 8 done)")
-            page.keyboard.press("Alt+n")
-            expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done\. Now"),
-                                                               timeout=15_000)
-            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
-            second = _scene(page)
-            page.keyboard.press("Alt+k")  # skip: another item, and the claim is released
-            expect(page.locator(progress).first).to_have_value(
-                re.compile(r"^1 of 8 done\. Skipped; now: scene"), timeout=15_000)
-            assert _scene(page) != second
-            skipped = ctx.store.query("SELECT id FROM session_items WHERE scene_id = ?",
-                                      (second,))[0][0]
-            assert ctx.store.query(claimed, (skipped,))[0][0] is None
-            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
-            page.keyboard.press("Alt+b")  # back to the skipped one
-            expect(page.locator(progress).first).to_have_value(
-                re.compile(rf"^1 of 8 done\. Back: scene {second}"), timeout=15_000)
-            expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
-        finally:
-            browser.close()
+    with browser_page(1024, 768) as page:  # a laptop
+        page.goto(url)
+        page.locator("#annotator textarea, #annotator input").first.fill("quinn")
+        page.get_by_role("tab", name="Work queue").click()
+        # a failed import: its message stays in Progress; no pill covers the session list
+        page.get_by_text("Admin: import a dataset folder as a session").click()
+        _field(page, "import-folder").fill("/no/such/folder")
+        page.locator("#import-btn").click()
+        expect(page.locator(progress).first).to_have_value(
+            re.compile(r"^Not imported: '/no/such/folder' is not a folder"), timeout=15_000)
+        time.sleep(0.5)
+        pill = page.locator("#session [data-testid=status-tracker] .error")
+        assert not pill.first.is_visible()
+        expect(page.locator("#session input")).not_to_have_value("Error")
+        _pick(page, "session", f"{sid}: tiny (0 of 8 done)")  # clickable at once
+        expect(page.locator(progress).first).to_have_value(re.compile(r"^Not imported"))
+        page.keyboard.press("Alt+n")
+        expect(page.locator(progress).first).to_have_value(
+            re.compile(r"^0 of 8 done\. Now: scene s\d+"), timeout=15_000)
+        expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+        expect(page.locator("#predicted textarea, #predicted input").first).not_to_have_value(
+            "", timeout=20_000)
+        expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)  # armed: answer in
+        for btn, key in (("next-btn", "N"), ("skip-btn", "K"), ("back-btn", "B"),
+                         ("accept-btn", "A"), ("save-btn", "S"), ("predict-btn", "P"),
+                         ("strategy-EDGE", "4")):
+            expect(page.locator(f"#{btn}")).to_contain_text(f"(Alt+{key})")
+        page.keyboard.press("Alt+a")
+        page.keyboard.press("Alt+s")
+        expect(page.locator("#status textarea, #status input").first).to_have_value(
+            re.compile(r"^quinn accepted the prediction as record 1\."), timeout=15_000)
+        expect(page.locator(progress).first).to_have_value(  # counted at once
+            re.compile(r"^1 of 8 done\. Saved as record 1"), timeout=15_000)
+        expect(page.locator("#session input")).to_have_value(f"{sid}: tiny (1 of 8 done)")
+        page.keyboard.press("Alt+n")
+        expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done\. Now"),
+                                                           timeout=15_000)
+        expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
+        second = _scene(page)
+        page.keyboard.press("Alt+k")  # skip: another item, and the claim is released
+        expect(page.locator(progress).first).to_have_value(
+            re.compile(r"^1 of 8 done\. Skipped; now: scene"), timeout=15_000)
+        assert _scene(page) != second
+        skipped = ctx.store.query("SELECT id FROM session_items WHERE scene_id = ?",
+                                  (second,))[0][0]
+        assert ctx.store.query(claimed, (skipped,))[0][0] is None
+        expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
+        page.keyboard.press("Alt+b")  # back to the skipped one
+        expect(page.locator(progress).first).to_have_value(
+            re.compile(rf"^1 of 8 done\. Back: scene {second}"), timeout=15_000)
+        expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
     done = ctx.store.query("SELECT done_by FROM session_items WHERE done IS NOT NULL")
     assert [r["done_by"] for r in done] == ["quinn"]
 
@@ -234,7 +238,7 @@ def _bound_records(ctx) -> list[dict]:
 def test_race_example_edge_then_side_then_save(tmp_path) -> None:
     """Predict on example edge, pick example side, press Save: the side views are never stored
     with the edge answer (the shipped model answers the two differently)."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     from grasp_demo.app import handlers as H
 
@@ -243,51 +247,46 @@ def test_race_example_edge_then_side_then_save(tmp_path) -> None:
     answer = {n: H.predict(ctx, H.example_files(ctx, n)).predicted for n in ("edge", "side")}
     assert answer["edge"] != answer["side"]
     count = "SELECT COUNT(*) FROM corrections"
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.goto(url)
-            _field(page, "annotator").fill("rita")
-            save, accept = page.locator("#save-btn"), page.locator("#accept-btn")
-            expect(save).to_be_disabled(timeout=15_000)  # no answer yet
-            page.locator("#example-edge").click()
-            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
-            page.locator("#predict-btn").click()
-            expect(_field(page, "predicted")).to_have_value(answer["edge"], timeout=20_000)
-            expect(save).to_be_enabled(timeout=10_000)
-            page.locator("#example-side").click()
-            page.keyboard.press("Alt+s")  # at once, as the issue's annotator did
-            expect(save).to_be_disabled(timeout=2_000)
-            expect(accept).to_be_disabled()
-            expect(_field(page, "predicted")).to_have_value("", timeout=5_000)
-            expect(page.locator("#info")).to_contain_text("The views changed")
-            page.keyboard.press("Alt+a")
-            page.keyboard.press("Alt+s")
-            time.sleep(1.0)
-            assert ctx.store.query(count)[0][0] == 0
-            assert _field(page, "status").input_value() == ""
+    with browser_page(1280, 900) as page:
+        page.goto(url)
+        _field(page, "annotator").fill("rita")
+        save, accept = page.locator("#save-btn"), page.locator("#accept-btn")
+        expect(save).to_be_disabled(timeout=15_000)  # no answer yet
+        page.locator("#example-edge").click()
+        expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+        page.locator("#predict-btn").click()
+        expect(_field(page, "predicted")).to_have_value(answer["edge"], timeout=20_000)
+        expect(save).to_be_enabled(timeout=10_000)
+        page.locator("#example-side").click()
+        page.keyboard.press("Alt+s")  # at once, as the issue's annotator did
+        expect(save).to_be_disabled(timeout=2_000)
+        expect(accept).to_be_disabled()
+        expect(_field(page, "predicted")).to_have_value("", timeout=5_000)
+        expect(page.locator("#info")).to_contain_text("The views changed")
+        page.keyboard.press("Alt+a")
+        page.keyboard.press("Alt+s")
+        time.sleep(1.0)
+        assert ctx.store.query(count)[0][0] == 0
+        assert _field(page, "status").input_value() == ""
 
-            # the race in flight: Predict on edge, and side picked before the answer is in
-            page.locator("#example-edge").click()
-            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
-            page.locator("#predict-btn").click()
-            page.locator("#example-side").click()
-            time.sleep(1.5)  # the edge answer has come back by now, for views no longer shown
-            page.keyboard.press("Alt+s")
-            time.sleep(1.0)
-            assert ctx.store.query(count)[0][0] == 0 or _bound_records(ctx)
+        # the race in flight: Predict on edge, and side picked before the answer is in
+        page.locator("#example-edge").click()
+        expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+        page.locator("#predict-btn").click()
+        page.locator("#example-side").click()
+        time.sleep(1.5)  # the edge answer has come back by now, for views no longer shown
+        page.keyboard.press("Alt+s")
+        time.sleep(1.0)
+        assert ctx.store.query(count)[0][0] == 0 or _bound_records(ctx)
 
-            # the honest path still works: predict on side, save, and the record is side's
-            expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
-            page.locator("#predict-btn").click()
-            expect(_field(page, "predicted")).to_have_value(answer["side"], timeout=20_000)
-            expect(save).to_be_enabled(timeout=10_000)
-            page.keyboard.press("Alt+s")
-            expect(_field(page, "status")).to_have_value(
-                re.compile(r"^rita accepted the prediction as record \d+\.$"), timeout=15_000)
-        finally:
-            browser.close()
+        # the honest path still works: predict on side, save, and the record is side's
+        expect(page.locator("#views tr")).to_have_count(6, timeout=15_000)
+        page.locator("#predict-btn").click()
+        expect(_field(page, "predicted")).to_have_value(answer["side"], timeout=20_000)
+        expect(save).to_be_enabled(timeout=10_000)
+        page.keyboard.press("Alt+s")
+        expect(_field(page, "status")).to_have_value(
+            re.compile(r"^rita accepted the prediction as record \d+\.$"), timeout=15_000)
     records = _bound_records(ctx)
     assert [r["predicted"] for r in records] == [answer["side"]]
 
@@ -296,7 +295,6 @@ def test_race_example_edge_then_side_then_save(tmp_path) -> None:
 def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> None:
     """Alt+N, Alt+A, Alt+S 250 ms apart, item after item: no record pairs the previous item's
     answer with the next item's views."""
-    from playwright.sync_api import sync_playwright
 
     from grasp_demo.app import admin as A
 
@@ -310,21 +308,16 @@ def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> Non
     engine, delays = ctx.registry.engine, itertools.cycle([0.0, 0.7])
     answer_now = engine.predict
     engine.predict = lambda *a, **k: (time.sleep(next(delays)), answer_now(*a, **k))[1]
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1024, "height": 768})
-            page.goto(url)
-            _field(page, "annotator").fill("quinn")
-            page.get_by_role("tab", name="Work queue").click()
-            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
-            for _ in range(8):
-                for key in ("Alt+n", "Alt+a", "Alt+s"):
-                    page.keyboard.press(key)
-                    time.sleep(0.25)
-            time.sleep(1.5)
-        finally:
-            browser.close()
+    with browser_page(1024, 768) as page:
+        page.goto(url)
+        _field(page, "annotator").fill("quinn")
+        page.get_by_role("tab", name="Work queue").click()
+        _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+        for _ in range(8):
+            for key in ("Alt+n", "Alt+a", "Alt+s"):
+                page.keyboard.press(key)
+                time.sleep(0.25)
+        time.sleep(1.5)
     engine.predict = answer_now
     records = _bound_records(ctx)
     assert len(records) >= 2, "the guard let (almost) no save through"
@@ -340,7 +333,7 @@ def _login(page, url: str, name: str, password: str) -> None:
 
 
 def test_with_logins_an_annotator_sees_no_admin_controls(tmp_path) -> None:
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     from grasp_demo.app.auth import User
 
@@ -348,63 +341,53 @@ def test_with_logins_an_annotator_sees_no_admin_controls(tmp_path) -> None:
     url, _ = launch("roles", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"), users)
     admin_only = ("#retrain-btn", "#promote-btn", "#rollback-btn", "#delete-btn",
                   "#import-panel", "#cancel-btn")
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            _login(page, url, "ann", "ann-pw")
-            expect(page.locator("#who")).to_contain_text("Logged in as ann (annotator)",
-                                                         timeout=20_000)
-            expect(page.locator("#logout-btn")).to_be_visible()
-            expect(page.locator("#annotator")).to_be_hidden()
-            for tab in ("Work queue", "Corrections", "Retraining and versions"):
-                page.get_by_role("tab", name=tab).click()
-                for sel in admin_only:
-                    expect(page.locator(sel)).to_have_count(0)
-            expect(page.locator("#versions")).to_be_visible()  # reading is for everyone
-            page.locator("#logout-btn").click()
-            expect(page.get_by_role("button", name="Login")).to_be_visible(timeout=15_000)
+    with browser_page(1280, 900) as page:
+        _login(page, url, "ann", "ann-pw")
+        expect(page.locator("#who")).to_contain_text("Logged in as ann (annotator)",
+                                                     timeout=20_000)
+        expect(page.locator("#logout-btn")).to_be_visible()
+        expect(page.locator("#annotator")).to_be_hidden()
+        for tab in ("Work queue", "Corrections", "Retraining and versions"):
+            page.get_by_role("tab", name=tab).click()
+            for sel in admin_only:
+                expect(page.locator(sel)).to_have_count(0)
+        expect(page.locator("#versions")).to_be_visible()  # reading is for everyone
+        page.locator("#logout-btn").click()
+        expect(page.get_by_role("button", name="Login")).to_be_visible(timeout=15_000)
 
-            _login(page, url, "boss", "boss-pw")
-            expect(page.locator("#who")).to_contain_text("Logged in as boss (admin)",
-                                                         timeout=20_000)
-            page.get_by_role("tab", name="Retraining and versions").click()
-            expect(page.locator("#retrain-btn")).to_be_visible()
-            expect(page.locator("#promote-btn")).to_be_visible()
-        finally:
-            browser.close()
+        _login(page, url, "boss", "boss-pw")
+        expect(page.locator("#who")).to_contain_text("Logged in as boss (admin)",
+                                                     timeout=20_000)
+        page.get_by_role("tab", name="Retraining and versions").click()
+        expect(page.locator("#retrain-btn")).to_be_visible()
+        expect(page.locator("#promote-btn")).to_be_visible()
 
 
 def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path) -> None:
     """?example=edge opens that example with its answer; at 390 px the answer comes before
     the inputs; ?tab= opens a tab."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     weights = os.environ.get("APP_WEIGHTS") or make_checkpoint(tmp_path / "w.pt")
     url, _ = launch("phone", tmp_path / "data", weights)
     shot = os.environ.get("APP_SCREENSHOT_PHONE") or str(tmp_path / "app_phone.png")
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 390, "height": 844})
-            page.goto(f"{url}?example=edge")
-            expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
-            expect(page.locator("#views tr")).to_have_count(6)
-            expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)
-            answer = page.locator("#headline").bounding_box()
-            inputs = page.locator("#views").bounding_box()
-            assert answer["y"] < inputs["y"] and answer["y"] < 844  # on the first screen
-            page_width = page.evaluate("document.documentElement.scrollWidth")
-            assert page_width <= 390  # nothing wider than the phone
-            page.locator("#saliency").scroll_into_view_if_needed()  # a lazy image: loads in view
-            expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
-            _scroll_through(page)
-            page.screenshot(path=shot, full_page=True)
-            page.goto(f"{url}?tab=corrections")
-            expect(page.locator("#corrections")).to_be_visible(timeout=20_000)
-            expect(page.locator("#workspace")).to_be_hidden()
-        finally:
-            browser.close()
+    with browser_page(390, 844) as page:
+        page.goto(f"{url}?example=edge")
+        expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
+        expect(page.locator("#views tr")).to_have_count(6)
+        expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)
+        answer = page.locator("#headline").bounding_box()
+        inputs = page.locator("#views").bounding_box()
+        assert answer["y"] < inputs["y"] and answer["y"] < 844  # on the first screen
+        page_width = page.evaluate("document.documentElement.scrollWidth")
+        assert page_width <= 390  # nothing wider than the phone
+        page.locator("#saliency").scroll_into_view_if_needed()  # a lazy image: loads in view
+        expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
+        _scroll_through(page)
+        page.screenshot(path=shot, full_page=True)
+        page.goto(f"{url}?tab=corrections")
+        expect(page.locator("#corrections")).to_be_visible(timeout=20_000)
+        expect(page.locator("#workspace")).to_be_hidden()
     assert os.path.getsize(shot) > 10_000
 
 
@@ -426,8 +409,6 @@ def test_a_keyboard_annotator_corrects_every_item_without_a_mismatch(tmp_path,
     seconds per item are the benchmark's to report, not a test's)."""
     import sys
 
-    from playwright.sync_api import sync_playwright
-
     from grasp_demo.app import admin as A
     from grasp_demo.data.dataset_io import read_manifest
 
@@ -438,19 +419,14 @@ def test_a_keyboard_annotator_corrects_every_item_without_a_mismatch(tmp_path,
     url, demo = launch("keys", tmp_path / "data", SHIPPED)
     ctx = demo.grasp_ctx
     sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(f"{url}?tab=queue")
-            _field(page, "annotator").fill("kim")
-            _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
-            for btn in ("#next-btn", "#save-btn", "#accept-btn", "#strategy-FAIL"):
-                box = page.locator(btn).bounding_box()  # all on the first screen
-                assert box and box["y"] + box["height"] <= 800, btn
-            times = annotate(page, labels, 8)
-        finally:
-            browser.close()
+    with browser_page(1280, 800) as page:
+        page.goto(f"{url}?tab=queue")
+        _field(page, "annotator").fill("kim")
+        _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+        for btn in ("#next-btn", "#save-btn", "#accept-btn", "#strategy-FAIL"):
+            box = page.locator(btn).bounding_box()  # all on the first screen
+            assert box and box["y"] + box["height"] <= 800, btn
+        times = annotate(page, labels, 8)
     assert len(times) == 8 and mismatches(ctx, labels) == []
     assert ctx.store.query("SELECT COUNT(*) FROM corrections")[0][0] == 8
 
@@ -459,7 +435,7 @@ def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_
     """An admin starts a tiny job from the form (every field reaches its parameter): the bar,
     the loss plot, the comparison with its set sizes, version 1 as the reference, and after a
     promote the status line says the new version answers."""
-    from playwright.sync_api import expect, sync_playwright
+    from playwright.sync_api import expect
 
     from grasp_demo.app import handlers as H
 
@@ -469,37 +445,32 @@ def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_
                              "reach:top close:pinch"]):
         H.save_correction(ctx, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
     line = "#retrain-status textarea, #retrain-status input"
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.goto(f"{url}?tab=retrain")
-            _field(page, "annotator").fill("admin")
-            expect(page.locator("#versions")).to_contain_text("(the reference)",
-                                                              timeout=20_000)
-            page.locator("#rt-epochs input").fill("1")
-            page.locator("#rt-generated input").fill("6")
-            page.locator("#rt-lr input").fill("0.001")
-            page.locator("#retrain-btn").click()
-            expect(page.locator(line).first).to_have_value(re.compile(r"^Job 1 \(admin\)"),
-                                                           timeout=20_000)
-            expect(page.locator("#retrain-bar [role=progressbar]")).to_be_visible(
-                timeout=120_000)
-            expect(page.locator("#loss-plot")).to_be_visible(timeout=60_000)
-            expect(page.locator(line).first).to_have_value(
-                re.compile(r"succeeded.*version 2 is not answering.*promote it"),
-                timeout=180_000)
-            expect(page.locator("#retrain-bar")).to_contain_text("100 % of the training steps")
-            expect(page.locator("#comparison")).to_contain_text("regression")
-            expect(page.locator("#comparison").get_by_role("gridcell", name="40",
-                                                           exact=True)).to_have_count(1)
-            page.locator("#version-number input").fill("2")
-            page.locator("#promote-anyway input").check()
-            page.locator("#promote-btn").click()
-            expect(_field(page, "version-status")).to_have_value(
-                "Model version 2 (retrain) is now answering.", timeout=20_000)
-            expect(page.locator(line).first).to_have_value(
-                re.compile(r"version 2 is answering now$"), timeout=20_000)
-        finally:
-            browser.close()
+    with browser_page(1280, 900) as page:
+        page.goto(f"{url}?tab=retrain")
+        _field(page, "annotator").fill("admin")
+        expect(page.locator("#versions")).to_contain_text("(the reference)",
+                                                          timeout=20_000)
+        page.locator("#rt-epochs input").fill("1")
+        page.locator("#rt-generated input").fill("6")
+        page.locator("#rt-lr input").fill("0.001")
+        page.locator("#retrain-btn").click()
+        expect(page.locator(line).first).to_have_value(re.compile(r"^Job 1 \(admin\)"),
+                                                       timeout=20_000)
+        expect(page.locator("#retrain-bar [role=progressbar]")).to_be_visible(
+            timeout=120_000)
+        expect(page.locator("#loss-plot")).to_be_visible(timeout=60_000)
+        expect(page.locator(line).first).to_have_value(
+            re.compile(r"succeeded.*version 2 is not answering.*promote it"),
+            timeout=180_000)
+        expect(page.locator("#retrain-bar")).to_contain_text("100 % of the training steps")
+        expect(page.locator("#comparison")).to_contain_text("regression")
+        expect(page.locator("#comparison").get_by_role("gridcell", name="40",
+                                                       exact=True)).to_have_count(1)
+        page.locator("#version-number input").fill("2")
+        page.locator("#promote-anyway input").check()
+        page.locator("#promote-btn").click()
+        expect(_field(page, "version-status")).to_have_value(
+            "Model version 2 (retrain) is now answering.", timeout=20_000)
+        expect(page.locator(line).first).to_have_value(
+            re.compile(r"version 2 is answering now$"), timeout=20_000)
     assert ctx.registry.active_id() == 2
