@@ -361,16 +361,11 @@ def _near_bound_soa(px, py, pz, direction, bound: "_Bound") -> np.ndarray:
     return out
 
 
-def in_shadow(px, py, pz, light: np.ndarray, lay: Layout) -> np.ndarray:
-    """True where the ray from surface points (px, py, pz) towards the light meets the object,
-    the wall or the table (the floor is below everything and casts nothing)."""
-    return in_shadow_sets([(px, py, pz)], light, lay)[0]
-
-
 def in_shadow_sets(points: list[tuple], light: np.ndarray, lay: Layout) -> list[np.ndarray]:
-    """``in_shadow`` of several sets of surface points (a scene's views), to the bit: the plane
-    and sphere tests run set by set (arrays that stay in cache), the object's for all sets at
-    once (``object_hits``, one bundle per set)."""
+    """For each set of surface points (px, py, pz) (a scene's views): True where the ray
+    towards the light meets the object, the wall or the table (the floor is below everything and
+    casts nothing). The plane and sphere tests run set by set (arrays that stay in cache), the
+    object's for all sets at once (``object_hits``, one bundle per set)."""
     L = tuple(map(float, light))
     out, cands, bundles = [], [], []
     for px, py, pz in points:
