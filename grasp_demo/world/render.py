@@ -399,14 +399,6 @@ def _by_face(values: np.ndarray) -> np.ndarray:
     return out
 
 
-def shade(cam: Camera, lay: Layout, app: Appearance, object_texture: bool = False) -> np.ndarray:
-    """Brightness in [0, 1] of every pixel of one view (§3 Lambertian model, shadows).
-
-    The faint texture lies on the table, the wall and the floor; ``object_texture`` lays it on
-    the object too (a renderer variant: §3 does not say which surfaces may be textured)."""
-    return shade_views([cam], lay, app, object_texture)[0]
-
-
 class _View:
     """One camera's rays and what they meet: the planes first, then the object."""
 
@@ -462,8 +454,12 @@ class _View:
 
 def shade_views(cams: list[Camera], lay: Layout, app: Appearance,
                 object_texture: bool = False) -> list[np.ndarray]:
-    """``shade`` of several views of one scene, the same bits view by view: the object's hits
-    and the shadows of all views are cast together (``object_hits``, ``in_shadow_sets``)."""
+    """Brightness in [0, 1] of every pixel of each view of one scene (§3 Lambertian model,
+    shadows); the object's hits and the shadows of all views are cast together (``object_hits``,
+    ``in_shadow_sets``), each view's pixels the same bits as alone.
+
+    The faint texture lies on the table, the wall and the floor; ``object_texture`` lays it on
+    the object too (a renderer variant: §3 does not say which surfaces may be textured)."""
     light = light_direction(app)
     views = [_View(cam, lay, light) for cam in cams]
     with_near = [v for v in views if len(v.near)]
@@ -495,26 +491,9 @@ def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
     k = np.exp(-0.5 * (x / sigma) ** 2)
     k /= k.sum()
     weights = [float(wt) for wt in k]
-    img = _taps(_edge_padded(img, rad, axis=-1), weights, axis=-1)
-    return _taps(_edge_padded(img, rad, axis=-2), weights, axis=-2)
-
-
-def _edge_padded(img: np.ndarray, rad: int, axis: int) -> np.ndarray:
-    """``img`` with its first and last row (axis -2) or column (axis -1) repeated ``rad`` times
-    on either side, as ``np.pad(mode="edge")`` gives."""
-    shape = list(img.shape)
-    n = shape[axis]
-    shape[axis] = n + 2 * rad
-    out = np.empty(shape, dtype=img.dtype)
-    if axis == -1:
-        out[..., rad:rad + n] = img
-        out[..., :rad] = img[..., :1]
-        out[..., rad + n:] = img[..., -1:]
-    else:
-        out[..., rad:rad + n, :] = img
-        out[..., :rad, :] = img[..., :1, :]
-        out[..., rad + n:, :] = img[..., -1:, :]
-    return out
+    lead = [(0, 0)] * (img.ndim - 2)
+    img = _taps(np.pad(img, lead + [(0, 0), (rad, rad)], mode="edge"), weights, axis=-1)
+    return _taps(np.pad(img, lead + [(rad, rad), (0, 0)], mode="edge"), weights, axis=-2)
 
 
 def _taps(padded: np.ndarray, weights: list[float], axis: int) -> np.ndarray:
