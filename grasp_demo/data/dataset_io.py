@@ -339,7 +339,7 @@ def _check_target(out: Path, overwrite: bool) -> None:
                            "refusing to replace it even with overwrite")
 
 
-def _check_views(rec: Record, views: Any) -> PngViews:
+def _checked_pngs(rec: Record, views: Any) -> PngViews:
     """The scene's views as PNG files (encoded here unless they come encoded)."""
     if not _ID_RE.match(rec.id):
         raise DatasetError(f"scene id {rec.id!r}: use letters, digits, '.', '_' and '-' only "
@@ -359,7 +359,7 @@ def _write_into(tmp: Path, items: Iterable[tuple[Record, np.ndarray | PngViews]]
     records: list[Record] = []
     seen: set[str] = set()
     for rec, views in items:
-        views = _check_views(rec, views)
+        views = _checked_pngs(rec, views)
         if rec.id in seen:
             raise DatasetError(f"scene id {rec.id!r} appears twice")
         seen.add(rec.id)
