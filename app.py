@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     except StoreError as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 2
+    demo.grasp_ctx.warm_up()  # the first retraining's regression set, built in the background
     demo.queue(default_concurrency_limit=4).launch(
         server_name=server_name(args.host), server_port=args.port, **launch_kwargs(demo))
     return 0

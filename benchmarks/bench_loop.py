@@ -130,6 +130,17 @@ def score(parent: Path, child: Path, sets: dict) -> dict:
     return {name: _pair(right_answers(old, s), right_answers(new, s)) for name, s in sets.items()}
 
 
+def _warmed_up(data: Path, since: float, timeout: float = 600.0) -> float:
+    """Seconds from ``since`` until the app's warm-up has scored version 1 on its regression
+    set (``Retrainer.warm_up``), so the idle latency is timed on an idle app."""
+    while time.time() < since + timeout:
+        done = list((data / "scores").glob("v1_regression_*.json"))
+        if done:
+            return done[0].stat().st_mtime - since
+        time.sleep(1.0)
+    raise RuntimeError(f"the app's warm-up did not finish in {timeout:.0f} s")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--families", default=",".join(OPT_IN),
@@ -153,15 +164,17 @@ def main(argv: list[str] | None = None) -> int:
         generate_dataset(tmp / "corrections", args.n, args.seed, options=shift, workers=2,
                          progress=False)
         port = _port()
+        started = time.time()
         proc = _start_app(tmp / "data", port)
         try:
             client = Client(f"http://127.0.0.1:{port}/", verbose=False, ssl_verify=False)
             probe = [handle_file(str(p)) for p in
                      sorted((REPO / "examples" / "edge").rglob("*.png"))]
-            idle = [_predict(client, probe)[1] for _ in range(8)][3:]
             t0 = time.time()
             annotate(client, tmp / "corrections")
             annotate_s = time.time() - t0
+            warm_s = _warmed_up(tmp / "data", started)
+            idle = [_predict(client, probe)[1] for _ in range(8)][3:]
             job, retrain_s, during = retrain(client, probe)
         finally:
             proc.terminate()
@@ -204,11 +217,12 @@ def main(argv: list[str] | None = None) -> int:
     print(f"/predict median {statistics.median(idle):.0f} ms idle, "
           f"{statistics.median(during):.0f} ms during the job ({ratio:.2f}x; target <= "
           f"{TARGETS['latency_ratio']}x): {'met' if checks['latency_ratio'] else 'MISSED'}")
-    print(f"annotating {args.n} scenes (predict + save) took {annotate_s:.0f} s; the app "
-          f"recommended: {job['result']['decision']['reason']}")
+    print(f"annotating {args.n} scenes (predict + save) took {annotate_s:.0f} s; the app's "
+          f"warm-up (regression set built and scored) ended {warm_s:.0f} s after its start")
+    print(f"the app recommended: {job['result']['decision']['reason']}")
     out = {"date": time.strftime("%Y-%m-%d"), "shift": vars(args) | {"weights": str(args.weights),
                                                                      "json": None},
-           "sets": res, "gain": gain, "loss": loss, "retrain_s": retrain_s,
+           "sets": res, "gain": gain, "loss": loss, "retrain_s": retrain_s, "warm_up_s": warm_s,
            "predict_ms_idle": statistics.median(idle),
            "predict_ms_during": statistics.median(during), "app": job["result"],
            "checks": checks}

@@ -13,6 +13,7 @@ from gradio_client import Client, handle_file
 from PIL import Image
 
 from grasp_demo.app.context import User
+from grasp_demo.app.promotion import LIKELIER_ROW
 from grasp_demo.data.dataset_io import read_manifest
 
 TOP = "reach:top close:power"
@@ -153,7 +154,7 @@ def test_retrain_promote_rollback_through_the_client(client) -> None:
             break
         time.sleep(0.3)
     assert details["state"] == "succeeded", line
-    assert {r[0] for r in comparison["data"]} == {"regression", "corrections"}
+    assert [r[0] for r in comparison["data"]] == ["regression", "corrections", LIKELIER_ROW]
     new = details["result"]["version"]
     assert predict(client)[0]["model_version"] == 1  # nothing changes until promoted
     msg, _ = client.predict("admin", new, api_name="/promote")

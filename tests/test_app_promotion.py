@@ -2,8 +2,18 @@
 
 from __future__ import annotations
 
-from grasp_demo.app.promotion import MAX_LOSS, decide
-from grasp_demo.training.regression import Paired, RegressionRecipe, cached_right
+import math
+import threading
+import time
+
+from grasp_demo.app.promotion import LIKELIER_ROW, MAX_LOSS, comparison_rows, decide
+from grasp_demo.training.regression import (
+    Likelier,
+    Paired,
+    RegressionRecipe,
+    cached_right,
+    one_builder,
+)
 
 
 def _pair(n: int, both: int, only_old: int, only_new: int) -> Paired:
@@ -42,7 +52,31 @@ def test_no_gain_on_the_held_out_corrections_is_not_recommended() -> None:
 
 def test_a_gain_without_forgetting_is_recommended() -> None:
     d = decide(_pair(1000, 950, 2, 3), _pair(20, 8, 0, 8))
-    assert d.promote and not d.needs_confirm and "significantly better" in d.reason
+    assert d.promote and not d.needs_confirm
+    assert "significantly more held-out corrections answered right" in d.reason
+
+
+def test_as_many_right_and_likelier_answers_is_a_gain_only_when_significant() -> None:
+    reg, tie = _pair(1000, 950, 2, 3), _pair(20, 12, 1, 1)
+    sure = Likelier.of([2.0] * 20, [1.0] * 18 + [3.0] * 2)  # 18 likelier by the new, 2 by the old
+    assert (sure.higher_new, sure.higher_old) == (18, 2) and sure.significantly_better
+    d = decide(reg, tie, sure)
+    assert d.promote and "significantly more probable" in d.reason
+    assert "more probable by the new on 18, by the old on 2" in d.reason
+    unsure = Likelier.of([2.0] * 20, [1.0] * 12 + [3.0] * 8)  # 12 against 8: p = 0.5
+    assert not unsure.significantly_better
+    assert not decide(reg, tie, unsure).promote
+    fewer = _pair(20, 12, 2, 1)  # likelier answers do not outweigh fewer right ones
+    assert not decide(reg, fewer, sure).promote
+    assert not decide(_pair(1000, 900, 40, 5), tie, sure).promote  # nor forgetting
+
+
+def test_likelier_pairs_the_labels_probability_scene_by_scene() -> None:
+    q = Likelier.of([1.0, 2.0, 3.0, 0.5], [0.5, 2.0, 1.0, 1.5])
+    assert (q.n, q.higher_old, q.higher_new) == (4, 1, 2)  # the tie counts for neither
+    assert abs(q.old_p - math.exp(-6.5 / 4)) < 1e-12 and abs(q.new_p - math.exp(-5 / 4)) < 1e-12
+    rows = comparison_rows({"corrections": _pair(4, 1, 1, 1)}, q)
+    assert rows[-1][:2] == [LIKELIER_ROW, 4] and rows[-1][4:6] == [1, 2]
 
 
 def test_scores_are_computed_once_per_version_and_set(tmp_path) -> None:
@@ -89,3 +123,37 @@ def test_the_regression_set_is_generated_once_then_read_back(tmp_path, monkeypat
     assert torch.equal(r.scenes(32, cache=tmp_path).views, fresh.views)
     # another model's image size gets its own folder, drawn at that size
     assert torch.equal(r.scenes(24, cache=tmp_path).views, r.scenes(24).views)
+
+
+def test_one_process_builds_a_set_while_another_waits_for_it(tmp_path) -> None:
+    order = []
+
+    def second():
+        with one_builder(tmp_path, "k"):
+            order.append("second")
+    with one_builder(tmp_path, "k"):
+        t = threading.Thread(target=second)
+        t.start()
+        time.sleep(0.3)
+        order.append("first done")
+    t.join(5)
+    assert order == ["first done", "second"]
+    with one_builder(tmp_path, "other"):  # another set is not held up
+        pass
+
+
+def test_the_parents_evidence_is_built_once_then_read_back(tmp_path, monkeypatch) -> None:
+    import grasp_demo.data.generate as gen
+    import grasp_demo.training.retrain as retrain
+    from grasp_demo.checkpoint import DEFAULT_WEIGHTS
+
+    w = str(DEFAULT_WEIGHTS)
+    _, recipe, scenes, right = retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4)
+    assert len(scenes) == len(right) == 4 and recipe.n == 4
+
+    def refuse(*a, **k):
+        raise AssertionError("built again")
+    monkeypatch.setattr(gen, "generate_dataset", refuse)
+    monkeypatch.setattr(retrain, "right_answers", refuse)
+    _, _, again, right_again = retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4)
+    assert right_again == right and again.valids == scenes.valids

@@ -15,9 +15,10 @@ from grasp_demo import checkpoint
 from grasp_demo.app import admin as A
 from grasp_demo.app import handlers as H
 from grasp_demo.app.context import AppContext
+from grasp_demo.app.promotion import LIKELIER_ROW
 
 TINY = dict(epochs=1, n_generated=6, lr=1e-3)
-REGRESSION_N = 40  # a small regression set keeps the tests fast; the app's default is 1000
+REGRESSION_N = 40  # a small regression set keeps the tests fast; the app's default is 2000
 
 
 def _context(tmp_path, isolate: bool) -> AppContext:
@@ -52,6 +53,20 @@ def _wait(ctx, timeout=90.0) -> dict:
     raise AssertionError(f"job still running: {A.retrain_status(ctx)['line']}")
 
 
+def test_the_warm_up_builds_the_first_jobs_evidence_in_a_subprocess(isolated) -> None:
+    ctx = isolated
+    proc = ctx.warm_up()
+    proc.join(120)
+    assert proc.exitcode == 0
+    sets = list((ctx.store.data_dir / "scores" / "sets").iterdir())
+    assert len(sets) == 1 and sets[0].name.startswith(f"regression_n{REGRESSION_N}_")
+    assert len((sets[0] / "manifest.jsonl").read_text().splitlines()) == REGRESSION_N
+    scores = list((ctx.store.data_dir / "scores").glob("v1_*.json"))
+    assert len(scores) == 1 and len(json.loads(scores[0].read_text())["right"]) == REGRESSION_N
+    assert AppContext.create(ctx.store.data_dir, ctx.registry.shipped,
+                             isolate_jobs=False).warm_up() is None  # in-thread jobs: nothing
+
+
 def test_tiny_retrain_registers_a_version_without_changing_the_active_one(isolated) -> None:
     ctx = isolated
     shipped = ctx.registry.shipped.read_bytes()
@@ -70,8 +85,11 @@ def test_tiny_retrain_registers_a_version_without_changing_the_active_one(isolat
     for pair in (reg, cor):
         assert 0 <= pair["only_old"] + pair["only_new"] <= pair["n"] and 0 < pair["p"] <= 1
     assert res["decision"]["reason"] and isinstance(res["decision"]["promote"], bool)
-    assert [r[0] for r in s["comparison"]] == ["regression", "corrections"]
-    assert s["comparison"][0][1] == REGRESSION_N
+    assert [r[0] for r in s["comparison"]] == ["regression", "corrections", LIKELIER_ROW]
+    assert s["comparison"][0][1] == REGRESSION_N and s["comparison"][2][1] == 1
+    likelier = res["likelier"]
+    assert likelier["n"] == 1 and likelier["higher_old"] + likelier["higher_new"] <= 1
+    assert 0 < likelier["old_p"] <= 1 and 0 < likelier["new_p"] <= 1
     assert ctx.registry.active_id() == 1 and ctx.registry.engine.version == 1
     v2 = ctx.registry.get(2)
     assert v2.parent == 1 and v2.data["corrections_heldout"] and v2.metrics["decision"]

@@ -169,9 +169,10 @@ def retrain(ctx: AppContext, request, annotator: str, epochs=None, n_generated=N
 
 def comparison(result: dict) -> list[list]:
     """Old vs new model, scene by scene, on the regression set and the held-out corrections."""
-    from ..training.regression import Paired
+    from ..training.regression import Likelier, Paired
     pairs = {k: Paired(**v) for k, v in (result.get("comparison") or {}).items()}
-    return comparison_rows(pairs)
+    likelier = result.get("likelier")
+    return comparison_rows(pairs, Likelier(**likelier) if likelier else None)
 
 
 def retrain_status(ctx: AppContext, job_id=None) -> dict:

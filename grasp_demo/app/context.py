@@ -60,6 +60,10 @@ class AppContext:
                    retrainer=Retrainer(store, registry, isolate_jobs), users=users,
                    examples_dir=Path(examples_dir), regression_n=int(regression_n))
 
+    def warm_up(self):
+        """Prepare the first retraining's evidence in the background (``Retrainer.warm_up``)."""
+        return self.retrainer.warm_up(self.regression_n)
+
     @property
     def auth_on(self) -> bool:
         return self.users is not None

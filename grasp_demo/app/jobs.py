@@ -23,8 +23,8 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from ..training.fine_tune import FineTuneOptions
-from ..training.regression import REGRESSION_N, Paired, cached_right
-from ..training.retrain import RetrainSpec, child_main, run
+from ..training.regression import REGRESSION_N, Likelier, Paired, cached_right
+from ..training.retrain import RetrainSpec, child_main, run, warm_main
 from . import corrections, events
 from .images import common_size
 from .promotion import decide
@@ -139,6 +139,22 @@ class Retrainer:
         self._thread: threading.Thread | None = None
         recover(store)  # every job not of this server is dead now, so its files can go
         registry.clean_leftovers()
+
+    def warm_up(self, regression_n: int = REGRESSION_N):
+        """Build the regression set and score the active version on it now, in a one-thread,
+        low-priority subprocess, so the first job does not spend half a minute on it; a job
+        that starts before it finishes waits for it. Returns the process (None when jobs run
+        in their thread: tests build what they need)."""
+        if not self.isolate:
+            return None
+        active = self.registry.active_id()
+        ctx = multiprocessing.get_context("spawn")
+        proc = ctx.Process(target=warm_main, name="retrain-warm-up", daemon=True,
+                           args=(str(self.registry.get(active).path), active,
+                                 str(self.registry.shipped),
+                                 str(self.store.data_dir / "scores"), int(regression_n)))
+        proc.start()
+        return proc
 
     def start(self, user: str, params: RetrainParams, again: bool = False) -> int:
         """Queue a job and start its thread; refuses while another job is live, and (unless
@@ -295,7 +311,8 @@ class Retrainer:
             "epoch": 1, "epochs": params.tune.epochs, "step": 0, "total": None, "loss": None})
         r = self._work(job_id, spec, params)
         pairs = {k: Paired(**v) for k, v in r["pairs"].items()}
-        decision = decide(pairs["regression"], pairs.get("corrections"))
+        likelier = Likelier(**r["likelier"]) if r.get("likelier") else None
+        decision = decide(pairs["regression"], pairs.get("corrections"), likelier)
         comparison = {k: asdict(v) for k, v in pairs.items()}
         metrics = {k: {"old": {"valid_rate": v.old_valid}, "new": {"valid_rate": v.new_valid},
                        "n": v.n} for k, v in pairs.items()}
@@ -304,13 +321,14 @@ class Retrainer:
                   "tune": asdict(params.tune), "accepted_only": params.accepted_only}
         vid = self.registry.register(Path(r["path"]), parent=parent, data=recipe,
                                      metrics={**metrics, "comparison": comparison,
+                                              "likelier": r.get("likelier"),
                                               "decision": decision.to_dict()},
                                      note=f"retrained by job {job_id}")
         cached_right(self.store.data_dir / "scores", vid, r["regression_key"],
                      lambda: [bool(x) for x in r["new_regression_right"]])
         return {"version": vid, "parent": parent, "metrics": metrics, "comparison": comparison,
-                "decision": decision.to_dict(), "steps": r.get("steps"),
-                "elapsed_s": r.get("elapsed_s")}
+                "likelier": r.get("likelier"), "decision": decision.to_dict(),
+                "steps": r.get("steps"), "elapsed_s": r.get("elapsed_s")}
 
 
 def torch_threads() -> int:

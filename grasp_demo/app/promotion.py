@@ -1,14 +1,15 @@
 """Should a retrained version replace its parent? The recommendation shown to the admin.
 
 It reads the scene-by-scene evidence of ``training.regression`` on the regression set (what the
-model knew) and on the held-out corrections (what it should learn).
+model knew) and on the held-out corrections (what it should learn): their right answers, and the
+probability each version gives the annotators' answers.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from ..training.regression import Paired
+from ..training.regression import Likelier, Paired
 
 MAX_LOSS = 0.005  # a regression-set loss the admin may accept without a confirmation
 
@@ -30,12 +31,37 @@ def _line(name: str, p: Paired) -> str:
             f"({p.only_new} right only by the new, {p.only_old} only by the old, p = {p.p:.3g})")
 
 
-def decide(regression: Paired, corrections: Paired | None) -> Decision:
+def _likelier_line(q: Likelier) -> str:
+    return (f"the annotators' answers to the held-out corrections: geometric mean probability "
+            f"{q.old_p:.3f} -> {q.new_p:.3f} (more probable by the new on {q.higher_new}, by "
+            f"the old on {q.higher_old}, p = {q.p:.3g})")
+
+
+def _gain(corrections: Paired | None, likelier: Likelier | None) -> str | None:
+    """Why the new version is better on the held-out corrections, or None when it is not."""
+    if corrections is None:
+        return None
+    if corrections.only_new > corrections.only_old:
+        sure = "significantly " if corrections.significantly_better else ""
+        return f"{sure}more held-out corrections answered right"
+    if corrections.only_new == corrections.only_old and likelier is not None \
+            and likelier.significantly_better:
+        return ("as many held-out corrections answered right, and the annotators' answers "
+                "significantly more probable")
+    return None
+
+
+def decide(regression: Paired, corrections: Paired | None,
+           likelier: Likelier | None = None) -> Decision:
     """Promote when the new version does not forget (no significant loss and at most
-    ``MAX_LOSS`` on the regression set) and does better on the held-out corrections."""
+    ``MAX_LOSS`` on the regression set) and does better on the held-out corrections: answers
+    more of them right, or as many and gives the annotators' answers significantly more
+    probability (few corrections rarely split on right answers)."""
     reg = _line("regression set", regression)
     cor = _line("held-out corrections", corrections) if corrections else \
         "no held-out corrections (save more: every 5th is held out)"
+    if likelier is not None:
+        cor += f"; {_likelier_line(likelier)}"
     loss = regression.old_valid - regression.new_valid
     if regression.significantly_worse:
         return Decision(False, f"do not promote: it is significantly worse on what the model "
@@ -43,19 +69,28 @@ def decide(regression: Paired, corrections: Paired | None) -> Decision:
     if loss > MAX_LOSS:
         return Decision(False, f"do not promote: it loses {loss:.3f} on the regression set "
                                f"(more than {MAX_LOSS}). {reg}; {cor}", needs_confirm=False)
-    if corrections is None or corrections.only_new <= corrections.only_old:
-        return Decision(False, f"no gain shown: it does not answer more held-out corrections "
-                               f"right. {reg}; {cor}", needs_confirm=False)
-    sure = "significantly " if corrections.significantly_better else ""
-    return Decision(True, f"promote: {sure}better on the held-out corrections and no loss on "
-                          f"what the model knew. {cor}; {reg}", needs_confirm=False)
+    gain = _gain(corrections, likelier)
+    if gain is None:
+        return Decision(False, f"no gain shown: it answers no more held-out corrections right, "
+                               f"nor makes the annotators' answers significantly more probable. "
+                               f"{reg}; {cor}", needs_confirm=False)
+    return Decision(True, f"promote: {gain}, and no loss on what the model knew. {cor}; {reg}",
+                    needs_confirm=False)
 
 
-def comparison_rows(pairs: dict[str, Paired]) -> list[list]:
-    """Rows of the admin's table: set, scenes, old, new, right only by old / by new, p."""
-    return [[name, p.n, f"{p.old_valid:.3f}", f"{p.new_valid:.3f}", p.only_old, p.only_new,
+LIKELIER_ROW = "corrections: p of the answer"
+
+
+def comparison_rows(pairs: dict[str, Paired], likelier: Likelier | None = None) -> list[list]:
+    """Rows of the admin's table: set, scenes, old, new, scenes better by old / by new, p. The
+    valid rate's rows count right answers; the probability's row, which gives the answer more."""
+    rows = [[name, p.n, f"{p.old_valid:.3f}", f"{p.new_valid:.3f}", p.only_old, p.only_new,
              f"{p.p:.3g}"] for name, p in pairs.items()]
+    if likelier is not None:
+        rows.append([LIKELIER_ROW, likelier.n, f"{likelier.old_p:.3f}", f"{likelier.new_p:.3f}",
+                     likelier.higher_old, likelier.higher_new, f"{likelier.p:.3g}"])
+    return rows
 
 
-COMPARISON_COLUMNS = ["set", "scenes", "old valid", "new valid", "right only by old",
-                      "right only by new", "sign test p"]
+COMPARISON_COLUMNS = ["set", "scenes", "old", "new", "better by old", "better by new",
+                      "sign test p"]

@@ -9,13 +9,20 @@ Two sets decide, both scored as the app answers (beam 3, mirror averaging):
 
 For each set the old and new answers are paired scene by scene: the scenes right only by the old
 model, only by the new, and McNemar's exact sign test of that split (``metrics.paired_counts``).
+A few dozen held-out corrections rarely split on right answers, so they are also paired on the
+probability each model gives the annotator's answer (``Likelier``): a proper score, which rises
+only where a model learned what the annotators say.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
+import math
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +30,7 @@ from ..checkpoint import read_checkpoint
 from ..metrics import answered_right, paired_counts
 from ..model.batch import SceneSet
 
-REGRESSION_N = 1000
+REGRESSION_N = 2000
 REGRESSION_SEED = 40_001   # no README test set, no benchmark uses it
 SIGNIFICANT_P = 0.05
 
@@ -79,11 +86,27 @@ class RegressionRecipe:
         return load_scene_set(folder, size)
 
 
-def right_answers(model, scenes: SceneSet) -> list[bool]:
-    """Which scenes the model answers with a valid sequence, as the app answers (beam 3, mirror)."""
+@contextmanager
+def one_builder(cache_dir: Path, key: str) -> Iterator[None]:
+    """Held while a process builds or scores the set ``key`` under ``cache_dir``: a second
+    process (the app's warm-up and a job, or two jobs) waits, then reads what the first wrote."""
+    cache_dir = Path(cache_dir)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    with open(cache_dir / f".{key}.lock", "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)  # released when the file closes, or the process dies
+        yield
+
+
+def answers(model, scenes: SceneSet):
+    """The model's answers as the app answers (beam 3, mirror averaging), with each labelled
+    scene's label NLL (``training.evaluate.ScenePredictions``)."""
     from ..training.evaluate import predict_scenes
-    preds = predict_scenes(model, scenes, beam=3, mirror=True).preds
-    return answered_right(preds, scenes.valids)
+    return predict_scenes(model, scenes, beam=3, mirror=True)
+
+
+def right_answers(model, scenes: SceneSet) -> list[bool]:
+    """Which scenes the model answers with a valid sequence, as the app answers."""
+    return answered_right(answers(model, scenes).preds, scenes.valids)
 
 
 def cached_right(cache_dir: Path, version: int, set_key: str, compute) -> list[bool]:
@@ -128,3 +151,36 @@ class Paired:
     @property
     def significantly_better(self) -> bool:
         return self.only_new > self.only_old and self.p < SIGNIFICANT_P
+
+
+@dataclass(frozen=True)
+class Likelier:
+    """Old against new on labelled scenes (the held-out corrections) by the probability each
+    gives the label: on how many each gives it more, and the exact sign test of that split."""
+
+    n: int
+    old_p: float  # geometric mean probability of the labels under the old model
+    new_p: float
+    higher_old: int
+    higher_new: int
+    p: float
+
+    @classmethod
+    def of(cls, old_nll: list[float], new_nll: list[float]) -> "Likelier":
+        c = paired_counts([a < b for a, b in zip(old_nll, new_nll)],
+                          [b < a for a, b in zip(old_nll, new_nll)])
+        n = len(old_nll)
+        mean = (lambda v: math.exp(-sum(v) / n)) if n else (lambda v: float("nan"))
+        return cls(n=n, old_p=mean(old_nll), new_p=mean(new_nll), higher_old=c["only_a"],
+                   higher_new=c["only_b"], p=c["sign_p"])
+
+    @property
+    def significantly_better(self) -> bool:
+        return self.higher_new > self.higher_old and self.p < SIGNIFICANT_P
+
+
+def held_out_pairs(old_model, new_model, held: SceneSet) -> tuple[Paired, Likelier]:
+    """Old and new on the held-out corrections: right answers, and the labels' probability."""
+    old, new = answers(old_model, held), answers(new_model, held)
+    return (Paired.of(answered_right(old.preds, held.valids),
+                      answered_right(new.preds, held.valids)), Likelier.of(old.nlls, new.nlls))

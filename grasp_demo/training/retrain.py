@@ -9,6 +9,7 @@ core, and a cancelled job is simply terminated.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -18,7 +19,15 @@ import torch
 
 from ..spec import seq_key
 from .fine_tune import FineTuneOptions, fine_tune
-from .regression import REGRESSION_N, Paired, RegressionRecipe, cached_right, right_answers
+from .regression import (
+    REGRESSION_N,
+    Paired,
+    RegressionRecipe,
+    cached_right,
+    held_out_pairs,
+    one_builder,
+    right_answers,
+)
 
 Example = tuple[np.ndarray, list[str]]  # views (V, H, W) uint8 and the corrected tokens
 
@@ -44,9 +53,29 @@ def _held_set(held: list[Example], size: int):
     return SceneSet.from_items([(v, toks, {seq_key(toks): 1.0}) for v, toks in held], size)
 
 
+def parent_evidence(source: str, parent: int, shipped: str, cache_dir: str,
+                    regression_n: int = REGRESSION_N):
+    """The parent's side of a comparison: the regression set (built once and kept as a dataset
+    folder) and the parent's answers on it (scored once and cached). One process at a time
+    builds them; another waits, then reads them. Returns (parent checkpoint, recipe, scenes,
+    the parent's right/wrong vector)."""
+    from ..checkpoint import load_checkpoint
+
+    old = load_checkpoint(source)
+    recipe = RegressionRecipe.of_shipped(shipped)
+    recipe = RegressionRecipe(recipe.families, n=regression_n, n_views=recipe.n_views)
+    size = int(old.config.image_size)
+    with one_builder(Path(cache_dir), f"{recipe.key}_px{size}"):
+        scenes = recipe.scenes(size, cache=Path(cache_dir) / "sets")
+        old_right = cached_right(Path(cache_dir), parent, recipe.key,
+                                 lambda: right_answers(old.model, scenes))
+    return old, recipe, scenes, old_right
+
+
 def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> dict:
     """Fine-tune, then pair old and new answers; returns the weights' path, the fine-tune's
-    steps and time, the paired counts per set and the new model's regression answers."""
+    steps and time, the paired counts per set, the held-out corrections' probabilities and the
+    new model's regression answers."""
     from ..checkpoint import load_checkpoint
 
     torch.set_num_threads(max(1, spec.threads))
@@ -54,22 +83,26 @@ def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> di
                          progress=progress)
     if progress is not None:
         progress({"phase": "evaluating"})
-    old, new = load_checkpoint(spec.source), load_checkpoint(path)
-    recipe = RegressionRecipe.of_shipped(spec.shipped)
-    recipe = RegressionRecipe(recipe.families, n=spec.regression_n, n_views=recipe.n_views)
-    size = int(old.config.image_size)
-    scenes = recipe.scenes(size, cache=Path(spec.cache_dir) / "sets")
-    old_right = cached_right(Path(spec.cache_dir), spec.parent, recipe.key,
-                             lambda: right_answers(old.model, scenes))
+    old, recipe, scenes, old_right = parent_evidence(spec.source, spec.parent, spec.shipped,
+                                                     spec.cache_dir, spec.regression_n)
+    new = load_checkpoint(path)
     new_right = right_answers(new.model, scenes)
-    pairs = {"regression": Paired.of(old_right, new_right)}
+    pairs, likelier = {"regression": Paired.of(old_right, new_right)}, None
     if spec.held:
-        held = _held_set(spec.held, size)
-        pairs["corrections"] = Paired.of(right_answers(old.model, held),
-                                         right_answers(new.model, held))
+        pairs["corrections"], likelier = held_out_pairs(
+            old.model, new.model, _held_set(spec.held, int(old.config.image_size)))
     return {"path": str(path), "steps": ft.get("steps"), "elapsed_s": ft.get("elapsed_s"),
-            "pairs": {k: asdict(v) for k, v in pairs.items()}, "regression_key": recipe.key,
+            "pairs": {k: asdict(v) for k, v in pairs.items()},
+            "likelier": asdict(likelier) if likelier else None, "regression_key": recipe.key,
             "new_regression_right": [int(r) for r in new_right]}
+
+
+def warm_main(source: str, parent: int, shipped: str, cache_dir: str, regression_n: int) -> None:
+    """The app's warm-up subprocess: build the parent's evidence before the first job needs it,
+    on one thread at a low priority, so predictions keep the machine."""
+    os.nice(10)
+    torch.set_num_threads(1)
+    parent_evidence(source, parent, shipped, cache_dir, regression_n)
 
 
 def child_main(conn, spec: RetrainSpec) -> None:
