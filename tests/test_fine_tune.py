@@ -66,3 +66,42 @@ def test_train_top_keeps_the_lower_stages_and_moves_the_rest(tmp_path) -> None:
     assert lower and all(torch.equal(old[k], new[k]) for k in lower)
     assert not torch.equal(old["decoder.out.weight"], new["decoder.out.weight"])
     assert not torch.equal(old[f"backbone.{convs[-1]}.weight"], new[f"backbone.{convs[-1]}.weight"])
+
+
+def test_distillation_is_the_kl_to_the_teacher_on_the_marked_scenes_only(tmp_path) -> None:
+    from grasp_demo.training.loop import distill_loss
+
+    student = load_checkpoint(make_checkpoint(tmp_path / "s.pt")).model.eval()
+    b = synthetic_scenes(4).batch(torch.arange(4))
+    inputs = (b.views, b.mask, b.targets)
+    logits, _ = student(*inputs)
+    every, none = torch.ones(4, dtype=torch.bool), torch.zeros(4, dtype=torch.bool)
+    assert float(distill_loss(student, inputs, None, logits, every)) == pytest.approx(0, abs=1e-5)
+    teacher = load_checkpoint(make_checkpoint(tmp_path / "s.pt")).model.eval()
+    with torch.no_grad():
+        for p in teacher.decoder.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    kd = distill_loss(teacher, inputs, None, logits, every)
+    assert float(kd) > 0.01 and kd.requires_grad  # it trains the student, not the teacher
+    assert float(distill_loss(teacher, inputs, None, logits, none)) == 0.0
+    half = torch.tensor([True, True, False, False])
+    parts = [distill_loss(teacher, inputs, None, logits, m) for m in (half, ~half)]
+    assert float(sum(parts)) == pytest.approx(float(kd), rel=1e-5)  # a sum over the scenes
+
+
+def test_a_distilled_fine_tune_runs_the_teacher_on_the_replay(tmp_path, monkeypatch) -> None:
+    import grasp_demo.training.loop as loop
+
+    marked = []
+    real = loop.distill_loss
+
+    def spy(teacher, inputs, streams, logits, scenes):
+        marked.append(scenes.clone())
+        return real(teacher, inputs, streams, logits, scenes)
+    monkeypatch.setattr(loop, "distill_loss", spy)
+    parent = make_checkpoint(tmp_path / "p.pt")
+    scenes = synthetic_scenes(3)
+    examples = [(scenes.views[i].numpy(), ["reach:top", "close:power"]) for i in range(3)]
+    opts = FineTuneOptions(n_replay=5, n_val=2, epochs=1, batch_size=8, repeat=1, distill=1.0)
+    fine_tune(parent, examples, out=tmp_path / "kd.pt", options=opts)
+    assert len(marked) == 1 and int(marked[0].sum()) == 5  # the 5 replay scenes, not the 3

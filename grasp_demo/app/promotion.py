@@ -34,7 +34,7 @@ def _line(name: str, p: Paired) -> str:
 def _likelier_line(q: Likelier) -> str:
     return (f"the annotators' answers to the held-out corrections: geometric mean probability "
             f"{q.old_p:.3f} -> {q.new_p:.3f} (more probable by the new on {q.higher_new}, by "
-            f"the old on {q.higher_old}, p = {q.p:.3g})")
+            f"the old on {q.higher_old}, signed-rank p = {q.p:.3g})")
 
 
 def _gain(corrections: Paired | None, likelier: Likelier | None) -> str | None:
@@ -92,5 +92,4 @@ def comparison_rows(pairs: dict[str, Paired], likelier: Likelier | None = None) 
     return rows
 
 
-COMPARISON_COLUMNS = ["set", "scenes", "old", "new", "better by old", "better by new",
-                      "sign test p"]
+COMPARISON_COLUMNS = ["set", "scenes", "old", "new", "better by old", "better by new", "p"]

@@ -241,10 +241,10 @@ def _retrain_panel(w: SimpleNamespace) -> None:
     w.loss_plot = gr.LinePlot(x="step", y="loss", title="Training loss", elem_id="loss-plot",
                               height=220, label="Training loss", visible=False)
     w.comparison = gr.Dataframe(headers=admin.COMPARISON_COLUMNS,
-                                label="Old vs new model, scene by scene (exact sign test): "
-                                      "valid rate and scenes right only by one; for 'p of the "
-                                      "answer', the annotators' answers' mean probability and "
-                                      "on how many each model makes it likelier",
+                                label="Old vs new model, scene by scene: valid rate, scenes right "
+                                      "only by one, exact sign test; for 'p of the answer', "
+                                      "the annotators' answers' mean probability, on how many "
+                                      "each model makes it likelier, signed-rank test",
                                 elem_id="comparison",
                                 interactive=False)
     with gr.Accordion("Job details (JSON)", open=False):

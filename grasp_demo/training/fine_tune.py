@@ -46,6 +46,7 @@ class FineTuneOptions:
     train: str = "all"             # the weights trained: TRAINS
     pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
     ema: float = 0.0               # decay of a moving average of the weights (0: off)
+    distill: float = 0.0           # weight of the KL to the parent's answers on the replay
     keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
     blend: float = 0.6             # share of the fine-tuned weights in the result, the rest the
     #                                parent's (weight-space ensembling, as WiSE-FT; 1: off)
@@ -64,8 +65,9 @@ class FineTuneOptions:
         if self.replay not in REPLAYS or self.keep not in KEEPS or self.train not in TRAINS:
             raise ValueError(f"replay must be one of {REPLAYS}, keep one of {KEEPS} and train "
                              f"one of {TRAINS}")
-        if self.pull < 0 or self.weight_decay < 0 or not 0 <= self.ema < 1:
-            raise ValueError("pull and weight_decay must be >= 0, and ema from 0 to below 1")
+        if min(self.pull, self.weight_decay, self.distill) < 0 or not 0 <= self.ema < 1:
+            raise ValueError("pull, weight_decay and distill must be >= 0, and ema from 0 to "
+                             "below 1")
         if not 0 < self.blend <= 1:
             raise ValueError("blend (the fine-tuned weights' share) must be in (0, 1]")
         return self
@@ -142,6 +144,7 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
             parts.append(SceneSet.from_items(
                 [(v, list(lab), None) for v, lab in missed] * o.focus, size))
     recipe = replay_recipe(base.data_recipe, o.replay)
+    n_taught = sum(len(p) for p in parts)  # the replay, drawn last, is what distillation keeps
     if o.n_replay > 0:
         parts.append(_draw(recipe, o.n_replay, o.seed, size, o.workers))
     train = _concat(parts)
@@ -149,8 +152,8 @@ def fine_tune(checkpoint: str | os.PathLike, examples: list[tuple[object, list[s
     fit_opts = FitOptions(epochs=o.epochs, batch_size=o.batch_size, lr=o.lr,
                           weight_decay=o.weight_decay, seed=o.seed, eval_every=0,
                           patience=10_000, keep=o.keep, budget_s=o.budget_s, augment=o.augment,
-                          ema=o.ema, freeze_bn=o.freeze_bn, pull=o.pull, progress_bar=False,
-                          callback=progress)
+                          ema=o.ema, freeze_bn=o.freeze_bn, pull=o.pull, distill=o.distill,
+                          distill_from=n_taught, progress_bar=False, callback=progress)
     if o.train == "top":
         freeze_lower(new.model)
     result = fit(new.model, train, val, fit_opts)

@@ -18,6 +18,7 @@ import torch.distributed as dist
 from ..model import AugmentConfig, GraspNet, MarkovModel, augment_batch
 from ..model.augment import augment_streams, streams_supported
 from ..model.batch import SceneSet
+from ..model.vocab import PAD_ID
 from .evaluate import evaluate
 
 
@@ -136,7 +137,9 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
                     clip: float = 5.0, precision: str = "fp32", by_stream: bool = True,
                     average_every: int = 0, schedule: str = "cosine",
                     lr_floor: float = LR_FLOOR, freeze_bn: bool = False,
-                    anchor: list[torch.Tensor] | None = None, pull: float = 0.0) -> dict:
+                    anchor: list[torch.Tensor] | None = None, pull: float = 0.0,
+                    teacher: torch.nn.Module | None = None, distill: float = 0.0,
+                    distill_from: int = 0) -> dict:
     """One pass over ``scenes`` (this rank's share). The one optimizer-step path of the project.
 
     ``on_step(state, loss)`` runs after every step (progress, evaluation, checkpoints, time
@@ -150,6 +153,10 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
     they were). ``anchor`` (one tensor per trainable parameter, in ``parameters()`` order) with
     ``pull`` > 0 moves every parameter after each step towards its anchor by lr x ``pull`` of
     the difference: L2-SP decoupled from the adaptive step, as AdamW decouples weight decay.
+    ``teacher`` (a frozen model) with ``distill`` > 0 adds ``distill`` x the KL divergence of the
+    model's next-token distributions from the teacher's, teacher-forced on the labels, for the
+    scenes at index ``distill_from`` and on (learning without forgetting: what the model answered
+    before is kept where it should be, not only its argmax).
     Returns {"loss", "steps", "scenes", "stopped"}.
     """
     model.train()
@@ -181,9 +188,13 @@ def train_one_epoch(model: torch.nn.Module, optimizer: torch.optim.Optimizer, sc
         step_lr = lr_at(state.progress, lr, floor=lr_floor, schedule=schedule)
         for group in optimizer.param_groups:
             group["lr"] = step_lr
+        inputs = (None if views is None else views.to(d.device), mask.to(d.device),
+                  b.targets.to(d.device))
         with autocast(d.device, precision):
-            _, loss = model(None if views is None else views.to(d.device), mask.to(d.device),
-                            b.targets.to(d.device), streams=streams)
+            logits, loss = model(*inputs, streams=streams)
+            if teacher is not None and distill > 0:
+                loss = loss + distill * distill_loss(teacher, inputs, streams, logits,
+                                                     idx >= distill_from)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
@@ -213,6 +224,26 @@ def fit_markov(scenes: SceneSet, order: int = 3, alpha: float = 0.1) -> MarkovMo
 # --------------------------------------------------------------------------- the loop
 
 
+def distill_loss(teacher: torch.nn.Module, inputs: tuple, streams, logits: torch.Tensor,
+                 scenes: torch.Tensor) -> torch.Tensor:
+    """KL(teacher || model) of the next-token distributions, summed over the real tokens of the
+    rows whose scene is marked in ``scenes`` (B,), divided by B as the loss is."""
+    _, mask, targets = inputs
+    rows = scenes.to(logits.device)
+    if targets.scene_index is not None:
+        rows = rows[targets.scene_index]
+    if not bool(rows.any()):
+        return logits.new_zeros(())
+    with torch.no_grad():
+        t_logits, _ = teacher(*inputs, streams=streams)
+    real = (targets.tokens[:, 1:] != PAD_ID) & rows[:, None]  # (R, T-1)
+    t_logp = torch.log_softmax(t_logits.float(), -1)
+    ruled_out = torch.isinf(t_logp)  # tokens the grammar forbids (-inf logits) add nothing
+    s_logp = torch.log_softmax(logits.float(), -1).masked_fill(ruled_out, 0.0)
+    kl = (t_logp.exp() * (t_logp.masked_fill(ruled_out, 0.0) - s_logp)).sum(-1)
+    return (kl * real).sum() / mask.shape[0]
+
+
 @dataclass
 class FitOptions:
     """How ``fit`` trains; the CLI fills it from its flags, ``fine_tune`` from its arguments."""
@@ -237,6 +268,8 @@ class FitOptions:
     local_sgd: int = 0             # under torchrun: steps between parameter averages (0: DDP)
     freeze_bn: bool = False        # BatchNorm running statistics stay those the fit started with
     pull: float = 0.0              # decoupled L2-SP towards the starting weights, per unit of lr
+    distill: float = 0.0           # weight of the KL to the starting model's answers (0: off)
+    distill_from: int = 0          # ... on the training scenes from this index on
 
 
 def make_ema(net: torch.nn.Module, decay: float) -> torch.optim.swa_utils.AveragedModel:
@@ -385,6 +418,7 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     state = TrainState(total_steps=opts.epochs * steps_per_epoch, budget_s=opts.budget_s)
     resume_path = Path(resume_path) if resume_path else None
     anchor = [p.detach().clone() for p in params] if opts.pull > 0 else None
+    teacher = copy.deepcopy(net).eval().requires_grad_(False) if opts.distill > 0 else None
 
     def save_resume() -> None:
         if resume_path is None:
@@ -410,7 +444,8 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
                             on_step=loop.on_step, precision=opts.precision,
                             average_every=local, schedule=opts.lr_schedule,
                             lr_floor=opts.lr_floor, freeze_bn=opts.freeze_bn, anchor=anchor,
-                            pull=opts.pull)
+                            pull=opts.pull, teacher=teacher, distill=opts.distill,
+                            distill_from=opts.distill_from)
         stopped = r["stopped"]
         if not stopped:
             state.epoch, state.epoch_step = state.epoch + 1, 0

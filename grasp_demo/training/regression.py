@@ -10,8 +10,8 @@ Two sets decide, both scored as the app answers (beam 3, mirror averaging):
 For each set the old and new answers are paired scene by scene: the scenes right only by the old
 model, only by the new, and McNemar's exact sign test of that split (``metrics.paired_counts``).
 A few dozen held-out corrections rarely split on right answers, so they are also paired on the
-probability each model gives the annotator's answer (``Likelier``): a proper score, which rises
-only where a model learned what the annotators say.
+probability each model gives the annotator's answer (``Likelier``, Wilcoxon's signed-rank test):
+a proper score, which rises only where a model learned what the annotators say.
 """
 
 from __future__ import annotations
@@ -156,7 +156,8 @@ class Paired:
 @dataclass(frozen=True)
 class Likelier:
     """Old against new on labelled scenes (the held-out corrections) by the probability each
-    gives the label: on how many each gives it more, and the exact sign test of that split."""
+    gives the label: on how many each gives it more, and the two-sided Wilcoxon signed-rank test
+    of the paired log-probabilities (it weighs how much likelier, not only which)."""
 
     n: int
     old_p: float  # geometric mean probability of the labels under the old model
@@ -172,11 +173,19 @@ class Likelier:
         n = len(old_nll)
         mean = (lambda v: math.exp(-sum(v) / n)) if n else (lambda v: float("nan"))
         return cls(n=n, old_p=mean(old_nll), new_p=mean(new_nll), higher_old=c["only_a"],
-                   higher_new=c["only_b"], p=c["sign_p"])
+                   higher_new=c["only_b"], p=_signed_rank_p(old_nll, new_nll))
 
     @property
     def significantly_better(self) -> bool:
-        return self.higher_new > self.higher_old and self.p < SIGNIFICANT_P
+        return self.new_p > self.old_p and self.p < SIGNIFICANT_P
+
+
+def _signed_rank_p(a: list[float], b: list[float]) -> float:
+    """Two-sided Wilcoxon signed-rank p of paired values (1 when every pair is equal)."""
+    from scipy.stats import wilcoxon
+    if not any(x != y for x, y in zip(a, b)):
+        return 1.0
+    return float(wilcoxon(a, b).pvalue)
 
 
 def held_out_pairs(old_model, new_model, held: SceneSet) -> tuple[Paired, Likelier]:
