@@ -1,6 +1,6 @@
 """GraspWorld app.
 
-    python app.py [--host 127.0.0.1] [--port 7860] [--data-dir data] [--auth FILE]
+    python app.py [--host 127.0.0.1] [--port 7860] [--data-dir data] [--auth FILE] [--no-warm-up]
 
 Thin by design: it parses the arguments, refuses to listen beyond this machine without auth or
 on a data folder it cannot write (one line, exit status 2), and launches
@@ -32,6 +32,9 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help="users file, one 'name:password[:admin|annotator]' per line")
     p.add_argument("--weights", default=str(DEFAULT_WEIGHTS),
                    help=f"shipped model weights = version 1 (default {DEFAULT_WEIGHTS})")
+    p.add_argument("--no-warm-up", dest="warm_up", action="store_false",
+                   help="do not build the retraining's regression set in the background at "
+                        "start (the first retraining then builds it, about 40 s longer)")
     return p
 
 
@@ -89,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     except StoreError as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 2
-    demo.grasp_ctx.warm_up()  # the first retraining's regression set, built in the background
+    if args.warm_up:
+        demo.grasp_ctx.warm_up()  # the first retraining's regression set, built in the background
     demo.queue(default_concurrency_limit=4).launch(
         server_name=server_name(args.host), server_port=args.port, **launch_kwargs(demo))
     return 0

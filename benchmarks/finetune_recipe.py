@@ -48,7 +48,7 @@ TARGET_GAIN, TARGET_LOSS, TARGET_S = 0.05, 0.005, 90.0
 # The recipe fine_tune had before FineTuneOptions (its fixed choices), as --set pairs.
 PRESETS = {"default": [],
            "before": ["replay=plain", "keep=best", "aug=fit", "weight_decay=1e-4", "epochs=2",
-                      "lr=3e-4", "n_replay=96", "freeze_bn=false", "pull=0", "ema=0",
+                      "lr=3e-4", "n_replay=96", "freeze_bn=false", "pull=0", "ema=0", "distill=0",
                       "repeat=1"]}
 
 

@@ -178,7 +178,7 @@ def test_a_really_full_disk_refuses_saves_by_name_and_keeps_predicting(tmp_path,
 
 def _start(data: Path, weights: Path, wrap: list[str] | None = None) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(REPO / "app.py"), "--data-dir", str(data), "--weights",
-           str(weights), "--port", str(free_port())]
+           str(weights), "--port", str(free_port()), "--no-warm-up"]
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
     if wrap:  # the last word of ``wrap`` is a shell script that the command completes
         cmd = [*wrap[:-1], wrap[-1] + " " + " ".join(f"'{c}'" for c in cmd)]
@@ -369,7 +369,8 @@ def test_the_app_starts_on_ipv6_loopback(tmp_path, weights) -> None:
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--host", "::1", "--port",
                              str(port), "--data-dir", str(tmp_path / "data"), "--weights",
-                             str(weights)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                             str(weights), "--no-warm-up"], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     try:
         end, status = time.time() + 120, None

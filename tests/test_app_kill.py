@@ -23,7 +23,8 @@ def test_sigkill_mid_save_keeps_every_acknowledged_save(tmp_path) -> None:
     data, port = tmp_path / "data", free_port()
     env = dict(os.environ, PYTHONPATH=str(REPO))
     proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--port", str(port),
-                             "--data-dir", str(data), "--weights", str(weights)],
+                             "--data-dir", str(data), "--weights", str(weights),
+                             "--no-warm-up"],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         url = f"http://127.0.0.1:{port}/"

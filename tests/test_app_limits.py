@@ -37,7 +37,8 @@ def test_twelve_decompression_bombs_stay_within_300_mb(tmp_path) -> None:
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
     proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--port", str(port),
-                             "--data-dir", str(tmp_path / "data"), "--weights", str(weights)],
+                             "--data-dir", str(tmp_path / "data"), "--weights", str(weights),
+                             "--no-warm-up"],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         url = f"http://127.0.0.1:{port}/"

@@ -46,9 +46,10 @@ class FineTuneOptions:
     train: str = "all"             # the weights trained: TRAINS
     pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
     ema: float = 0.0               # decay of a moving average of the weights (0: off)
-    distill: float = 0.0           # weight of the KL to the parent's answers on the replay
+    distill: float = 30.0          # weight of the KL to the parent's answers on the replay
+    #                                (learning without forgetting; 0: off)
     keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
-    blend: float = 0.6             # share of the fine-tuned weights in the result, the rest the
+    blend: float = 1.0             # share of the fine-tuned weights in the result, the rest the
     #                                parent's (weight-space ensembling, as WiSE-FT; 1: off)
     augment: AugmentConfig | None = field(default_factory=_augment)
     seed: int = 0
