@@ -56,16 +56,22 @@ def test_a_gain_without_forgetting_is_recommended() -> None:
     assert "significantly more held-out corrections answered right" in d.reason
 
 
-def test_as_many_right_and_likelier_answers_is_a_gain_only_when_significant() -> None:
+def test_as_many_right_and_likelier_answers_is_a_gain_said_significant_or_not() -> None:
     reg, tie = _pair(1000, 950, 2, 3), _pair(20, 12, 1, 1)
     sure = Likelier.of([2.0] * 20, [1.0] * 18 + [3.0] * 2)  # 18 likelier by the new, 2 by the old
     assert (sure.higher_new, sure.higher_old) == (18, 2) and sure.significantly_better
     d = decide(reg, tie, sure)
-    assert d.promote and "significantly more probable" in d.reason
+    assert d.promote and "on most of them (significantly)" in d.reason
     assert "more probable by the new on 18, by the old on 2" in d.reason
-    unsure = Likelier.of([2.0] * 20, [1.0] * 12 + [3.0] * 8)  # 12 against 8: p = 0.5
-    assert not unsure.significantly_better
-    assert not decide(reg, tie, unsure).promote
+    unsure = Likelier.of([2.0] * 20, [1.0] * 12 + [3.0] * 8)  # 12 against 8: p = 0.37
+    assert not unsure.significantly_better and unsure.new_p > unsure.old_p
+    d = decide(reg, tie, unsure)
+    assert d.promote and "on most of them (though not significantly)" in d.reason
+    less = Likelier.of([1.0] * 20, [2.0] * 12 + [0.5] * 8)  # the answers less probable
+    assert less.new_p < less.old_p and not decide(reg, tie, less).promote
+    few = Likelier.of([1.0] * 20, [1.1] * 12 + [0.1] * 8)  # likelier on average, not on most
+    assert few.new_p > few.old_p and few.higher_new < few.higher_old
+    assert not decide(reg, tie, few).promote
     fewer = _pair(20, 12, 2, 1)  # likelier answers do not outweigh fewer right ones
     assert not decide(reg, fewer, sure).promote
     assert not decide(_pair(1000, 900, 40, 5), tie, sure).promote  # nor forgetting

@@ -38,16 +38,19 @@ def _likelier_line(q: Likelier) -> str:
 
 
 def _gain(corrections: Paired | None, likelier: Likelier | None) -> str | None:
-    """Why the new version is better on the held-out corrections, or None when it is not."""
+    """Why the new version is better on the held-out corrections, or None when it is not. A
+    few dozen corrections rarely make a gain significant (the docs measure it), so the point
+    estimate decides and the reason says whether the gain is significant."""
     if corrections is None:
         return None
     if corrections.only_new > corrections.only_old:
         sure = "significantly " if corrections.significantly_better else ""
         return f"{sure}more held-out corrections answered right"
     if corrections.only_new == corrections.only_old and likelier is not None \
-            and likelier.significantly_better:
-        return ("as many held-out corrections answered right, and the annotators' answers "
-                "significantly more probable")
+            and likelier.new_p > likelier.old_p and likelier.higher_new > likelier.higher_old:
+        sure = "significantly" if likelier.significantly_better else "though not significantly"
+        return (f"as many held-out corrections answered right, and the annotators' answers "
+                f"more probable, on average and on most of them ({sure})")
     return None
 
 
@@ -55,8 +58,8 @@ def decide(regression: Paired, corrections: Paired | None,
            likelier: Likelier | None = None) -> Decision:
     """Promote when the new version does not forget (no significant loss and at most
     ``MAX_LOSS`` on the regression set) and does better on the held-out corrections: answers
-    more of them right, or as many and gives the annotators' answers significantly more
-    probability (few corrections rarely split on right answers)."""
+    more of them right, or as many and gives the annotators' answers more probability, on
+    average and on most of them (few corrections rarely split on right answers)."""
     reg = _line("regression set", regression)
     cor = _line("held-out corrections", corrections) if corrections else \
         "no held-out corrections (save more: every 5th is held out)"
@@ -72,7 +75,7 @@ def decide(regression: Paired, corrections: Paired | None,
     gain = _gain(corrections, likelier)
     if gain is None:
         return Decision(False, f"no gain shown: it answers no more held-out corrections right, "
-                               f"nor makes the annotators' answers significantly more probable. "
+                               f"nor makes the annotators' answers more probable. "
                                f"{reg}; {cor}", needs_confirm=False)
     return Decision(True, f"promote: {gain}, and no loss on what the model knew. {cor}; {reg}",
                     needs_confirm=False)

@@ -46,7 +46,7 @@ class FineTuneOptions:
     train: str = "all"             # the weights trained: TRAINS
     pull: float = 0.0              # decoupled L2-SP towards the parent, per unit of lr
     ema: float = 0.0               # decay of a moving average of the weights (0: off)
-    distill: float = 30.0          # weight of the KL to the parent's answers on the replay
+    distill: float = 10.0          # weight of the KL to the parent's answers on the replay
     #                                (learning without forgetting; 0: off)
     keep: str = "last"             # the weights kept: "last", or "best" on the n_val scenes
     blend: float = 1.0             # share of the fine-tuned weights in the result, the rest the
