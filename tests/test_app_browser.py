@@ -3,7 +3,8 @@
 Upload two views, predict, see the sequence and the saliency, correct a step, use the keyboard
 shortcuts, save, and see the record in the table. Saves a screenshot (``APP_SCREENSHOT=path`` to
 choose where, e.g. ``docs/app.png``; ``APP_WEIGHTS=weights/grasp_net.pt`` to show a real model
-instead of the tiny random one).
+instead of the tiny random one); ``APP_RETRAIN_SCREENSHOT=path`` saves the retraining panel after a
+job.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from contextlib import contextmanager
 
 import pytest
 from app_support import EXAMPLE_VIEWS, REPO, launch, make_checkpoint
+
+from grasp_demo.app.promotion import LIKELIER_ROW
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -466,6 +469,10 @@ def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_
         expect(page.locator("#comparison")).to_contain_text("regression")
         expect(page.locator("#comparison").get_by_role("gridcell", name="40",
                                                        exact=True)).to_have_count(1)
+        expect(page.locator("#comparison")).to_contain_text(LIKELIER_ROW)
+        if os.environ.get("APP_RETRAIN_SCREENSHOT"):  # the panel after a job, to look at
+            page.locator("#comparison").scroll_into_view_if_needed()
+            page.screenshot(path=os.environ["APP_RETRAIN_SCREENSHOT"], full_page=True)
         page.locator("#version-number input").fill("2")
         page.locator("#promote-anyway input").check()
         page.locator("#promote-btn").click()

@@ -105,3 +105,24 @@ def test_a_distilled_fine_tune_runs_the_teacher_on_the_replay(tmp_path, monkeypa
     opts = FineTuneOptions(n_replay=5, n_val=2, epochs=1, batch_size=8, repeat=1, distill=1.0)
     fine_tune(parent, examples, out=tmp_path / "kd.pt", options=opts)
     assert len(marked) == 1 and int(marked[0].sum()) == 5  # the 5 replay scenes, not the 3
+
+
+def test_the_same_fine_tune_gives_the_same_weights(tmp_path) -> None:
+    """Bounded by steps, not by the clock, and drawing no global random numbers (a model without
+    dropout): the same job gives the same weights, whatever ran in the process before."""
+    from grasp_demo.checkpoint import save_checkpoint
+    from grasp_demo.model import GraspNet, GraspNetConfig
+
+    torch.manual_seed(0)
+    cfg = GraspNetConfig(backbone="tiny", image_size=32, embed_dim=16, hidden_dim=32,
+                         color_hidden=4, dropout=0.0)
+    parent = save_checkpoint(tmp_path / "p.pt", GraspNet(cfg))
+    scenes = synthetic_scenes(4)
+    examples = [(scenes.views[i].numpy(), ["reach:top", "close:power"]) for i in range(4)]
+    weights = []
+    for k in range(2):
+        torch.manual_seed(100 + k)  # another global random state each time
+        path, _ = fine_tune(parent, examples, out=tmp_path / f"ft{k}.pt",
+                            options=FineTuneOptions(epochs=1, n_replay=8, n_val=2))
+        weights.append(load_checkpoint(path).model.state_dict())
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])

@@ -53,7 +53,8 @@ class FineTuneOptions:
     #                                parent's (weight-space ensembling, as WiSE-FT; 1: off)
     augment: AugmentConfig | None = field(default_factory=_augment)
     seed: int = 0
-    budget_s: float | None = 600.0  # wall-clock budget of the training loop
+    budget_s: float | None = None   # a wall-clock budget (None: bounded by steps, so the same
+    #                                job gives the same weights; a budget steers the schedule)
     workers: int = 1               # processes generating the replay scenes
 
     def check(self) -> "FineTuneOptions":
