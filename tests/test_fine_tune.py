@@ -76,17 +76,19 @@ def test_distillation_is_the_kl_to_the_teacher_on_the_marked_scenes_only(tmp_pat
     inputs = (b.views, b.mask, b.targets)
     logits, _ = student(*inputs)
     every, none = torch.ones(4, dtype=torch.bool), torch.zeros(4, dtype=torch.bool)
-    assert float(distill_loss(student, inputs, None, logits, every)) == pytest.approx(0, abs=1e-5)
+    same = distill_loss(student, inputs, None, logits, every)
+    assert float(same.detach()) == pytest.approx(0, abs=1e-5)
     teacher = load_checkpoint(make_checkpoint(tmp_path / "s.pt")).model.eval()
     with torch.no_grad():
         for p in teacher.decoder.parameters():
             p.add_(0.5 * torch.randn_like(p))
     kd = distill_loss(teacher, inputs, None, logits, every)
-    assert float(kd) > 0.01 and kd.requires_grad  # it trains the student, not the teacher
-    assert float(distill_loss(teacher, inputs, None, logits, none)) == 0.0
+    assert float(kd.detach()) > 0.01 and kd.requires_grad  # it trains the student, not the teacher
+    assert float(distill_loss(teacher, inputs, None, logits, none).detach()) == 0.0
     half = torch.tensor([True, True, False, False])
     parts = [distill_loss(teacher, inputs, None, logits, m) for m in (half, ~half)]
-    assert float(sum(parts)) == pytest.approx(float(kd), rel=1e-5)  # a sum over the scenes
+    # a sum over the scenes
+    assert float(sum(parts).detach()) == pytest.approx(float(kd.detach()), rel=1e-5)
 
 
 def test_a_distilled_fine_tune_runs_the_teacher_on_the_replay(tmp_path, monkeypatch) -> None:
