@@ -163,3 +163,6 @@ def test_the_parents_evidence_is_built_once_then_read_back(tmp_path, monkeypatch
     monkeypatch.setattr(retrain, "right_answers", refuse)
     _, _, again, right_again = retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4)
     assert right_again == right and again.valids == scenes.valids
+    import grasp_demo.data.scenes as data_scenes
+    monkeypatch.setattr(data_scenes, "load_scene_set", refuse)  # the warm-up reads nothing
+    assert retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4, load=False) is None

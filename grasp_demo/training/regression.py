@@ -56,6 +56,11 @@ class RegressionRecipe:
         fam = "all" if not self.families else "-".join(self.families)
         return f"regression_n{self.n}_s{self.seed}_v{self.n_views}_{fam}"
 
+    def folder(self, cache: Path, size: int) -> Path:
+        """Where the set drawn at ``size`` is kept under ``cache`` (drawn at that size, not
+        resized from another)."""
+        return Path(cache) / f"{self.key}_px{size}"
+
     def scenes(self, size: int, workers: int = 1, cache: Path | None = None) -> SceneSet:
         """The set's scenes; with ``cache``, written there as a dataset folder the first time
         (``<cache>/<key>_px<size>``) and read back afterwards, a few seconds instead of generating
@@ -69,7 +74,7 @@ class RegressionRecipe:
             return generated_scene_set(self.n, self.seed, size=size, n_views=self.n_views,
                                        families=self.families, jitter=True, margins=True,
                                        balanced=True, workers=workers, progress=False)
-        folder = Path(cache) / f"{self.key}_px{size}"  # drawn at this size, not resized
+        folder = self.folder(cache, size)
         if folder.is_dir():
             try:
                 scenes = load_scene_set(folder, size)
@@ -109,9 +114,14 @@ def right_answers(model, scenes: SceneSet) -> list[bool]:
     return answered_right(answers(model, scenes).preds, scenes.valids)
 
 
+def score_path(cache_dir: Path, version: int, set_key: str) -> Path:
+    """Where a version's right/wrong vector on a set is cached."""
+    return Path(cache_dir) / f"v{int(version)}_{set_key}.json"
+
+
 def cached_right(cache_dir: Path, version: int, set_key: str, compute) -> list[bool]:
     """A version's right/wrong vector on a fixed set, computed once (``compute()``) and cached."""
-    path = Path(cache_dir) / f"v{int(version)}_{set_key}.json"
+    path = score_path(cache_dir, version, set_key)
     if path.is_file():
         try:
             return [bool(x) for x in json.loads(path.read_text())["right"]]

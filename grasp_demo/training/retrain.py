@@ -27,6 +27,7 @@ from .regression import (
     held_out_pairs,
     one_builder,
     right_answers,
+    score_path,
 )
 
 Example = tuple[np.ndarray, list[str]]  # views (V, H, W) uint8 and the corrected tokens
@@ -54,19 +55,23 @@ def _held_set(held: list[Example], size: int):
 
 
 def parent_evidence(source: str, parent: int, shipped: str, cache_dir: str,
-                    regression_n: int = REGRESSION_N):
+                    regression_n: int = REGRESSION_N, load: bool = True):
     """The parent's side of a comparison: the regression set (built once and kept as a dataset
     folder) and the parent's answers on it (scored once and cached). One process at a time
     builds them; another waits, then reads them. Returns (parent checkpoint, recipe, scenes,
-    the parent's right/wrong vector)."""
+    the parent's right/wrong vector); with ``load`` False (the warm-up), None without reading
+    the scenes when both are already there."""
     from ..checkpoint import load_checkpoint
 
     old = load_checkpoint(source)
     recipe = RegressionRecipe.of_shipped(shipped)
     recipe = RegressionRecipe(recipe.families, n=regression_n, n_views=recipe.n_views)
-    size = int(old.config.image_size)
-    with one_builder(Path(cache_dir), f"{recipe.key}_px{size}"):
-        scenes = recipe.scenes(size, cache=Path(cache_dir) / "sets")
+    size, sets = int(old.config.image_size), Path(cache_dir) / "sets"
+    with one_builder(Path(cache_dir), recipe.folder(sets, size).name):
+        if not load and recipe.folder(sets, size).is_dir() \
+                and score_path(cache_dir, parent, recipe.key).is_file():
+            return None
+        scenes = recipe.scenes(size, cache=sets)
         old_right = cached_right(Path(cache_dir), parent, recipe.key,
                                  lambda: right_answers(old.model, scenes))
     return old, recipe, scenes, old_right
@@ -102,7 +107,7 @@ def warm_main(source: str, parent: int, shipped: str, cache_dir: str, regression
     on one thread at a low priority, so predictions keep the machine."""
     os.nice(10)
     torch.set_num_threads(1)
-    parent_evidence(source, parent, shipped, cache_dir, regression_n)
+    parent_evidence(source, parent, shipped, cache_dir, regression_n, load=False)
 
 
 def child_main(conn, spec: RetrainSpec) -> None:
