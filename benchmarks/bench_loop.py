@@ -3,7 +3,8 @@
     python benchmarks/bench_loop.py [--families F,G] [--facets K] [--n 100] [--n-test 300]
 
 1. Builds a domain shift the shipped training never saw (default: the opt-in shape families with
-   arms, holes and thin parts; ``--families``, ``--facets``, ``--hard-appearance`` pick others).
+   arms, holes and thin parts that the weights were not trained on; ``--families``,
+   ``--facets``, ``--hard-appearance`` pick others).
 2. Starts ``app.py`` on a free loopback port with a throw-away data folder.
 3. For each of N scenes of the shift: ``/predict`` on its views, then ``/save_correction`` of its
    true label bound to that prediction (``prediction_id``), as an annotator would.
@@ -44,10 +45,8 @@ from grasp_demo.model.batch import SceneSet  # noqa: E402
 from grasp_demo.training.fine_tune import FineTuneOptions  # noqa: E402
 from grasp_demo.training.regression import right_answers  # noqa: E402
 from grasp_demo.world.sampler import SamplerOptions  # noqa: E402
-from grasp_demo.world.shapes import OPT_IN  # noqa: E402
+from grasp_demo.world.shapes import FAMILIES, OPT_IN  # noqa: E402
 
-IID_FAMILIES = ("box", "cylinder", "lying_cylinder", "sphere", "ellipsoid", "plate", "cone",
-                "bottle", "bracket")
 TARGETS = {"gain": 0.05, "loss": 0.005, "retrain_s": 120.0, "latency_ratio": 2.0}
 
 
@@ -57,10 +56,16 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def _shift(args) -> SamplerOptions:
-    return SamplerOptions(balanced=True, margins=True, jitter=True,
-                          families=tuple(args.families.split(",")), facets=args.facets,
-                          hard_appearance=args.hard_appearance)
+def trained_families(weights: Path) -> tuple[str, ...]:
+    """The families the weights were trained on (their recipe's; all default ones if unsaid)."""
+    return tuple(load_checkpoint(weights).data_recipe.get("families") or FAMILIES)
+
+
+def _shift(args, trained: tuple[str, ...]) -> SamplerOptions:
+    families = (tuple(args.families.split(",")) if args.families
+                else tuple(f for f in OPT_IN if f not in trained))
+    return SamplerOptions(balanced=True, margins=True, jitter=True, families=families,
+                          facets=args.facets, hard_appearance=args.hard_appearance)
 
 
 def _start_app(data: Path, port: int) -> subprocess.Popen:
@@ -143,8 +148,8 @@ def _warmed_up(data: Path, since: float, timeout: float = 600.0) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--families", default=",".join(OPT_IN),
-                    help="the shift's shape families (default: the opt-in families)")
+    ap.add_argument("--families", help="the shift's shape families (default: the opt-in "
+                    "families the weights were not trained on)")
     ap.add_argument("--facets", type=int, default=0, help="renderer variant (0: off)")
     ap.add_argument("--hard-appearance", action="store_true")
     ap.add_argument("--n", type=int, default=100, help="corrections saved (default 100)")
@@ -160,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="bench_loop_") as tmp:
         tmp = Path(tmp)
-        shift = _shift(args)
+        trained = trained_families(args.weights)
+        shift = _shift(args, trained)
         generate_dataset(tmp / "corrections", args.n, args.seed, options=shift, workers=2,
                          progress=False)
         port = _port()
@@ -187,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             child = Path(con.execute("SELECT path FROM versions WHERE id = ?",
                                      (vid,)).fetchone()[0])
         size = load_checkpoint(args.weights).config.image_size
-        iid = SamplerOptions(balanced=True, margins=True, jitter=True, families=IID_FAMILIES)
+        iid = SamplerOptions(balanced=True, margins=True, jitter=True, families=trained)
         sets = {"shift (held out)": _scenes(args.n_test, args.seed + 1, shift, size),
                 "iid (seed 10001)": _scenes(args.n_iid, 10001, iid, size)}
         res = score(args.weights, child, sets)
@@ -202,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
               "retrain_s": job["result"].get("elapsed_s") is not None
               and retrain_s <= TARGETS["retrain_s"],
               "latency_ratio": ratio <= TARGETS["latency_ratio"]}
-    print(f"shift: families {args.families}" + (f", facets {args.facets}" if args.facets else "")
+    print(f"shift: families {','.join(shift.families)}"
+          + (f", facets {args.facets}" if args.facets else "")
           + (", hard appearance" if args.hard_appearance else ""))
     print(f"{'set':<18} {'n':>5} {'old':>6} {'new':>6} {'only old':>9} {'only new':>9} {'p':>8}")
     for name, r in res.items():

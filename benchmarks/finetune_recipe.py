@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import shutil
 import statistics
 import sys
 import tempfile
@@ -148,6 +149,7 @@ def main(argv: list[str] | None = None) -> int:
            "as their label where its probability is at least --pseudo-min-p (self-training)")
     a("--pseudo-min-p", type=float, default=0.9)
     a("--threads", type=int, default=1)
+    a("--keep", type=Path, help="write each run's fine-tuned checkpoint here as run<i>.pt")
     a("--cache", type=Path, default=Path(tempfile.gettempdir()) / "grasp_demo_finetune_cache")
     a("--label", default="", help="a name for the row")
     a("--json", type=Path, help="append each run's figures to this JSON-lines file")
@@ -195,6 +197,9 @@ def main(argv: list[str] | None = None) -> int:
             path, metrics = fine_tune(args.weights, train, out=Path(tmp) / "ft.pt", options=opts)
             seconds = time.perf_counter() - t0
             new = load_checkpoint(path).model
+            if args.keep:
+                args.keep.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(path, args.keep / f"run{run}.pt")
         s, r = compare(old_test, right(new, test)), compare(old_iid, right(new, iid))
         row = {"label": args.label, "run": run, "shift": s, "iid": r, "gain": s["new"] - s["old"],
                "loss": r["old"] - r["new"], "seconds": round(seconds, 1),
