@@ -164,13 +164,15 @@ def bench_concurrent(url: str, views: list[str], clients: int, per_client: int
 
 
 def start_app(data_dir: Path, weights: Path, threads: int) -> tuple[str, subprocess.Popen]:
-    """``python app.py`` on a free port, as users start it; returns (url, process) when the page
+    """``python app.py`` on a free port, as users start it but without the retraining's warm-up
+    (which would share the cores with what is timed); returns (url, process) when the page
     answers."""
     import httpx
     port = _port()
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
     proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--port", str(port),
-                             "--data-dir", str(data_dir), "--weights", str(weights)],
+                             "--data-dir", str(data_dir), "--weights", str(weights),
+                             "--no-warm-up"],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     url = f"http://127.0.0.1:{port}/"

@@ -17,6 +17,53 @@ from app_support import EXAMPLE_VIEWS, REPO, free_port, make_checkpoint, wait_up
 from gradio_client import Client, handle_file
 
 
+def _children(pid: int) -> set[int]:
+    kids = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        kids |= {int(c) for c in (task / "children").read_text().split()}
+    return kids
+
+
+def _running(pid: int) -> bool:
+    try:  # a zombie nobody reaps is gone too
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc (Linux)")
+def test_a_killed_app_takes_its_warm_up_with_it(tmp_path) -> None:
+    """The warm-up subprocess (building the regression set, a minute of a core) ends when the
+    app that started it is killed, instead of running on for nobody."""
+    weights = make_checkpoint(tmp_path / "w" / "grasp_net.pt")
+    port = free_port()
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--port", str(port),
+                             "--data-dir", str(tmp_path / "data"), "--weights", str(weights)],
+                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    kids: set[int] = set()
+    try:
+        wait_up(f"http://127.0.0.1:{port}/", proc)
+        end = time.time() + 30
+        while not (kids := _children(proc.pid)) and time.time() < end:
+            time.sleep(0.2)
+        assert kids, "the app started no warm-up subprocess"
+        time.sleep(3)  # the warm-up has imported its modules and is building the set
+        assert any(_running(k) for k in kids)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+        end = time.time() + 20
+        while any(_running(k) for k in kids) and time.time() < end:
+            time.sleep(0.2)
+        assert not any(_running(k) for k in kids)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for k in kids:  # a failed run leaves nothing behind either
+            if _running(k):
+                os.kill(k, signal.SIGKILL)
+
+
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGKILL is POSIX")
 def test_sigkill_mid_save_keeps_every_acknowledged_save(tmp_path) -> None:
     weights = make_checkpoint(tmp_path / "w" / "grasp_net.pt")
