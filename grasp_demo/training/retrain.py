@@ -69,9 +69,9 @@ def parent_evidence(source: str, parent: int, shipped: str, cache_dir: str,
     recipe = RegressionRecipe.of_shipped(shipped)
     recipe = RegressionRecipe(recipe.families, n=regression_n, n_views=recipe.n_views)
     size, sets = int(old.config.image_size), Path(cache_dir) / "sets"
-    with one_builder(Path(cache_dir), recipe.folder(sets, size).name):
-        if not load and recipe.folder(sets, size).is_dir() \
-                and score_path(cache_dir, parent, recipe.key).is_file():
+    folder = recipe.folder(sets, size)
+    with one_builder(Path(cache_dir), folder.name):
+        if not load and folder.is_dir() and score_path(cache_dir, parent, recipe.key).is_file():
             return None
         scenes = recipe.scenes(size, cache=sets)
         old_right = cached_right(Path(cache_dir), parent, recipe.key,
