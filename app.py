@@ -17,7 +17,7 @@ import sys
 os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"  # before gradio is imported: stay offline
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from grasp_demo.app import build_demo, launch_kwargs  # noqa: E402,F401
+from grasp_demo.app import build_demo, launch_kwargs, queued  # noqa: E402,F401
 from grasp_demo.checkpoint import DEFAULT_WEIGHTS  # noqa: E402
 
 
@@ -94,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.warm_up:
         demo.grasp_ctx.warm_up()  # the first retraining's regression set, built in the background
-    demo.queue(default_concurrency_limit=4).launch(
+    queued(demo).launch(
         server_name=server_name(args.host), server_port=args.port, **launch_kwargs(demo))
     return 0
 

@@ -9,7 +9,8 @@ Uses the shipped weights when they exist; otherwise a randomly initialised model
 *config* (same compute, so the timing holds; the answers are meaningless) and says so. Measures,
 in one run: ``POST /api/v1/predict`` through one keep-alive ``httpx.Client``, then ``/predict``
 through ``gradio_client``; predictions/s with ``--clients`` concurrent clients of each kind (the
-API batches concurrent requests into one forward pass); and page load in Debian's Chromium when
+API batches concurrent requests into one forward pass); the CPU an idle server uses, beside a
+Gradio page of two buttons with Gradio's own queue settings; and page load in Debian's Chromium when
 Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads), beside the
 floor: a Gradio page of two buttons alone, served and timed the same way.
 Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
@@ -217,6 +218,17 @@ def start_floor_page() -> tuple[str, subprocess.Popen]:
     raise RuntimeError("the floor page did not answer within 120 s")
 
 
+def idle_cpu(pids: list[int], seconds: float = 10.0) -> list[float]:
+    """Share of one core (%) each process used over the same ``seconds`` of nobody calling it."""
+    def ticks(pid: int) -> int:  # utime + stime, fields 14 and 15 of /proc/<pid>/stat
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])
+    before = [ticks(p) for p in pids]
+    time.sleep(seconds)
+    return [100 * (ticks(p) - b) / os.sysconf("SC_CLK_TCK") / seconds
+            for p, b in zip(pids, before)]
+
+
 def _line(label: str, t: list[float], target: float | None = None) -> str:
     med = statistics.median(t)
     verdict = "" if target is None else \
@@ -266,6 +278,15 @@ def main() -> None:
         try:
             print(f"model: {what}; server: app.py with {args.threads} torch threads; "
                   f"cpus: {os.cpu_count()}; load average before: {os.getloadavg()[0]:.2f}")
+            floor_url, floor = start_floor_page()
+            try:
+                time.sleep(3)  # both past their start-up
+                app_idle, floor_idle = idle_cpu([proc.pid, floor.pid])
+            finally:
+                floor.terminate()
+                floor.wait(30)
+            print(f"idle server, share of one core over 10 s: the app {app_idle:.1f} %, "
+                  f"a page of two Gradio buttons (Gradio's own queue settings) {floor_idle:.1f} %")
             api = bench_api(url, 3 * args.n, views)
             grad = bench_predict(url, args.n, views)
             api_med = statistics.median(api["httpx, POST /api/v1/predict"])

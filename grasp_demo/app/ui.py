@@ -11,6 +11,7 @@ and the explanations, so that item, answer and editor fit one laptop screen.
 
 from __future__ import annotations
 
+import logging
 import os
 from types import SimpleNamespace
 
@@ -23,6 +24,16 @@ from .answer import LOW_CONFIDENCE, headline
 from .context import EXAMPLES_DIR, AppContext, User
 from .images import MAX_FILE_BYTES
 from .texts import CSS, HOW_TO_READ, INTRO, SHORTCUTS, STRATEGY_KEYS, TABLE_HEADERS, TABS
+
+log = logging.getLogger("grasp_demo.app")
+
+# Gradio's queue looks for work every 1 ms while it has none, and for progress every 10 ms:
+# about 14 % of a core for an idle app on this 2-core machine, taken from predictions, the
+# browser and retraining. Every 10 ms and 50 ms instead: about 3 %, and an event waits at most
+# 10 ms more before it starts (docs/app.md, "An idle app").
+QUEUE_POLL_S = 0.01
+PROGRESS_POLL_S = 0.05
+CONCURRENCY_LIMIT = 4  # events of one kind served at once
 
 
 def _header(w: SimpleNamespace) -> None:
@@ -292,6 +303,19 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
         records_ui.wire(ctx, SimpleNamespace(**vars(w), **vars(rec)))
     guard.install(demo)  # after every event exists
     demo.grasp_ctx = ctx
+    return demo
+
+
+def queued(demo: gr.Blocks) -> gr.Blocks:
+    """``demo`` with its queue, as the app launches it: ``queued(demo).launch(...)``."""
+    demo.queue(default_concurrency_limit=CONCURRENCY_LIMIT)
+    queue = demo._queue  # Gradio offers no setting for how often an idle queue looks for work
+    for name, seconds in (("sleep_when_free", QUEUE_POLL_S),
+                          ("progress_update_sleep_when_free", PROGRESS_POLL_S)):
+        if hasattr(queue, name):
+            setattr(queue, name, seconds)
+        else:
+            log.warning("Gradio's queue has no %s: it keeps polling at its own rate", name)
     return demo
 
 
