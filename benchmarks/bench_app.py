@@ -218,14 +218,18 @@ def start_floor_page() -> tuple[str, subprocess.Popen]:
     raise RuntimeError("the floor page did not answer within 120 s")
 
 
+def cpu_ticks(pid: int) -> int:
+    """CPU a process has used (utime + stime, fields 14 and 15 of /proc/<pid>/stat), in
+    ``os.sysconf("SC_CLK_TCK")`` ticks a second."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return int(fields[11]) + int(fields[12])
+
+
 def idle_cpu(pids: list[int], seconds: float = 10.0) -> list[float]:
     """Share of one core (%) each process used over the same ``seconds`` of nobody calling it."""
-    def ticks(pid: int) -> int:  # utime + stime, fields 14 and 15 of /proc/<pid>/stat
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return int(fields[11]) + int(fields[12])
-    before = [ticks(p) for p in pids]
+    before = [cpu_ticks(p) for p in pids]
     time.sleep(seconds)
-    return [100 * (ticks(p) - b) / os.sysconf("SC_CLK_TCK") / seconds
+    return [100 * (cpu_ticks(p) - b) / os.sysconf("SC_CLK_TCK") / seconds
             for p, b in zip(pids, before)]
 
 
@@ -238,6 +242,11 @@ def _line(label: str, t: list[float], target: float | None = None) -> str:
             f"n={len(t)}{verdict}")
 
 
+CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--disable-background-networking", "--disable-component-update",
+                  "--disable-sync"]
+
+
 def bench_page(url: str, n: int = 5) -> list[float] | None:
     chromium = "/usr/bin/chromium"
     try:
@@ -246,11 +255,9 @@ def bench_page(url: str, n: int = 5) -> list[float] | None:
         return None
     if not os.path.exists(chromium):
         return None
-    args = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync"]
     times = []
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, args=args)
+        browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_FLAGS)
         for _ in range(n):
             page = browser.new_page(viewport={"width": 1280, "height": 900})
             t0 = time.perf_counter()

@@ -27,6 +27,8 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from bench_app import CHROMIUM_FLAGS, _port, cpu_ticks  # noqa: E402
+
 PARTS = ("floor", "header", "inputs", "editor", "tables", "explanations", "gallery", "home",
          "full")
 
@@ -82,18 +84,6 @@ ui.queued(demo).launch(server_name="127.0.0.1", server_port=int(sys.argv[1]), cs
 """
 
 
-def _port() -> int:
-    import socket
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _ticks(pid: int) -> int:  # utime + stime of /proc/<pid>/stat
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return int(fields[11]) + int(fields[12])
-
-
 def _wait(url: str, proc: subprocess.Popen) -> None:
     import httpx
     deadline = time.monotonic() + 180
@@ -126,22 +116,19 @@ def main() -> None:
         time.sleep(3)
         times = {part: [] for part in parts}
         ticks = dict.fromkeys(parts, 0)
-        flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
         with sync_playwright() as p:
-            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=flags)
+            browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_FLAGS)
             for r in range(args.rounds + 1):
                 for part in parts:
                     url, proc = servers[part]
                     page = browser.new_page(viewport={"width": 1280, "height": 900})
-                    before, t0 = _ticks(proc.pid), time.perf_counter()
+                    before, t0 = cpu_ticks(proc.pid), time.perf_counter()
                     page.goto(url)
                     page.wait_for_selector("#predict-btn")
                     page.wait_for_selector("#save-btn")
                     if r:  # the first round warms the servers up
                         times[part].append((time.perf_counter() - t0) * 1000)
-                        ticks[part] += _ticks(proc.pid) - before
+                        ticks[part] += cpu_ticks(proc.pid) - before
                     page.close()
             browser.close()
     finally:

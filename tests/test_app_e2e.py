@@ -56,11 +56,11 @@ def test_every_required_endpoint_exists(client) -> None:
 def test_the_running_queue_polls_at_the_apps_rate_and_still_serves(client, server) -> None:
     """Gradio's queue would look for work every 1 ms (14 % of a core, idle); the app's is set
     by ``queued`` on the running server, and events still go through it."""
-    from grasp_demo.app.ui import PROGRESS_POLL_S, QUEUE_POLL_S
+    from grasp_demo.app.ui import CONCURRENCY_LIMIT, PROGRESS_POLL_S, QUEUE_POLL_S
     queue = server[1]._queue
     assert (queue.sleep_when_free, queue.progress_update_sleep_when_free) == \
         (QUEUE_POLL_S, PROGRESS_POLL_S)
-    assert queue.default_concurrency_limit == 4
+    assert queue.default_concurrency_limit == CONCURRENCY_LIMIT == 4
     for _ in range(3):  # events queued one after another each start and finish
         assert len(client.predict("edge", api_name="/load_example")) == 6
 
