@@ -4,7 +4,9 @@
 
 Thin by design: it parses the arguments, refuses to listen beyond this machine without auth or
 on a data folder it cannot write (one line, exit status 2), and launches
-``grasp_demo.app.build_demo``. Tests import ``build_demo`` without launching anything.
+``grasp_demo.app.build_demo``. Tests import ``build_demo`` without launching anything. Gradio
+and torch are imported inside ``main``: the retraining's subprocesses import this script again
+(multiprocessing's spawn), and need neither.
 """
 
 from __future__ import annotations
@@ -17,11 +19,10 @@ import sys
 os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"  # before gradio is imported: stay offline
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from grasp_demo.app import build_demo, launch_kwargs, queued  # noqa: E402,F401
-from grasp_demo.checkpoint import DEFAULT_WEIGHTS  # noqa: E402
-
 
 def get_args_parser() -> argparse.ArgumentParser:
+    from grasp_demo.checkpoint import DEFAULT_WEIGHTS
+
     p = argparse.ArgumentParser(description="The GraspWorld demo and annotation app.")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to listen on (default 127.0.0.1; any other needs --auth)")
@@ -87,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     except StoreError as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 2
+    from grasp_demo.app import build_demo, launch_kwargs, queued
     try:
         demo = build_demo(args.data_dir, weights=args.weights, users=users)
     except StoreError as exc:

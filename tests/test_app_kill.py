@@ -34,7 +34,9 @@ def _running(pid: int) -> bool:
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc (Linux)")
 def test_a_killed_app_takes_its_warm_up_with_it(tmp_path) -> None:
     """The warm-up subprocess (building the regression set, a minute of a core) ends when the
-    app that started it is killed, instead of running on for nobody."""
+    app that started it is killed, instead of running on for nobody: killed at once, while the
+    child still starts up and imports torch (seconds on a slow machine), the moment that a
+    watch started by the target itself missed."""
     weights = make_checkpoint(tmp_path / "w" / "grasp_net.pt")
     port = free_port()
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -43,16 +45,16 @@ def test_a_killed_app_takes_its_warm_up_with_it(tmp_path) -> None:
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     kids: set[int] = set()
     try:
-        wait_up(f"http://127.0.0.1:{port}/", proc)
-        end = time.time() + 30
-        while not (kids := _children(proc.pid)) and time.time() < end:
-            time.sleep(0.2)
-        assert kids, "the app started no warm-up subprocess"
-        time.sleep(3)  # the warm-up has imported its modules and is building the set
+        end = time.time() + 120  # the app starts the warm-up just before it serves
+        while not (kids := _children(proc.pid)) and time.time() < end and proc.poll() is None:
+            time.sleep(0.05)
+        if proc.poll() is not None:
+            raise AssertionError(f"app.py exited: {proc.stderr.read().decode()[-2000:]}")
+        assert kids, "the app started no warm-up subprocess in 120 s"
         assert any(_running(k) for k in kids)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
-        end = time.time() + 20
+        end = time.time() + 10  # the child's imports alone took 14 s on a 2-core EPYC, idle
         while any(_running(k) for k in kids) and time.time() < end:
             time.sleep(0.2)
         assert not any(_running(k) for k in kids)

@@ -22,6 +22,7 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from ..tethered import tethered_process
 from ..training.fine_tune import FineTuneOptions
 from ..training.regression import REGRESSION_N, Likelier, Paired, cached_right
 from ..training.retrain import RetrainSpec, child_main, run, warm_main
@@ -149,10 +150,10 @@ class Retrainer:
             return None
         active = self.registry.active_id()
         ctx = multiprocessing.get_context("spawn")
-        proc = ctx.Process(target=warm_main, name="retrain-warm-up", daemon=True,
-                           args=(str(self.registry.get(active).path), active,
-                                 str(self.registry.shipped),
-                                 str(self.store.data_dir / "scores"), int(regression_n)))
+        proc = tethered_process(ctx, warm_main, name="retrain-warm-up", daemon=True,
+                                args=(str(self.registry.get(active).path), active,
+                                      str(self.registry.shipped),
+                                      str(self.store.data_dir / "scores"), int(regression_n)))
         proc.start()
         return proc
 
@@ -266,8 +267,8 @@ class Retrainer:
             return run(spec, progress)
         ctx = multiprocessing.get_context("spawn")  # no fork of a threaded server
         here, there = ctx.Pipe(duplex=False)
-        proc = ctx.Process(target=child_main, args=(there, spec), daemon=True,
-                           name=f"retrain-{job_id}")
+        proc = tethered_process(ctx, child_main, args=(spec,), live=(there,), daemon=True,
+                                name=f"retrain-{job_id}")
         proc.start()
         there.close()
         try:

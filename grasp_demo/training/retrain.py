@@ -9,9 +9,7 @@ core, and a cancelled job is simply terminated.
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import threading
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -104,34 +102,18 @@ def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> di
             "new_regression_right": [int(r) for r in new_right]}
 
 
-def exit_with_parent() -> None:
-    """End this subprocess as soon as the process that started it is gone (an app killed or
-    terminated without its exit handlers): nobody would read what it makes, and it would hold a
-    core. What it leaves half-written is a temporary file or folder that the next writer
-    replaces or removes."""
-    parent = multiprocessing.parent_process()
-    if parent is None:
-        return
-
-    def watch() -> None:
-        parent.join()  # returns when the parent's end of the sentinel pipe closes
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
-
-
 def warm_main(source: str, parent: int, shipped: str, cache_dir: str, regression_n: int) -> None:
     """The app's warm-up subprocess: build the parent's evidence before the first job needs it,
-    on one thread at a low priority, so predictions keep the machine."""
-    exit_with_parent()
+    on one thread at a low priority, so predictions keep the machine. Started tethered
+    (``grasp_demo.tethered``): it ends when the app does."""
     os.nice(10)
     torch.set_num_threads(1)
     parent_evidence(source, parent, shipped, cache_dir, regression_n, load=False)
 
 
 def child_main(conn, spec: RetrainSpec) -> None:
-    """The subprocess's entry point: progress, then ("done", result) or ("error", message)."""
-    exit_with_parent()
+    """The subprocess's entry point: progress, then ("done", result) or ("error", message).
+    Started tethered (``grasp_demo.tethered``): it ends when the app does."""
     try:
         result = run(spec, lambda info: conn.send(("progress", info)))
         conn.send(("done", result))

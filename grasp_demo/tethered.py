@@ -1,0 +1,50 @@
+"""Subprocesses that end with the process that started them.
+
+A ``spawn`` child imports its target's module, and all that module imports (torch: seconds on a
+slow machine), before the target runs; a parent killed in those seconds left the child running on
+for nobody. ``tethered_process`` starts the child at ``_main`` here, which needs only the
+standard library: it starts watching the parent first, then unpickles the target and its
+arguments (importing the rest) and calls it. The parent's own script is imported again in the
+child as ``__mp_main__``, so a script that starts such children keeps its heavy imports inside
+its functions (``app.py``).
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import pickle
+import threading
+from collections.abc import Callable
+from typing import Any
+
+
+def exit_with_parent() -> None:
+    """End this subprocess as soon as the process that started it is gone (killed, or ended
+    without its exit handlers): nobody would read what it makes, and it would hold a core. What
+    it leaves half-written is a temporary file or folder that the next writer replaces or
+    removes. A parent already gone when this is called ends the child at once."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        parent.join()  # returns when the parent's end of the sentinel pipe closes
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
+
+
+def _main(payload: bytes, *live: Any) -> None:
+    exit_with_parent()
+    target, args = pickle.loads(payload)
+    target(*live, *args)
+
+
+def tethered_process(ctx, target: Callable, args: tuple = (), live: tuple = (), **kwargs):
+    """``ctx.Process`` running ``target(*live, *args)`` that ends when this process does.
+
+    ``args`` are pickled here and unpickled in the child once it watches its parent; ``live``
+    (pipe ends and other multiprocessing objects) are handed over by multiprocessing as usual.
+    ``kwargs`` go to ``Process`` (``name``, ``daemon``)."""
+    return ctx.Process(target=_main, args=(pickle.dumps((target, tuple(args))), *live), **kwargs)
