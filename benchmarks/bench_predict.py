@@ -163,6 +163,8 @@ def main() -> int:
     print(f"  {flops / 1e9:.3f} GFLOP a prediction (MFLOP: {ops}): {flops / pred / 1e6:.1f} "
           f"GFLOP/s, {flops / pred / 1e6 / peak:.0%} of the matmul peak ({peak:.1f} GFLOP/s, "
           f"2048^2 float32 on {torch.get_num_threads()} threads)")
+    print(f"  at that peak the FLOPs alone take {flops / peak / 1e6:.1f} ms: 12 ms needs "
+          f"{flops / 12e6 / peak:.0%} of the peak")
     print(f"explain  (Grad-CAM, 6 views):        {expl:8.1f} ms median  (target <= 150)")
     print(f"throughput (batch {args.batch}, greedy):        {tput:8.1f} scenes/s")
     print(f"one pass (--no-mirror): predict {one_pred:.1f} ms, explain {one_expl:.1f} ms, "

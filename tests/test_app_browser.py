@@ -295,9 +295,14 @@ def test_race_example_edge_then_side_then_save(tmp_path) -> None:
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="the shipped weights are not installed")
-def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> None:
-    """Alt+N, Alt+A, Alt+S 250 ms apart, item after item: no record pairs the previous item's
-    answer with the next item's views."""
+def test_race_queue_next_accept_save_in_quick_succession(tmp_path, tiny_dataset) -> None:
+    """Alt+N, Alt+A, Alt+S in quick succession, item after item, half the answers late: no
+    record pairs the previous item's answer with the next item's views.
+
+    The keys are 250 ms apart, or 1.5 times the time an answer takes to arrive on this machine
+    if that is longer (measured on the first item), so that the prompt answers arrive between
+    Alt+N and Alt+A and can be saved, and the late ones arrive only after Alt+S."""
+    from playwright.sync_api import expect
 
     from grasp_demo.app import admin as A
 
@@ -306,24 +311,33 @@ def test_race_queue_next_accept_save_250_ms_apart(tmp_path, tiny_dataset) -> Non
     sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     answers = {r["predicted"] for r in ctx.store.query("SELECT predicted FROM session_items")}
     assert len(answers) > 1  # else a swapped answer could not be told from the right one
-    # Every other answer takes 0.7 s more (as on a busy server): it arrives after the Alt+A and
-    # Alt+S that follow 250 and 500 ms after Alt+N; the others arrive before them.
-    engine, delays = ctx.registry.engine, itertools.cycle([0.0, 0.7])
+    engine = ctx.registry.engine
     answer_now = engine.predict
-    engine.predict = lambda *a, **k: (time.sleep(next(delays)), answer_now(*a, **k))[1]
     with browser_page(1024, 768) as page:
         page.goto(url)
         _field(page, "annotator").fill("quinn")
         page.get_by_role("tab", name="Work queue").click()
         _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
-        for _ in range(8):
+        t0 = time.perf_counter()
+        page.keyboard.press("Alt+n")  # the first item, at the pace of this machine
+        expect(page.locator("#save-btn")).to_be_enabled(timeout=30_000)
+        gap = max(0.25, 1.5 * (time.perf_counter() - t0))
+        page.keyboard.press("Alt+a")
+        page.keyboard.press("Alt+s")
+        expect(_field(page, "status")).to_have_value(
+            re.compile(r"^quinn accepted the prediction as record 1\."), timeout=15_000)
+        # Every other answer now takes 3 gaps more (as on a busy server): it arrives after the
+        # Alt+A and Alt+S that follow 1 and 2 gaps after Alt+N; the others arrive before them.
+        delays = itertools.cycle([0.0, 3 * gap])
+        engine.predict = lambda *a, **k: (time.sleep(next(delays)), answer_now(*a, **k))[1]
+        for _ in range(7):
             for key in ("Alt+n", "Alt+a", "Alt+s"):
                 page.keyboard.press(key)
-                time.sleep(0.25)
-        time.sleep(1.5)
+                time.sleep(gap)
+        time.sleep(6 * gap)
     engine.predict = answer_now
     records = _bound_records(ctx)
-    assert len(records) >= 2, "the guard let (almost) no save through"
+    assert len(records) >= 3, f"the guard let (almost) no save through ({gap:.2f} s apart)"
     items = [r["session_item"] for r in records]
     assert len(set(items)) == len(items)  # no item saved twice
 
