@@ -133,9 +133,12 @@ def _to_pil(view: Any) -> Image.Image:
 
 
 def to_gray_square(view: Any, size: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """Any view -> ((size, size) uint8 gray, original (H, W)); centre-cropped like the datasets."""
+    """Any view -> ((size, size) uint8 gray, original (H, W)); centre-cropped like the datasets.
+    A (size, size) uint8 array (the API's and the app's decoded views) is already that."""
     from .data.dataset_io import square_resize, to_gray
 
+    if isinstance(view, np.ndarray) and view.dtype == np.uint8 and view.shape == (size, size):
+        return view, view.shape
     gray = to_gray(_to_pil(view))
     return square_resize(gray, size), gray.shape
 

@@ -58,6 +58,20 @@ def test_any_input_format_gives_the_same_answer_for_the_same_gray(weights):
         assert got.tokens == base.tokens and got.prob == pytest.approx(base.prob, rel=1e-4)
 
 
+def test_a_gray_array_at_the_models_size_is_taken_as_it_is():
+    """The fast path (no PIL round trip) gives the pixels the general path gives."""
+    from grasp_demo.data.dataset_io import square_resize, to_gray
+    from grasp_demo.inference import to_gray_square
+
+    for g in _views(4, size=32, seed=3):
+        fast, hw = to_gray_square(g, 32)
+        assert hw == (32, 32) and fast.dtype == np.uint8
+        np.testing.assert_array_equal(fast, square_resize(to_gray(Image.fromarray(g)), 32))
+        np.testing.assert_array_equal(to_gray_square(Image.fromarray(g), 32)[0], fast)
+    wide = _views(1, size=40)[0][:32]  # (32, 40): cropped, not taken as it is
+    assert to_gray_square(wide, 32)[0].shape == (32, 32)
+
+
 def test_mirror_averaging_answers_a_view_set_and_its_mirror_image_alike(weights):
     views = _views(3, size=40, seed=4)
     on, off = Predictor(weights), Predictor(weights, mirror=False)
