@@ -117,6 +117,19 @@ def test_sigkill_mid_save_keeps_every_acknowledged_save(tmp_path) -> None:
         assert len(rows) == 2 and all((data / p).is_file() for (p,) in rows)
 
 
+def test_what_a_spawned_child_imports_again_needs_neither_gradio_nor_torch() -> None:
+    """spawn imports app.py again in every retraining subprocess, and the tethered target's
+    module before the watch starts; app.py also checks its data folder (``app.store``) before
+    it builds the page. None of them may pull in Gradio or torch (seconds each)."""
+    code = ("import sys, runpy; runpy.run_path('app.py', run_name='__mp_main__'); "
+            "import grasp_demo.tethered, grasp_demo.app.store; "
+            "print(sorted(m for m in ('gradio', 'torch') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True,
+                       env=dict(os.environ, PYTHONPATH=str(REPO)), timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[]", r.stdout
+
+
 def test_refuses_a_network_address_without_auth(capsys) -> None:
     import app
     assert app.main(["--host", "0.0.0.0"]) == 2
