@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import os
+import signal
 import sys
 
 os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"  # before gradio is imported: stay offline
@@ -94,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     except StoreError as exc:
         print(f"cannot start: {exc}", file=sys.stderr)
         return 2
+    # SIGTERM (a service manager's stop) closes the server as Ctrl+C does, so the exit handlers
+    # run and end the retraining's subprocesses quietly
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     if args.warm_up:
         demo.grasp_ctx.warm_up()  # the first retraining's regression set, built in the background
     queued(demo).launch(

@@ -14,7 +14,9 @@ from __future__ import annotations
 import multiprocessing
 import os
 import pickle
+import signal
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -23,19 +25,32 @@ def exit_with_parent() -> None:
     """End this subprocess as soon as the process that started it is gone (killed, or ended
     without its exit handlers): nobody would read what it makes, and it would hold a core. What
     it leaves half-written is a temporary file or folder that the next writer replaces or
-    removes. A parent already gone when this is called ends the child at once."""
+    removes. A parent already gone when this is called ends the child at once. It leaves as
+    ``terminate()`` does (SIGTERM; see ``_main``), or after 5 s at once."""
     parent = multiprocessing.parent_process()
     if parent is None:
         return
 
     def watch() -> None:
         parent.join()  # returns when the parent's end of the sentinel pipe closes
+        os.kill(os.getpid(), signal.SIGTERM)  # leave as a terminated child does (``_main``)
+        time.sleep(5)  # the main thread is held in C code that does not return: go now
         os._exit(1)
 
     threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
+def _leave(signum: int, frame) -> None:
+    raise SystemExit(128 + signum)
+
+
 def _main(payload: bytes, *live: Any) -> None:
+    # Ctrl+C in a terminal reaches the whole process group, but the parent decides: when it
+    # stops, multiprocessing terminates its daemonic children. SIGTERM (that, or a cancelled
+    # job) leaves through SystemExit, so ``finally`` blocks remove half-written files and
+    # multiprocessing releases its semaphores: no traceback, no "leaked semaphore" warning.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _leave)
     exit_with_parent()
     target, args = pickle.loads(payload)
     target(*live, *args)

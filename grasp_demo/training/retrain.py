@@ -117,6 +117,8 @@ def child_main(conn, spec: RetrainSpec) -> None:
     try:
         result = run(spec, lambda info: conn.send(("progress", info)))
         conn.send(("done", result))
+    except SystemExit:  # terminated: cancelled, or the app is stopping; nobody waits to hear
+        raise
     except BaseException as exc:  # noqa: BLE001 - whatever stops the job, the app must say it
         conn.send(("error", f"{type(exc).__name__}: {exc}"))
     finally:
