@@ -6,7 +6,8 @@ for nobody. ``tethered_process`` starts the child at ``_main`` here, which needs
 standard library: it starts watching the parent first, then unpickles the target and its
 arguments (importing the rest) and calls it. The parent's own script is imported again in the
 child as ``__mp_main__``, so a script that starts such children keeps its heavy imports inside
-its functions (``app.py``).
+its functions (``app.py``). The child ignores the terminal's Ctrl+C and leaves on SIGTERM
+through its ``finally`` blocks, quietly.
 """
 
 from __future__ import annotations
@@ -23,10 +24,11 @@ from typing import Any
 
 def exit_with_parent() -> None:
     """End this subprocess as soon as the process that started it is gone (killed, or ended
-    without its exit handlers): nobody would read what it makes, and it would hold a core. What
-    it leaves half-written is a temporary file or folder that the next writer replaces or
-    removes. A parent already gone when this is called ends the child at once. It leaves as
-    ``terminate()`` does (SIGTERM; see ``_main``), or after 5 s at once."""
+    without its exit handlers): nobody would read what it makes, and it would hold a core. A
+    parent already gone when this is called ends the child at once. It leaves as ``terminate()``
+    makes it (SIGTERM, through its cleanups; see ``_main``), or, if the main thread does not get
+    there in 5 s, at once: then what it left half-written is a temporary file or folder that the
+    next writer replaces or removes."""
     parent = multiprocessing.parent_process()
     if parent is None:
         return
