@@ -300,8 +300,9 @@ def test_race_queue_next_accept_save_in_quick_succession(tmp_path, tiny_dataset)
     record pairs the previous item's answer with the next item's views.
 
     The keys are 250 ms apart, or 1.5 times the time an answer takes to arrive on this machine
-    if that is longer (measured on the first item), so that the prompt answers arrive between
-    Alt+N and Alt+A and can be saved, and the late ones arrive only after Alt+S."""
+    if that is longer (the slower of two items saved first), so that the prompt
+    answers arrive between Alt+N and Alt+A and can be saved, and the late ones arrive only after
+    Alt+S."""
     from playwright.sync_api import expect
 
     from grasp_demo.app import admin as A
@@ -318,26 +319,29 @@ def test_race_queue_next_accept_save_in_quick_succession(tmp_path, tiny_dataset)
         _field(page, "annotator").fill("quinn")
         page.get_by_role("tab", name="Work queue").click()
         _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
-        t0 = time.perf_counter()
-        page.keyboard.press("Alt+n")  # the first item, at the pace of this machine
-        expect(page.locator("#save-btn")).to_be_enabled(timeout=30_000)
-        gap = max(0.25, 1.5 * (time.perf_counter() - t0))
-        page.keyboard.press("Alt+a")
-        page.keyboard.press("Alt+s")
-        expect(_field(page, "status")).to_have_value(
-            re.compile(r"^quinn accepted the prediction as record 1\."), timeout=15_000)
+        took = []
+        for k in (1, 2):  # two items at the pace of this machine (it varies from item to item)
+            t0 = time.perf_counter()
+            page.keyboard.press("Alt+n")
+            expect(page.locator("#save-btn")).to_be_enabled(timeout=30_000)
+            took.append(time.perf_counter() - t0)
+            page.keyboard.press("Alt+a")
+            page.keyboard.press("Alt+s")
+            expect(_field(page, "status")).to_have_value(
+                re.compile(rf"^quinn accepted the prediction as record {k}\."), timeout=15_000)
+        gap = max(0.25, 1.5 * max(took))
         # Every other answer now takes 3 gaps more (as on a busy server): it arrives after the
         # Alt+A and Alt+S that follow 1 and 2 gaps after Alt+N; the others arrive before them.
         delays = itertools.cycle([0.0, 3 * gap])
         engine.predict = lambda *a, **k: (time.sleep(next(delays)), answer_now(*a, **k))[1]
-        for _ in range(7):
+        for _ in range(5):
             for key in ("Alt+n", "Alt+a", "Alt+s"):
                 page.keyboard.press(key)
                 time.sleep(gap)
-        time.sleep(6 * gap)
+        time.sleep(4 * gap)
     engine.predict = answer_now
     records = _bound_records(ctx)
-    assert len(records) >= 3, f"the guard let (almost) no save through ({gap:.2f} s apart)"
+    assert len(records) >= 4, f"the guard let (almost) no save through ({gap:.2f} s apart)"
     items = [r["session_item"] for r in records]
     assert len(set(items)) == len(items)  # no item saved twice
 
