@@ -11,8 +11,10 @@ in one run: ``POST /api/v1/predict`` through one keep-alive ``httpx.Client``, th
 through ``gradio_client``; predictions/s with ``--clients`` concurrent clients of each kind (the
 API batches concurrent requests into one forward pass); the CPU an idle server uses, beside a
 Gradio page of two buttons with Gradio's own queue settings; and page load in Debian's Chromium when
-Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads), beside the
-floor: a Gradio page of two buttons alone, served and timed the same way.
+Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads): until the
+controls exist, and until a click on Predict is answered (the page's script is live and the
+queue answers), beside the floor: a Gradio page of two buttons alone (Predict writes a line),
+served and timed the same way.
 Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
 median <= 300 ms (issue 4); page load <= 1.0 s (issue 33).
 """
@@ -195,10 +197,13 @@ def start_app(data_dir: Path, weights: Path, threads: int) -> tuple[str, subproc
 FLOOR_PAGE = """
 import sys, gradio as gr
 with gr.Blocks() as demo:
-    gr.Button("Predict", elem_id="predict-btn")
+    out = gr.Markdown(elem_id="headline")
+    gr.Button("Predict", elem_id="predict-btn").click(lambda: "Predict failed: no views", None, out)
     gr.Button("Save", elem_id="save-btn")
 demo.launch(server_name="127.0.0.1", server_port=int(sys.argv[1]))
 """
+ANSWERED = ("() => { const h = document.querySelector('#headline');"
+            " return h !== null && h.innerText.includes('no views'); }")
 
 
 def start_floor_page() -> tuple[str, subprocess.Popen]:
@@ -247,15 +252,18 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
                   "--disable-sync"]
 
 
-def bench_page(url: str, n: int = 5) -> list[float] | None:
+def bench_page(url: str, n: int = 5) -> tuple[list[float], list[float]] | None:
+    """ms until the controls exist, and until a click on Predict is answered (the app's refusal
+    for no views: the page is live and its queue answers), for ``n`` loads in new pages."""
     chromium = "/usr/bin/chromium"
     try:
+        from playwright.sync_api import TimeoutError as PlaywrightTimeout
         from playwright.sync_api import sync_playwright
     except ImportError:
         return None
     if not os.path.exists(chromium):
         return None
-    times = []
+    times, answered = [], []
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_FLAGS)
         for _ in range(n):
@@ -263,11 +271,19 @@ def bench_page(url: str, n: int = 5) -> list[float] | None:
             t0 = time.perf_counter()
             page.goto(url)
             page.wait_for_selector("#predict-btn")
-            page.wait_for_selector("#save-btn")  # the answer panel: the page is usable
+            page.wait_for_selector("#save-btn")  # the answer panel
             times.append((time.perf_counter() - t0) * 1000)
+            while True:  # a click before the page's script is ready does nothing: click again
+                page.locator("#predict-btn").click()
+                try:
+                    page.wait_for_function(ANSWERED, timeout=150)
+                    break
+                except PlaywrightTimeout:
+                    continue
+            answered.append((time.perf_counter() - t0) * 1000)
             page.close()
         browser.close()
-    return times
+    return times, answered
 
 
 def main() -> None:
@@ -324,9 +340,12 @@ def main() -> None:
                 finally:
                     floor.terminate()
                     floor.wait(30)
-                for label, t in (("the app", pages), ("a page of two Gradio buttons", least)):
+                for label, (t, a) in (("the app", pages),
+                                      ("a page of two Gradio buttons", least)):
                     print(f"page load in chromium until the controls exist, {label}: first "
-                          f"{t[0]:.0f} ms, median of the rest {statistics.median(t[1:]):.0f} ms")
+                          f"{t[0]:.0f} ms, median of the rest {statistics.median(t[1:]):.0f} ms; "
+                          f"until a click on Predict is answered: first {a[0]:.0f} ms, median "
+                          f"of the rest {statistics.median(a[1:]):.0f} ms")
             print(f"load average after: {os.getloadavg()[0]:.2f}")
         finally:
             proc.terminate()
