@@ -58,10 +58,12 @@ def _main(payload: bytes, *live: Any) -> None:
     target(*live, *args)
 
 
-def tethered_process(ctx, target: Callable, args: tuple = (), live: tuple = (), **kwargs):
-    """``ctx.Process`` running ``target(*live, *args)`` that ends when this process does.
+def tethered_process(target: Callable, args: tuple = (), live: tuple = (), **kwargs):
+    """A ``spawn`` process (no fork of a threaded server) running ``target(*live, *args)`` that
+    ends when this process does.
 
     ``args`` are pickled here and unpickled in the child once it watches its parent; ``live``
     (pipe ends and other multiprocessing objects) are handed over by multiprocessing as usual.
     ``kwargs`` go to ``Process`` (``name``, ``daemon``)."""
-    return ctx.Process(target=_main, args=(pickle.dumps((target, tuple(args))), *live), **kwargs)
+    return multiprocessing.get_context("spawn").Process(
+        target=_main, args=(pickle.dumps((target, tuple(args))), *live), **kwargs)

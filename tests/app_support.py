@@ -63,6 +63,14 @@ def write(path: Path, data: bytes) -> str:
     return str(path)
 
 
+def running(pid: int) -> bool:
+    """Whether a process is alive (Linux /proc): a zombie nobody reaps is gone too."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

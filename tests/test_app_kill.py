@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from app_support import EXAMPLE_VIEWS, REPO, free_port, make_checkpoint, wait_up
+from app_support import EXAMPLE_VIEWS, REPO, free_port, make_checkpoint, running, wait_up
 from gradio_client import Client, handle_file
 
 
@@ -23,12 +23,6 @@ def _children(pid: int) -> set[int]:
         kids |= {int(c) for c in (task / "children").read_text().split()}
     return kids
 
-
-def _running(pid: int) -> bool:
-    try:  # a zombie nobody reaps is gone too
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, ProcessLookupError):
-        return False
 
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc (Linux)")
@@ -51,18 +45,18 @@ def test_a_killed_app_takes_its_warm_up_with_it(tmp_path) -> None:
         if proc.poll() is not None:
             raise AssertionError(f"app.py exited: {proc.stderr.read().decode()[-2000:]}")
         assert kids, "the app started no warm-up subprocess in 120 s"
-        assert any(_running(k) for k in kids)
+        assert any(running(k) for k in kids)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
         end = time.time() + 10  # the child's imports alone took 14 s on a 2-core EPYC, idle
-        while any(_running(k) for k in kids) and time.time() < end:
+        while any(running(k) for k in kids) and time.time() < end:
             time.sleep(0.2)
-        assert not any(_running(k) for k in kids)
+        assert not any(running(k) for k in kids)
     finally:
         if proc.poll() is None:
             proc.kill()
         for k in kids:  # a failed run leaves nothing behind either
-            if _running(k):
+            if running(k):
                 os.kill(k, signal.SIGKILL)
 
 

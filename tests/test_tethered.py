@@ -11,19 +11,18 @@ import time
 from pathlib import Path
 
 import pytest
+from app_support import REPO, running
 
-REPO = Path(__file__).resolve().parent.parent
 TESTS = Path(__file__).resolve().parent
 
 # The parent: starts one tethered child that holds a multiprocessing lock (as tqdm makes one in
 # every process that draws a bar) and writes a file it removes only in its ``finally``.
 PARENT = """
-import multiprocessing, sys, time
+import sys
 from grasp_demo.tethered import tethered_process
 from test_tethered import hold
 if __name__ == "__main__":
-    ctx = multiprocessing.get_context("spawn")
-    p = tethered_process(ctx, hold, args=(sys.argv[1],), daemon=True, name="held")
+    p = tethered_process(hold, args=(sys.argv[1],), daemon=True, name="held")
     p.start()
     print(p.pid, flush=True)
     p.join()
@@ -42,12 +41,6 @@ def hold(marker: str) -> None:
     finally:
         Path(marker).unlink()
 
-
-def _running(pid: int) -> bool:
-    try:  # a zombie nobody reaps is gone too
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, ProcessLookupError):
-        return False
 
 
 def _start(tmp_path: Path) -> tuple[subprocess.Popen, int, Path]:
@@ -73,9 +66,9 @@ def test_ctrl_c_ends_parent_and_child_quietly_and_the_child_cleans_up(tmp_path) 
     os.killpg(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     end = time.time() + 10
-    while _running(child) and time.time() < end:
+    while running(child) and time.time() < end:
         time.sleep(0.05)
-    assert not _running(child)
+    assert not running(child)
     assert not marker.exists()  # the child's finally ran
     # the parent's own KeyboardInterrupt is its business; the child printed nothing
     assert "Process held" not in err and "leaked semaphore" not in err, err
@@ -87,12 +80,12 @@ def test_a_killed_parent_takes_its_child_along_quietly(tmp_path) -> None:
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(10)
     end = time.time() + 10
-    while _running(child) and time.time() < end:
+    while running(child) and time.time() < end:
         time.sleep(0.05)
     try:
-        assert not _running(child)
+        assert not running(child)
     finally:
-        if _running(child):
+        if running(child):
             os.kill(child, signal.SIGKILL)
     assert not marker.exists()  # it left through its finally, as when terminated
     err = proc.stderr.read()  # the child and multiprocessing's resource tracker wrote here

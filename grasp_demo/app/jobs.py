@@ -149,8 +149,7 @@ class Retrainer:
         if not self.isolate:
             return None
         active = self.registry.active_id()
-        ctx = multiprocessing.get_context("spawn")
-        proc = tethered_process(ctx, warm_main, name="retrain-warm-up", daemon=True,
+        proc = tethered_process(warm_main, name="retrain-warm-up", daemon=True,
                                 args=(str(self.registry.get(active).path), active,
                                       str(self.registry.shipped),
                                       str(self.store.data_dir / "scores"), int(regression_n)))
@@ -265,9 +264,8 @@ class Retrainer:
         progress = self._on_progress(job_id, params)
         if not self.isolate:
             return run(spec, progress)
-        ctx = multiprocessing.get_context("spawn")  # no fork of a threaded server
-        here, there = ctx.Pipe(duplex=False)
-        proc = tethered_process(ctx, child_main, args=(spec,), live=(there,), daemon=True,
+        here, there = multiprocessing.Pipe(duplex=False)
+        proc = tethered_process(child_main, args=(spec,), live=(there,), daemon=True,
                                 name=f"retrain-{job_id}")
         proc.start()
         there.close()
