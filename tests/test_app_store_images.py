@@ -59,6 +59,43 @@ def test_accepted_formats_and_modes(tmp_path, fmt, mode) -> None:
     assert v.gray.max() > 200 and v.gray.min() < 60  # the square and the dark corner survive
 
 
+def _gray_through_to_gray(data: bytes):
+    """The reference reduction: the dataset reader's ``to_gray`` of the whole decoded image."""
+    import io
+
+    from grasp_demo.data.dataset_io import to_gray
+    with Image.open(io.BytesIO(data)) as img:
+        img.load()
+        return to_gray(img)
+
+
+def _exif_rotated_gray_png() -> bytes:
+    import io
+    exif = Image.Exif()
+    exif[0x0112] = 6  # Orientation: rotate 90 degrees clockwise to display
+    buf = io.BytesIO()
+    Image.open(io.BytesIO(image_bytes())).save(buf, format="PNG", exif=exif)
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("case", ["gray", "gray-transparency", "gray-exif", "rgb"])
+def test_an_8_bit_gray_view_taken_as_it_is_has_the_pixels_of_the_general_path(case) -> None:
+    # 8-bit gray without transparency or rotation (what the API and the generator send) skips
+    # the band-by-band conversion; the others take it. Both give to_gray's pixels.
+    data = {"gray": lambda: image_bytes(size=(128, 128)),
+            "gray-transparency": lambda: image_bytes(size=(64, 48), transparency=250),
+            "gray-exif": _exif_rotated_gray_png,
+            "rgb": lambda: image_bytes(mode="RGB", size=(50, 40))}[case]()
+    got = I.view_of_bytes(data, "v.png").gray
+    want = _gray_through_to_gray(data)
+    assert got.dtype == want.dtype and got.shape == want.shape
+    assert (got == want).all()
+    if case == "gray-exif":
+        assert got.shape == (40, 30)  # rotated as a viewer shows it
+    if case == "gray-transparency":
+        assert (got == 0).any()  # the transparent square composited over black
+
+
 def _err(tmp_path, files) -> str:
     with pytest.raises(I.UploadError) as info:
         I.read_views(files)

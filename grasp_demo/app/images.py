@@ -193,6 +193,9 @@ def lean_gray(img: Image.Image) -> np.ndarray:
     whole-image temporaries), then reduced by ``_reduction`` (box filter)."""
     ImageOps.exif_transpose(img, in_place=True)
     w, h = img.size
+    if img.mode == "L" and "transparency" not in img.info and w * h <= BAND_PIXELS and \
+            _reduction(w, h) == 1:  # 8-bit gray in one band (the API's views): to_gray's pixels
+        return np.array(img, dtype=np.uint8)
     step = max(1, BAND_PIXELS // w)
     gray = np.empty((h, w), dtype=np.uint8)
     for y in range(0, h, step):
