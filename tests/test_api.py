@@ -82,6 +82,8 @@ def test_bad_uploads_get_a_4xx_with_a_message(client, monkeypatch) -> None:
         "the file is empty": (400, [("views", ("e.png", b"", "image/png"))], {}),
         "too small": (400, [("views", ("s.png", image_bytes(size=(4, 4)), "image/png"))], {}),
         "views must be files": (400, [], {"views": "v0.png"}),
+        "the files came in parts named 'image', 'view'; name each part 'views'":
+            (400, [("view", ("a.png", png)), ("image", ("b.png", png))], {}),
         "beam must be a whole number from 1 to 8": (422, [("views", ("a.png", png))],
                                                     {"beam": "9"}),
         "n_best must be a whole number": (422, [("views", ("a.png", png))], {"n_best": "x"}),
