@@ -1,17 +1,45 @@
-"""``python -m grasp_demo predict VIEW.png ...``: the top grasp strategies for one object."""
+"""``python -m grasp_demo predict VIEW.png ...``: the top grasp strategies for one object.
+
+The views are checked and reduced to gray as the app and the API do (``app/images.py``): the
+same files give the same answer everywhere, and a bad file gets the same message.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import torch
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+
+
+def view_files(paths: list[str]) -> list[str]:
+    """The views named on the command line: a file as it is, a folder as the images directly in
+    it, in name order (a scene folder of the dataset or of ``examples/``)."""
+    out: list[str] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(f for f in p.iterdir()
+                           if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise ValueError(f"{p} is a folder with no images in it "
+                                 f"({', '.join(IMAGE_SUFFIXES)}); name the view files, or the "
+                                 "folder that holds them")
+            out.extend(map(str, found))
+        elif not p.exists():
+            raise ValueError(f"{p}: no such file or folder")
+        else:
+            out.append(str(p))
+    return out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("views", nargs="+", metavar="VIEW",
-                        help="1 to 12 images of one object (any size or colour mode)")
+                        help="1 to 12 images of one object (any size or colour mode), or a "
+                             "folder holding them")
     parser.add_argument("--weights", metavar="PATH", default=None,
                         help="checkpoint (default: the shipped weights/grasp_net.pt)")
     parser.add_argument("--beam", type=int, default=3, metavar="K",
@@ -26,10 +54,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from PIL import UnidentifiedImageError
-
+    from ..app.images import read_views
     from ..checkpoint import DEFAULT_WEIGHTS, CheckpointError
-    from ..inference import InputError, Predictor
+    from ..inference import Predictor
 
     torch.set_num_threads(max(1, args.threads))
     if args.beam < 1 or args.n_best < 1:
@@ -38,13 +65,14 @@ def main(args: argparse.Namespace) -> int:
         return 2
     weights = args.weights or str(DEFAULT_WEIGHTS)
     try:
+        views = read_views(view_files(args.views))
         predictor = Predictor(weights, mirror=args.mirror)
-        result = predictor.predict(list(args.views), beam=args.beam, n_best=args.n_best)
-    except (CheckpointError, InputError, OSError, UnidentifiedImageError) as exc:
+        result = predictor.predict([v.gray for v in views], beam=args.beam, n_best=args.n_best)
+    except (CheckpointError, ValueError, OSError) as exc:  # UploadError, InputError: ValueErrors
         print(f"python -m grasp_demo predict: error: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps({**result.to_dict(), "weights": weights, "n_views": len(args.views),
+        print(json.dumps({**result.to_dict(), "weights": weights, "n_views": len(views),
                           "mirror": args.mirror}))
         return 0
     for rank, s in enumerate(result.sequences, 1):
