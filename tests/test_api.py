@@ -152,6 +152,41 @@ def test_concurrent_requests_are_batched_with_the_same_answers(client, server) -
             pytest.approx([x["prob"] for x in w["alternatives"]], rel=1e-5, abs=1e-7)
 
 
+def test_past_the_waiting_limit_a_request_gets_503_with_retry_after(client, server,
+                                                                     monkeypatch) -> None:
+    batcher = batcher_of(server[1])
+    monkeypatch.setattr(batcher, "max_waiting", 1)
+    got: dict[int, httpx.Response] = {}
+
+    def call(k: int) -> None:
+        with httpx.Client(base_url=server[0], timeout=60) as c:
+            got[k] = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:2]))
+
+    def until(done) -> None:
+        deadline = time.monotonic() + 30
+        while not done() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert done()
+
+    submitted = batcher.submitted
+    threads = [threading.Thread(target=call, args=(k,)) for k in range(2)]
+    with server[1].grasp_ctx.registry.engine._lock:  # the first prediction runs, and waits
+        threads[0].start()
+        until(lambda: batcher.submitted == submitted + 1 and batcher._queue.qsize() == 0)
+        threads[1].start()  # waits behind it: the one place there is
+        until(lambda: batcher.submitted == submitted + 2)
+        t0 = time.monotonic()
+        call(2)  # refused at once, its views not decoded
+        refused_s = time.monotonic() - t0
+    for t in threads:
+        t.join(60)
+    assert got[2].status_code == 503 and got[2].headers["retry-after"] == "1"
+    assert "busy: its queue of predictions is full (1 waiting); retry" in got[2].json()["detail"]
+    assert refused_s < 5  # not after the two before it
+    assert got[0].status_code == got[1].status_code == 200
+    assert batcher.submitted == submitted + 2
+
+
 @pytest.fixture(scope="module")
 def auth_server(tmp_path_factory):
     from grasp_demo.app.auth import hash_password

@@ -32,7 +32,7 @@ from starlette.routing import Mount
 from ..spec import MAX_VIEWS
 from .answer import LOW_CONFIDENCE, Answered
 from .auth import login_client
-from .batching import Batcher
+from .batching import Batcher, Busy
 from .context import AppContext
 from .engine import MAX_BEAM, Engine
 from .images import MAX_FILE_BYTES, UploadError, View, check_count, check_size, view_of_bytes
@@ -83,7 +83,8 @@ ERRORS = {400: {"description": "a bad upload; `detail` says what to do"},
           413: {"description": "the request is larger than twelve views at the limit"},
           422: {"description": "beam or n_best is not a whole number in range"},
           429: {"description": "too many failed logins"},
-          503: {"description": "no model is loaded"}}
+          503: {"description": "no model is loaded, or too many predictions are waiting "
+                                "(then with Retry-After: 1)"}}
 
 
 class Tokens:
@@ -230,9 +231,13 @@ def build_api(ctx: AppContext) -> FastAPI:
                 except UploadError as exc:
                     raise HTTPException(400, str(exc)) from None
                 blobs.append((await f.read(), name))
-        views, engine = await run_in_threadpool(_checked, blobs)
-        pred = await asyncio.wrap_future(
-            batcher.submit(engine, [v.gray for v in views], beam, n_best))
+        try:
+            batcher.check_room()  # refused before its views are decoded
+            views, engine = await run_in_threadpool(_checked, blobs)
+            future = batcher.submit(engine, [v.gray for v in views], beam, n_best)
+        except Busy as exc:
+            raise HTTPException(503, str(exc), headers={"Retry-After": "1"}) from None
+        pred = await asyncio.wrap_future(future)
         return answer(Answered(pred, views=len(views), total_ms=1e3 * (time.perf_counter() - t0)))
 
     return api
