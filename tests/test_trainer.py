@@ -142,3 +142,30 @@ def test_keep_last_ends_with_the_final_average_not_the_best_validated(monkeypatc
     assert nll["last"] < nll["best"] - 0.5  # six epochs apart: the two are different weights
     with pytest.raises(TrainError, match="keep must be one of best, last"):
         fit(tiny_net(), train, val, FitOptions(epochs=1, keep="final", progress_bar=False))
+
+
+def test_a_fit_bounded_by_steps_ends_there_with_its_schedule_and_repeats_bit_for_bit(monkeypatch):
+    """``steps=13`` with 10 steps an epoch: 13 optimizer steps, the schedule down to its floor at
+    the 13th (mid-epoch), a validation there; a second run gives the same weights."""
+    seen = []
+    real_step = torch.optim.AdamW.step
+
+    def step(self, *a, **k):
+        seen.append(self.param_groups[0]["lr"])
+        return real_step(self, *a, **k)
+    monkeypatch.setattr(torch.optim.AdamW, "step", step)
+    train, val = synthetic_scenes(40), synthetic_scenes(4, seed=1)
+    nets = []
+    for _ in range(2):
+        seen.clear()
+        net = tiny_net()
+        opts = FitOptions(epochs=1, steps=13, batch_size=4, lr=1e-3, eval_every=0,
+                          augment=None, progress_bar=False, lr_schedule="linear", lr_floor=0.0)
+        result = fit(net, train, val, opts)
+        assert result["steps"] == 13 == len(seen) and result["epochs"] == 1  # one whole epoch
+        assert result["history"][-1]["step"] == 13
+        assert seen[-1] == pytest.approx(1e-3 * (1 - (12 / 13 - 0.03) / 0.97))
+        nets.append(net.state_dict())
+    assert all(torch.equal(nets[0][k], nets[1][k]) for k in nets[0])
+    with pytest.raises(TrainError, match="steps must be at least 1"):
+        fit(tiny_net(), train, val, FitOptions(steps=0, progress_bar=False))

@@ -161,6 +161,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
            "this weight (a dense signal to every view's features, not only to the views that "
            "win the view pool's max; default 0: off)")
     a("--epochs", type=int, default=30, help="passes over the training set (default 30)")
+    a("--steps", type=int, default=None, metavar="N",
+      help="train for N optimizer steps instead of --epochs (the schedule spans them; it may "
+           "end mid-epoch): a run bounded by steps, not minutes, makes the same weights on any "
+           "machine of the same kind")
     a("--batch-size", type=int, default=32, help="scenes per step and process (default 32)")
     a("--lr", type=float, default=2e-3, help="peak learning rate, AdamW (default 2e-3)")
     a("--weight-decay", type=float, default=1e-4, help="AdamW weight decay (default 1e-4)")
@@ -256,7 +260,8 @@ def augment_config(args: argparse.Namespace) -> AugmentConfig:
 
 
 def _check(args: argparse.Namespace) -> None:
-    bad = [(f, v) for f, v in (("--epochs", args.epochs), ("--batch-size", args.batch_size),
+    bad = [(f, v) for f, v in (("--epochs", args.epochs), ("--steps", args.steps),
+                                ("--batch-size", args.batch_size),
                                 ("--val-n", args.val_n), ("--n-views", args.n_views),
                                 ("--image-size", args.image_size), ("--workers", args.workers),
                                 ("--embed-dim", args.embed_dim), ("--hidden-dim", args.hidden_dim),
@@ -336,7 +341,7 @@ def run(args: argparse.Namespace, d: Dist) -> dict:
     budget = None
     if args.time_budget_min is not None:  # the budget covers data preparation and the final save
         budget = max(1.0, args.time_budget_min * 60 - (time.time() - t0) - 15)
-    opts = FitOptions(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+    opts = FitOptions(epochs=args.epochs, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                       weight_decay=args.weight_decay, lr_schedule=args.lr_schedule,
                       lr_floor=args.lr_floor, seed=args.seed, eval_every=args.eval_every,
                       patience=args.patience, keep=args.keep, budget_s=budget,

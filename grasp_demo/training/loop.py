@@ -258,6 +258,7 @@ class FitOptions:
     eval_every: int = 300          # steps between validations (and at each epoch's end)
     patience: int = 8              # validations without improvement before stopping
     keep: str = "best"             # weights the fit ends with: "best" validated, or "last"
+    steps: int | None = None       # optimizer steps in all: the schedule's length (None: epochs)
     budget_s: float | None = None  # wall-clock budget of the loop
     augment: AugmentConfig | None = field(default_factory=AugmentConfig)
     precision: str = "fp32"        # "bf16": forward under bf16 autocast (see ``autocast``)
@@ -389,8 +390,10 @@ class _Loop:
             self.opts.callback({"step": state.step, "total": state.total_steps,
                                 "progress": state.progress, "loss": self.last_loss,
                                 "val": self.best})
-        over = False  # under local SGD the ranks meet only at the averaging steps
-        if not self.opts.local_sgd or state.step % self.opts.local_sgd == 0:
+        # ``steps`` ends the schedule where it falls, mid-epoch too (every rank counts alike)
+        over = self.opts.steps is not None and state.step >= self.opts.steps
+        if not over and (not self.opts.local_sgd or state.step % self.opts.local_sgd == 0):
+            # under local SGD the ranks meet only at the averaging steps
             over = self.d.any(state.budget_s is not None and state.elapsed >= state.budget_s)
         if over or (self.opts.eval_every and state.step % self.opts.eval_every == 0):
             return self.validate(state) or over
@@ -415,7 +418,11 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=opts.lr, weight_decay=opts.weight_decay)
     steps_per_epoch = len(epoch_order(len(train), 0, opts.seed, d, opts.batch_size))
-    state = TrainState(total_steps=opts.epochs * steps_per_epoch, budget_s=opts.budget_s)
+    if opts.steps is not None and opts.steps < 1:
+        raise TrainError(f"steps must be at least 1, got {opts.steps}")
+    epochs = opts.epochs if opts.steps is None else -(-opts.steps // steps_per_epoch)
+    state = TrainState(total_steps=opts.steps or epochs * steps_per_epoch,
+                       budget_s=opts.budget_s)
     resume_path = Path(resume_path) if resume_path else None
     anchor = [p.detach().clone() for p in params] if opts.pull > 0 else None
     teacher = copy.deepcopy(net).eval().requires_grad_(False) if opts.distill > 0 else None
@@ -438,7 +445,7 @@ def fit(net: GraspNet, train: SceneSet, val: SceneSet, opts: FitOptions, *, d: D
     if resume_path is not None and resume_path.is_file():
         _restore(resume_path, net, optimizer, state, loop, d, steps_per_epoch)
     stopped = False
-    while state.epoch < opts.epochs and not stopped:
+    while state.epoch < epochs and not stopped:
         r = train_one_epoch(model, optimizer, train, state, batch_size=opts.batch_size,
                             lr=opts.lr, seed=opts.seed, augment=opts.augment, d=d,
                             on_step=loop.on_step, precision=opts.precision,
