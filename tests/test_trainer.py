@@ -96,16 +96,23 @@ def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy):
     assert all(torch.equal(last_a["model"][k], last_b["model"][k]) for k in last_a["model"])
 
 
-def test_fit_follows_the_chosen_schedule_down_to_its_floor(monkeypatch):
-    """``lr_schedule="linear", lr_floor=0``: the learning rate falls along a straight line to
-    zero at the last step (the optimizer's own value, step by step), not along the cosine."""
-    seen = []
+@pytest.fixture
+def lrs(monkeypatch) -> list[float]:
+    """The learning rate of every optimizer step taken while the test runs, in order."""
+    seen: list[float] = []
     real_step = torch.optim.AdamW.step
 
     def step(self, *a, **k):
         seen.append(self.param_groups[0]["lr"])
         return real_step(self, *a, **k)
     monkeypatch.setattr(torch.optim.AdamW, "step", step)
+    return seen
+
+
+def test_fit_follows_the_chosen_schedule_down_to_its_floor(lrs):
+    """``lr_schedule="linear", lr_floor=0``: the learning rate falls along a straight line to
+    zero at the last step (the optimizer's own value, step by step), not along the cosine."""
+    seen = lrs
     train, val = synthetic_scenes(40), synthetic_scenes(4, seed=1)
     for schedule in ("linear", "cosine"):
         seen.clear()
@@ -144,16 +151,10 @@ def test_keep_last_ends_with_the_final_average_not_the_best_validated(monkeypatc
         fit(tiny_net(), train, val, FitOptions(epochs=1, keep="final", progress_bar=False))
 
 
-def test_a_fit_bounded_by_steps_ends_there_with_its_schedule_and_repeats_bit_for_bit(monkeypatch):
+def test_a_fit_bounded_by_steps_ends_there_with_its_schedule_and_repeats_bit_for_bit(lrs):
     """``steps=13`` with 10 steps an epoch: 13 optimizer steps, the schedule down to its floor at
     the 13th (mid-epoch), a validation there; a second run gives the same weights."""
-    seen = []
-    real_step = torch.optim.AdamW.step
-
-    def step(self, *a, **k):
-        seen.append(self.param_groups[0]["lr"])
-        return real_step(self, *a, **k)
-    monkeypatch.setattr(torch.optim.AdamW, "step", step)
+    seen = lrs
     train, val = synthetic_scenes(40), synthetic_scenes(4, seed=1)
     nets = []
     for _ in range(2):
