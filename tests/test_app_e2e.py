@@ -131,7 +131,10 @@ def test_save_list_export(client, server) -> None:
 
 
 def test_twenty_annotators_saving_at_once_all_land(server) -> None:
-    clients = [Client(server[0], verbose=False) for _ in range(20)]
+    # gradio_client's 20 s request timeout is the client's, not what is tested: on a loaded
+    # 2-core machine twenty uploads at once can take longer; the saves must all land
+    clients = [Client(server[0], verbose=False, httpx_kwargs={"timeout": 120})
+               for _ in range(20)]
     ids, errors = [None] * 20, []
     barrier = threading.Barrier(20)
 
@@ -144,7 +147,7 @@ def test_twenty_annotators_saving_at_once_all_land(server) -> None:
 
     threads = [threading.Thread(target=work, args=(i,)) for i in range(20)]
     [t.start() for t in threads]
-    [t.join(60) for t in threads]
+    [t.join(150) for t in threads]
     assert not errors and len(set(ids)) == 20
     con = sqlite3.connect(server[2] / "grasp_app.sqlite3")
     names = {r[0] for r in con.execute("SELECT annotator FROM corrections WHERE id IN "
