@@ -110,7 +110,7 @@ def test_explain_maps_at_each_views_size(weights):
     assert one.token_index == len(e.tokens) and len(one.heat) == 3
 
 
-def test_predict_command_json(weights, tmp_path):
+def test_predict_command_json(weights, tmp_path, capsys):
     paths = []
     for i, v in enumerate(_views(2, 48)):
         paths.append(tmp_path / f"v{i}.png")
@@ -122,20 +122,21 @@ def test_predict_command_json(weights, tmp_path):
     out = json.loads(r.stdout)
     assert out["n_views"] == 2 and len(out["sequences"]) == 3 and out["markov"]["tokens"]
     assert out["mirror"] is True
-    r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", str(tmp_path),
-                        "--weights", str(weights), "--beam", "2", "--json"],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr  # a folder: the views in it, in name order
-    assert json.loads(r.stdout)["sequences"] == out["sequences"]
+    r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", str(tmp_path / "no.png"),
+                        "--weights", str(weights)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "no.png: no such file or folder" in r.stderr
+    assert "Traceback" not in r.stderr
+    from grasp_demo import cli  # the rest in this process: the same entry point, no start-up
+    capsys.readouterr()
+    assert cli.main(["predict", str(tmp_path), "--weights", str(weights), "--beam", "2",
+                     "--json"]) == 0  # a folder: the views in it, in name order
+    assert json.loads(capsys.readouterr().out)["sequences"] == out["sequences"]
     (tmp_path / "notes.png").write_text("not an image")
-    for arg, message in ((tmp_path / "no.png", "no.png: no such file or folder"),
-                         (tmp_path / "notes.png", "notes.png: not an image file"),
+    (tmp_path / "empty").mkdir()
+    for arg, message in ((tmp_path / "notes.png", "notes.png: not an image file"),
                          (tmp_path / "empty", "is a folder with no images in it")):
-        (tmp_path / "empty").mkdir(exist_ok=True)
-        r = subprocess.run([sys.executable, "-m", "grasp_demo", "predict", str(arg),
-                            "--weights", str(weights)], capture_output=True, text=True,
-                           timeout=120)
-        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert cli.main(["predict", str(arg), "--weights", str(weights)]) == 2
+        assert message in capsys.readouterr().err
 
 
 # ---------------------------------------------------------------- golden answers on the examples
