@@ -33,7 +33,8 @@ def _cli(*args: str, torchrun: int = 0, timeout: int = 240) -> subprocess.Comple
 
 def _in(*args: str) -> subprocess.CompletedProcess:
     """``_cli`` in this process (``grasp_demo.cli.main``; no interpreter start-up and torch
-    import per call), for the commands that only read: evaluate, compare."""
+    import per call), for the commands that only read: evaluate, compare, and a train whose
+    arguments are refused before anything is made."""
     from grasp_demo.cli import main
     out, err, threads = io.StringIO(), io.StringIO(), torch.get_num_threads()
     try:
@@ -99,8 +100,8 @@ def test_bf16_weight_average_and_new_model_options_train_and_resume(tiny_dataset
     ckpt = load_checkpoint(out)
     assert ckpt.config.coords and ckpt.metrics["steps"] == 6
     assert ckpt.metrics["val"]["step"] == 6 and "step" in ckpt.metrics["val_best"]  # --keep last
-    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--precision", "fp8",
-             "--out", str(tmp_path / "x.pt"))
+    r = _in("train", "--data", str(tiny_dataset), *TINY, "--precision", "fp8",
+            "--out", str(tmp_path / "x.pt"))
     assert r.returncode == 2 and "bf16" in r.stderr and "Traceback" not in r.stderr
 
 
@@ -233,8 +234,8 @@ def test_torchrun_local_sgd_averages_the_processes_models(tiny_dataset, tmp_path
     again = evaluate(ckpt.model, load_scene_set(tiny_dataset, 32))
     assert val["n"] == again["n"] == 8
     assert val["nll"] == pytest.approx(again["nll"], rel=1e-4)
-    r = _cli("train", "--data", str(tiny_dataset), *TINY, "--local-sgd", "-1",
-             "--out", str(tmp_path / "x.pt"))
+    r = _in("train", "--data", str(tiny_dataset), *TINY, "--local-sgd", "-1",
+            "--out", str(tmp_path / "x.pt"))
     assert r.returncode == 2 and "--local-sgd" in r.stderr and "Traceback" not in r.stderr
 
 
