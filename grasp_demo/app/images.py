@@ -33,6 +33,7 @@ from ..data.dataset_io import to_gray
 from ..spec import MAX_VIEWS, MIN_VIEWS
 
 FORMATS = {"PNG": ".png", "JPEG": ".jpg", "WEBP": ".webp", "BMP": ".bmp", "TIFF": ".tif"}
+SUFFIXES = (*FORMATS.values(), ".jpeg", ".tiff")  # file name endings of the formats accepted
 MAX_FILE_BYTES = 20 * 1024 * 1024   # per file
 MAX_PIXELS = 40_000_000             # per image (width x height): decompression bombs stop here
 MIN_SIDE = 8

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
+from ..app.images import SUFFIXES
 
 
 def view_files(paths: list[str]) -> list[str]:
@@ -23,10 +23,10 @@ def view_files(paths: list[str]) -> list[str]:
     for p in map(Path, paths):
         if p.is_dir():
             found = sorted(f for f in p.iterdir()
-                           if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+                           if f.is_file() and f.suffix.lower() in SUFFIXES)
             if not found:
                 raise ValueError(f"{p} is a folder with no images in it "
-                                 f"({', '.join(IMAGE_SUFFIXES)}); name the view files, or the "
+                                 f"({', '.join(SUFFIXES)}); name the view files, or the "
                                  "folder that holds them")
             out.extend(map(str, found))
         elif not p.exists():
