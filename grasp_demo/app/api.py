@@ -208,9 +208,9 @@ def build_api(ctx: AppContext) -> FastAPI:
                                      "compress or downscale the views")
         async with request.form(max_files=4 * MAX_VIEWS, max_fields=16) as form:
             files = form.getlist("views")
-            others = sorted({k for k, v in form.multi_items() if k != "views"
-                             and isinstance(v, UploadFile)})
-            if not files and others:
+            others = [] if files else sorted({k for k, v in form.multi_items()
+                                              if isinstance(v, UploadFile)})
+            if others:  # files under other part names
                 raise HTTPException(400, "no views: the files came in parts named "
                                          f"{', '.join(map(repr, others))}; name each part "
                                          "'views' (curl -F views=@v0.png -F views=@v1.png)")
