@@ -52,13 +52,14 @@ class _Interrupt(Exception):
     pass
 
 
-@pytest.mark.parametrize("legacy", [False, True])
-def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy):
+@pytest.mark.parametrize("legacy, steps", [(False, None), (True, None), (False, 15)])
+def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy, steps):
     """Interrupted mid-epoch, right after a validation, then resumed: the same weights, average
     and history as a run that went through, the interrupted epoch's trained batches skipped and
     the augmentation and dropout streams where they were. ``legacy``: a resume file written
     before the epoch's position and the random streams were kept (dropout off: its draws from
-    the global stream are what such a file cannot restore)."""
+    the global stream are what such a file cannot restore). ``steps``: a run bounded by steps
+    (the shipped command's kind), which ends mid-epoch 3."""
     from grasp_demo.checkpoint import read_checkpoint, save_checkpoint
     from grasp_demo.model.augment import AugmentConfig
     train, val = synthetic_scenes(48), synthetic_scenes(8, seed=1)
@@ -70,8 +71,8 @@ def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy):
         def callback(info):
             if info["step"] == stop_at:
                 raise _Interrupt
-        opts = FitOptions(epochs=3, batch_size=8, eval_every=4, patience=100, ema=0.9,
-                          augment=AugmentConfig(), progress_bar=False, callback=callback)
+        opts = FitOptions(epochs=3, steps=steps, batch_size=8, eval_every=4, patience=100,
+                          ema=0.9, augment=AugmentConfig(), progress_bar=False, callback=callback)
         return net, fit(net, train, val, opts, resume_path=resume)
 
     net_a, whole = run(tmp_path / "whole.pt")  # 6 steps an epoch, validated at 4, 6, 8, 12, ...
@@ -87,7 +88,7 @@ def test_a_resumed_fit_ends_where_an_uninterrupted_one_does(tmp_path, legacy):
         net.load_state_dict(r["model"])
         save_checkpoint(resume, net, extra=extra)
     net_b, resumed = run(resume)
-    assert resumed["steps"] == whole["steps"] == 18
+    assert resumed["steps"] == whole["steps"] == (steps or 18)
     strip = lambda h: [{k: v for k, v in m.items() if k != "elapsed_s"} for m in h]  # noqa: E731
     assert strip(resumed["history"]) == strip(whole["history"])
     a, b = net_a.state_dict(), net_b.state_dict()
