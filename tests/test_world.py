@@ -271,12 +271,12 @@ def test_any_view_count_and_size(views, size):
 
 
 def test_golden_render():
-    """The renderer's output is pinned; refresh with GRASP_REFRESH_GOLDEN=1 after a deliberate
+    """The renderer's output is pinned; rewrite it with GRASP_UPDATE_GOLDEN=1 after a deliberate
     change."""
     out = render_views(sample_scene(123, 4, SamplerOptions(balanced=True)), 3, 48, jitter=True)
     path = GOLDEN / "render_123_4.png"
     sheet = np.concatenate(list(out), axis=1)
-    if os.environ.get("GRASP_REFRESH_GOLDEN"):
+    if os.environ.get("GRASP_UPDATE_GOLDEN") == "1":
         Image.fromarray(sheet).save(path)
     golden = np.asarray(Image.open(path))
     diff = np.abs(golden.astype(int) - sheet.astype(int))
