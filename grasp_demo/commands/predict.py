@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from ..app.images import SUFFIXES
+from ..app.images import SUFFIXES, read_views
 
 
 def view_files(paths: list[str]) -> list[str]:
@@ -54,7 +54,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from ..app.images import read_views
     from ..checkpoint import DEFAULT_WEIGHTS, CheckpointError
     from ..inference import Predictor
 
