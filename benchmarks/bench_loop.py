@@ -68,9 +68,10 @@ def _shift(args, trained: tuple[str, ...]) -> SamplerOptions:
                           facets=args.facets, hard_appearance=args.hard_appearance)
 
 
-def _start_app(data: Path, port: int) -> subprocess.Popen:
+def _start_app(data: Path, port: int, weights: Path) -> subprocess.Popen:
     proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--data-dir", str(data),
-                             "--port", str(port)], cwd=REPO, stdout=subprocess.DEVNULL,
+                             "--port", str(port), "--weights", str(weights)], cwd=REPO,
+                            stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     import httpx
     end = time.time() + 120
@@ -171,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
                          progress=False)
         port = _port()
         started = time.time()
-        proc = _start_app(tmp / "data", port)
+        proc = _start_app(tmp / "data", port, args.weights)
         try:
             client = Client(f"http://127.0.0.1:{port}/", verbose=False, ssl_verify=False)
             probe = [handle_file(str(p)) for p in
