@@ -78,7 +78,7 @@ def free_port() -> int:
 
 
 def launch(key: str, data_dir: Path, weights: Path, users=None) -> tuple[str, object]:
-    """Start (once per key and test module) an in-process server; returns (url, demo)."""
+    """Start (once per key) an in-process server; returns (url, demo)."""
     if key in _SERVERS:
         return _SERVERS[key]
     from grasp_demo.app import build_demo, launch_kwargs, queued
@@ -89,18 +89,8 @@ def launch(key: str, data_dir: Path, weights: Path, users=None) -> tuple[str, ob
         server_name="127.0.0.1", server_port=free_port(), prevent_thread_lock=True, quiet=True,
         **launch_kwargs(demo))
     _SERVERS[key] = (url, demo)
+    atexit.register(demo.close)
     return url, demo
-
-
-def close_servers() -> None:
-    """Close every server ``launch`` started: an idle Gradio server keeps a few per cent of a
-    core busy, so each test module's servers are closed when the module ends (conftest)."""
-    while _SERVERS:
-        _, (_, demo) = _SERVERS.popitem()
-        demo.close()
-
-
-atexit.register(close_servers)
 
 
 class Req:

@@ -10,19 +10,9 @@ import os
 os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
 os.environ["HF_HUB_OFFLINE"] = "1"
 
-import sys  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _close_app_servers():
-    """After each test module, close the in-process app servers it started."""
-    yield
-    support = sys.modules.get("app_support")
-    if support is not None:
-        support.close_servers()
 
 
 @pytest.fixture(scope="session")
