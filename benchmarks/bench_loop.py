@@ -56,9 +56,9 @@ def _port() -> int:
         return s.getsockname()[1]
 
 
-def trained_families(weights: Path) -> tuple[str, ...]:
-    """The families the weights were trained on (their recipe's; all default ones if unsaid)."""
-    return tuple(load_checkpoint(weights).data_recipe.get("families") or FAMILIES)
+def trained_families(parent) -> tuple[str, ...]:
+    """The families a checkpoint was trained on (its recipe's; all default ones if unsaid)."""
+    return tuple(parent.data_recipe.get("families") or FAMILIES)
 
 
 def _shift(args, trained: tuple[str, ...]) -> SamplerOptions:
@@ -131,8 +131,9 @@ def _pair(old: list[bool], new: list[bool]) -> dict:
             "only_old": c["only_a"], "only_new": c["only_b"], "p": c["sign_p"]}
 
 
-def score(parent: Path, child: Path, sets: dict) -> dict:
-    old, new = load_checkpoint(parent).model, load_checkpoint(child).model
+def score(old, child: Path, sets: dict) -> dict:
+    """Parent model ``old`` against the child checkpoint, scene by scene on each set."""
+    new = load_checkpoint(child).model
     return {name: _pair(right_answers(old, s), right_answers(new, s)) for name, s in sets.items()}
 
 
@@ -166,7 +167,8 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory(prefix="bench_loop_") as tmp:
         tmp = Path(tmp)
-        trained = trained_families(args.weights)
+        parent = load_checkpoint(args.weights)
+        trained = trained_families(parent)
         shift = _shift(args, trained)
         generate_dataset(tmp / "corrections", args.n, args.seed, options=shift, workers=2,
                          progress=False)
@@ -193,11 +195,11 @@ def main(argv: list[str] | None = None) -> int:
         with sqlite3.connect(tmp / "data" / "grasp_app.sqlite3") as con:
             child = Path(con.execute("SELECT path FROM versions WHERE id = ?",
                                      (vid,)).fetchone()[0])
-        size = load_checkpoint(args.weights).config.image_size
+        size = parent.config.image_size
         iid = SamplerOptions(balanced=True, margins=True, jitter=True, families=trained)
         sets = {"shift (held out)": _scenes(args.n_test, args.seed + 1, shift, size),
                 "iid (seed 10001)": _scenes(args.n_iid, 10001, iid, size)}
-        res = score(args.weights, child, sets)
+        res = score(parent.model, child, sets)
     shift_r, iid_r = res["shift (held out)"], res["iid (seed 10001)"]
     # rounded: the rates are counts over n, and 0.971 - 0.966 is not 0.005 in floats
     gain = round(shift_r["new"] - shift_r["old"], 9)
