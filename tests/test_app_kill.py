@@ -24,6 +24,19 @@ def _children(pid: int) -> set[int]:
     return kids
 
 
+def _spawned(pid: int) -> set[int]:
+    """The children that multiprocessing's spawn started (the warm-up), not a short-lived
+    helper some import runs (``uname``, ``ldconfig``) nor the resource tracker."""
+    kids = set()
+    for k in _children(pid):
+        try:
+            if b"spawn_main" in Path(f"/proc/{k}/cmdline").read_bytes():
+                kids.add(k)
+        except (FileNotFoundError, ProcessLookupError):
+            pass
+    return kids
+
+
 
 @pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="reads /proc (Linux)")
 def test_a_killed_app_takes_its_warm_up_with_it(tmp_path) -> None:
@@ -40,7 +53,7 @@ def test_a_killed_app_takes_its_warm_up_with_it(tmp_path) -> None:
     kids: set[int] = set()
     try:
         end = time.time() + 120  # the app starts the warm-up just before it serves
-        while not (kids := _children(proc.pid)) and time.time() < end and proc.poll() is None:
+        while not (kids := _spawned(proc.pid)) and time.time() < end and proc.poll() is None:
             time.sleep(0.05)
         if proc.poll() is not None:
             raise AssertionError(f"app.py exited: {proc.stderr.read().decode()[-2000:]}")
