@@ -84,7 +84,7 @@ def launch(key: str, data_dir: Path, weights: Path, users=None) -> tuple[str, ob
     from grasp_demo.app import build_demo, launch_kwargs, queued
 
     demo = build_demo(data_dir, weights=weights, users=users)
-    demo.grasp_ctx.regression_n = 40  # retraining judged on 40 scenes, not 1000: fast tests
+    demo.grasp_ctx.regression_n = 40  # retraining judged on 40 scenes, not the default: fast tests
     _, url, _ = queued(demo).launch(
         server_name="127.0.0.1", server_port=free_port(), prevent_thread_lock=True, quiet=True,
         **launch_kwargs(demo))

@@ -268,6 +268,15 @@ def test_compare_splits_two_models_answers_scene_by_scene(trained, tiny_dataset,
     assert same["sets"][str(more)]["only_b"] == 0 and same["sets"][str(more)]["sign_p"] == 1.0
     text = _in("compare", str(trained), shipped, "--data", str(more), "--beam", "1")
     assert text.returncode == 0 and "right only by A" in text.stdout
+    listed = json.loads(_in("compare", str(trained), shipped, "--data", str(tiny_dataset),
+                            "--data", str(more), "--beam", "1", "--changed", "--json").stdout)
+    for d, row in zip((tiny_dataset, more), rows):  # the scenes behind each split, no others
+        changed = listed["sets"][str(d)]["changed"]
+        assert [c["right_by"] for c in changed].count("a") == row["only_a"]
+        assert [c["right_by"] for c in changed].count("b") == row["only_b"]
+        assert all(c["a"] != c["b"] and 0 <= c["p_a"] <= 1 and 0 <= c["p_b"] <= 1
+                   for c in changed)
+    assert any(listed["sets"][str(d)]["changed"] for d in (tiny_dataset, more))
     bad = _in("compare", str(trained), shipped, "--data", str(tmp_path / "none"))
     assert bad.returncode == 2 and "none" in bad.stderr and "Traceback" not in bad.stderr
     bad = _in("compare", str(trained), str(tmp_path / "x.pt"), "--data", str(more))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import NamedTuple
 
 from ..metrics import answered_right, canonical_key, paired_counts
 
@@ -25,20 +26,47 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mirror", action=argparse.BooleanOptionalAction, default=True,
                         help="average the image feature with the mirrored views' (default on)")
     parser.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
+    parser.add_argument("--changed", action="store_true",
+                        help="also list the scenes only one model answers right: their id, "
+                             "shape, canonical answer, and each model's answer and probability")
     parser.add_argument("--json", action="store_true", help="print one JSON object on stdout")
 
 
-def _answers(ckpt, data: str, beam: int, mirror: bool) -> tuple[list[bool], list[bool]]:
-    """Each scene's answer: valid, and canonical."""
-    from ..data.scenes import load_scene_set
-    from ..training.evaluate import EvaluationError, predict_scenes
+class _Answers(NamedTuple):
+    right: list[bool]       # a valid sequence
+    canonical: list[bool]   # the canonical one
+    preds: list[list[str]]
+    probs: list[float]
 
-    scenes = load_scene_set(data, ckpt.config.image_size)
-    if any(v is None for v in scenes.valids):
+
+def _answers(ckpt, scenes, beam: int, mirror: bool) -> _Answers:
+    """Each scene's answer as the model gives it, and whether it is valid and canonical."""
+    from ..training.evaluate import predict_scenes
+
+    out = predict_scenes(ckpt.model, scenes, beam=beam, mirror=mirror)
+    canon = [" ".join(p) == canonical_key(v) for p, v in zip(out.preds, scenes.valids)]
+    return _Answers(answered_right(out.preds, scenes.valids), canon, out.preds, out.probs)
+
+
+def _load(data: str, size: int):
+    """A dataset folder's records and its scenes at ``size``."""
+    from ..data.dataset_io import load_dataset
+    from ..model.batch import SceneSet
+    from ..training.evaluate import EvaluationError
+
+    records, views = load_dataset(data)
+    if any(r.valid is None for r in records):
         raise EvaluationError(f"{data}: comparing needs each scene's valid set; some lack it")
-    preds = predict_scenes(ckpt.model, scenes, beam=beam, mirror=mirror).preds
-    canon = [" ".join(p) == canonical_key(v) for p, v in zip(preds, scenes.valids)]
-    return answered_right(preds, scenes.valids), canon
+    return records, SceneSet.from_items(((v, r.label, r.valid, r.scene)
+                                         for r, v in zip(records, views)), size)
+
+
+def _changed(records: list, a: _Answers, b: _Answers) -> list[dict]:
+    """The scenes right by one model only, with both answers."""
+    return [{"id": r.id, "shape": (r.scene or {}).get("shape"), "right_by": "a" if ra else "b",
+             "canonical": canonical_key(r.valid), "a": " ".join(a.preds[i]),
+             "p_a": round(a.probs[i], 4), "b": " ".join(b.preds[i]), "p_b": round(b.probs[i], 4)}
+            for i, (r, ra, rb) in enumerate(zip(records, a.right, b.right)) if ra != rb]
 
 
 def _row(right_a: list[bool], right_b: list[bool], canon_a: list[bool],
@@ -59,11 +87,16 @@ def run(args: argparse.Namespace) -> dict:
     if args.beam < 1:
         raise EvaluationError(f"--beam must be at least 1, got {args.beam}")
     models = [load_checkpoint(Path(w)) for w in (args.a, args.b)]
+    sizes = {m.config.image_size for m in models}
     sets, pooled = {}, [[], [], [], []]
     for data in args.data:
-        (ra, ca), (rb, cb) = (_answers(m, data, args.beam, args.mirror) for m in models)
-        sets[data] = _row(ra, rb, ca, cb)
-        for acc, part in zip(pooled, (ra, rb, ca, cb)):
+        loaded = {size: _load(data, size) for size in sizes}
+        a, b = (_answers(m, loaded[m.config.image_size][1], args.beam, args.mirror)
+                for m in models)
+        sets[data] = _row(a.right, b.right, a.canonical, b.canonical)
+        if getattr(args, "changed", False):
+            sets[data]["changed"] = _changed(loaded[models[0].config.image_size][0], a, b)
+        for acc, part in zip(pooled, (a.right, b.right, a.canonical, b.canonical)):
             acc += part
     out = {"a": args.a, "b": args.b, "beam": args.beam, "mirror": args.mirror, "sets": sets}
     if len(sets) > 1:
@@ -81,6 +114,10 @@ def _print_text(out: dict) -> None:
     print(f"A = {out['a']}\nB = {out['b']}")
     for data, r in out["sets"].items():
         print(_line(data, r))
+        for c in r.get("changed", []):
+            print(f"  right only by {c['right_by'].upper()}  {c['id']}  {c['shape'] or '?'}  "
+                  f"canonical: {c['canonical']}  A: {c['a']} ({c['p_a']:.2f})  "
+                  f"B: {c['b']} ({c['p_b']:.2f})")
     if "pooled" in out:
         print(_line("pooled", out["pooled"]))
 

@@ -30,7 +30,7 @@ from ..checkpoint import read_checkpoint
 from ..metrics import answered_right, paired_counts
 from ..model.batch import SceneSet
 
-REGRESSION_N = 2000
+REGRESSION_N = 4000  # twice the iid test set: a loss of 0.005 shows (docs/fine_tuning.md)
 REGRESSION_SEED = 40_001   # no README test set, no benchmark uses it
 SIGNIFICANT_P = 0.05
 
