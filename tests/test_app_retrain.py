@@ -18,7 +18,7 @@ from grasp_demo.app.context import AppContext
 from grasp_demo.app.promotion import LIKELIER_ROW
 
 TINY = dict(epochs=1, n_generated=6, lr=1e-3)
-REGRESSION_N = 40  # a small regression set keeps the tests fast; the app's default is regression.REGRESSION_N
+REGRESSION_N = 40  # a small regression set keeps the tests fast (the app: regression.REGRESSION_N)
 
 
 def _context(tmp_path, isolate: bool) -> AppContext:
