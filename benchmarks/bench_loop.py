@@ -40,6 +40,7 @@ sys.path.insert(0, str(REPO))
 
 from grasp_demo.checkpoint import DEFAULT_WEIGHTS, load_checkpoint  # noqa: E402
 from grasp_demo.data.generate import generate, generate_dataset  # noqa: E402
+from grasp_demo.data.scenes import scene_set_of  # noqa: E402
 from grasp_demo.metrics import paired_counts  # noqa: E402
 from grasp_demo.model.batch import SceneSet  # noqa: E402
 from grasp_demo.training.fine_tune import FineTuneOptions  # noqa: E402
@@ -245,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _scenes(n: int, seed: int, options: SamplerOptions, size: int) -> SceneSet:
     items = generate(n, seed, size=size, options=options, workers=2, progress=False)
-    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in items), size)
+    return scene_set_of(items, size)
 
 
 if __name__ == "__main__":

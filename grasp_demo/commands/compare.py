@@ -48,17 +48,15 @@ def _answers(ckpt, scenes, beam: int, mirror: bool) -> _Answers:
     return _Answers(answered_right(out.preds, scenes.valids), canon, out.preds, out.probs)
 
 
-def _load(data: str, size: int):
-    """A dataset folder's records and its scenes at ``size``."""
+def _load(data: str):
+    """A dataset folder's records and views, every scene with its valid set."""
     from ..data.dataset_io import load_dataset
-    from ..model.batch import SceneSet
     from ..training.evaluate import EvaluationError
 
     records, views = load_dataset(data)
     if any(r.valid is None for r in records):
         raise EvaluationError(f"{data}: comparing needs each scene's valid set; some lack it")
-    return records, SceneSet.from_items(((v, r.label, r.valid, r.scene)
-                                         for r, v in zip(records, views)), size)
+    return records, views
 
 
 def _changed(records: list, a: _Answers, b: _Answers) -> list[dict]:
@@ -82,20 +80,22 @@ def run(args: argparse.Namespace) -> dict:
     "pooled": row when there are several sets}; a row holds n, both valid and canonical rates,
     only_a, only_b and sign_p."""
     from ..checkpoint import load_checkpoint
+    from ..data.scenes import scene_set_of
     from ..training.evaluate import EvaluationError
 
     if args.beam < 1:
         raise EvaluationError(f"--beam must be at least 1, got {args.beam}")
     models = [load_checkpoint(Path(w)) for w in (args.a, args.b)]
-    sizes = {m.config.image_size for m in models}
     sets, pooled = {}, [[], [], [], []]
     for data in args.data:
-        loaded = {size: _load(data, size) for size in sizes}
-        a, b = (_answers(m, loaded[m.config.image_size][1], args.beam, args.mirror)
+        records, views = _load(data)  # read once; each model sees it at its own size
+        scenes = {size: scene_set_of(zip(records, views), size)
+                  for size in {m.config.image_size for m in models}}
+        a, b = (_answers(m, scenes[m.config.image_size], args.beam, args.mirror)
                 for m in models)
         sets[data] = _row(a.right, b.right, a.canonical, b.canonical)
-        if getattr(args, "changed", False):
-            sets[data]["changed"] = _changed(loaded[models[0].config.image_size][0], a, b)
+        if args.changed:
+            sets[data]["changed"] = _changed(records, a, b)
         for acc, part in zip(pooled, (a.right, b.right, a.canonical, b.canonical)):
             acc += part
     out = {"a": args.a, "b": args.b, "beam": args.beam, "mirror": args.mirror, "sets": sets}

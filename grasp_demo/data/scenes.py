@@ -12,8 +12,13 @@ def load_scene_set(data_dir: str | os.PathLike, size: int) -> SceneSet:
     from .dataset_io import load_dataset
 
     records, views = load_dataset(data_dir)
-    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in zip(records, views)),
-                               size)
+    return scene_set_of(zip(records, views), size)
+
+
+def scene_set_of(pairs, size: int) -> SceneSet:
+    """(record, views) pairs, as ``generate`` yields them or ``load_dataset``'s two lists zipped,
+    as a SceneSet (read one at a time: a generator is never held whole)."""
+    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in pairs), size)
 
 
 def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, families=None,
@@ -32,4 +37,4 @@ def generated_scene_set(n: int, seed: int, *, size: int, n_views: int = 6, famil
                              hard_share=hard_share)
     items = generate(n, seed, n_views=n_views, size=size, options=options, workers=workers,
                      progress=progress)
-    return SceneSet.from_items(((v, r.label, r.valid, r.scene) for r, v in items), size)
+    return scene_set_of(items, size)
