@@ -187,6 +187,21 @@ def test_past_the_waiting_limit_a_request_gets_503_with_retry_after(client, serv
     assert batcher.submitted == submitted + 2
 
 
+def test_views_that_cannot_be_decoded_now_get_503_with_retry_after(client, monkeypatch) -> None:
+    from grasp_demo.app import images
+    budget = images.DecodeBudget(limit=1, max_waiting=0)
+    monkeypatch.setattr(images, "BUDGET", budget)
+    with budget.hold(1):  # other large views hold the whole decode budget
+        t0 = time.monotonic()
+        r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]))
+        refused_s = time.monotonic() - t0
+    assert r.status_code == 503 and r.headers["retry-after"] == "2", r.text
+    assert "the server is decoding other large images" in r.json()["detail"]
+    assert "retry in a few seconds" in r.json()["detail"] and refused_s < 5
+    r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]))  # free again
+    assert r.status_code == 200 and budget.used == 0
+
+
 @pytest.fixture(scope="module")
 def auth_server(tmp_path_factory):
     from grasp_demo.app.auth import hash_password

@@ -137,3 +137,42 @@ def test_common_size_crops_to_squares() -> None:
     import numpy as np
     out = I.common_size([np.zeros((30, 40), np.uint8), np.zeros((64, 64), np.uint8)])
     assert out.shape == (2, 30, 30)
+
+
+def test_the_decode_budget_refuses_rather_than_queue_without_end() -> None:
+    import threading
+    import time
+    budget = I.DecodeBudget(limit=10, max_waiting=1, wait_s=30)
+    order: list[str] = []
+    with budget.hold(10):  # another request's large view is being decoded
+        waiter = threading.Thread(target=lambda: order.append(_held(budget, 5)))
+        waiter.start()
+        deadline = time.monotonic() + 10
+        while budget.waiting < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert budget.waiting == 1
+        t0 = time.monotonic()
+        with pytest.raises(I.DecodeBusy, match="v.png: the server is decoding other large "
+                                               r"images \(1 more wait\); retry"):
+            with budget.hold(5, "v.png"):
+                pass
+        assert time.monotonic() - t0 < 1  # at once, not behind the two before it
+        assert order == []
+    waiter.join(10)
+    assert order == ["held"] and budget.used == 0 and budget.waiting == 0
+    with budget.hold(3):  # room: no wait at all, whatever max_waiting says
+        with budget.hold(7):
+            assert budget.used == 10
+    short = I.DecodeBudget(limit=10, max_waiting=4, wait_s=0.2)
+    with short.hold(10):
+        t0 = time.monotonic()
+        with pytest.raises(I.DecodeBusy, match="retry in a few seconds"):
+            with short.hold(1):
+                pass
+        assert 0.15 < time.monotonic() - t0 < 5
+    assert short.used == 0 and short.waiting == 0
+
+
+def _held(budget, n: int) -> str:
+    with budget.hold(n):
+        return "held"

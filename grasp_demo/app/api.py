@@ -35,7 +35,15 @@ from .auth import login_client
 from .batching import Batcher, Busy
 from .context import AppContext
 from .engine import MAX_BEAM, Engine
-from .images import MAX_FILE_BYTES, UploadError, View, check_count, check_size, view_of_bytes
+from .images import (
+    MAX_FILE_BYTES,
+    DecodeBusy,
+    UploadError,
+    View,
+    check_count,
+    check_size,
+    view_of_bytes,
+)
 
 PREFIX = "/api/v1"
 TOKEN_TTL_S = 12 * 3600.0
@@ -83,8 +91,9 @@ ERRORS = {400: {"description": "a bad upload; `detail` says what to do"},
           413: {"description": "the request is larger than twelve views at the limit"},
           422: {"description": "beam or n_best is not a whole number in range"},
           429: {"description": "too many failed logins"},
-          503: {"description": "no model is loaded, or too many predictions are waiting "
-                                "(then with Retry-After: 1)"}}
+          503: {"description": "no model is loaded, or the server is busy: too many "
+                                "predictions wait (then with Retry-After: 1), or other large "
+                                "images hold its decoding (Retry-After: 2)"}}
 
 
 class Tokens:
@@ -131,6 +140,9 @@ def _form_int(form, key: str, default: int, high: int) -> int:
 def _views(blobs: list[tuple[bytes, str]]) -> list[View]:
     try:
         return [view_of_bytes(data, name) for data, name in blobs]
+    except DecodeBusy as exc:
+        raise HTTPException(503, str(exc),
+                            headers={"Retry-After": str(exc.retry_after_s)}) from None
     except UploadError as exc:
         raise HTTPException(400, str(exc)) from None
 

@@ -10,7 +10,9 @@ Memory: the header (size, mode, so bit depth) is checked before anything is deco
 decoded one at a time, converted to gray in bands of rows, and a view larger than ``WORK_SIDE``
 is reduced (box filter) to at most that as it is decoded (JPEG already in the decoder). All
 requests together hold at most ``DECODE_BUDGET`` bytes of decoded pixels; a decode that would pass
-it waits for others to finish.
+it waits for others to finish, but no longer than ``DECODE_WAIT_S`` and never behind more than
+``DECODE_WAITING`` others: past that it is refused at once with ``DecodeBusy`` ("retry"), so
+large uploads cannot hold every server thread while a small request waits behind them.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ MAX_PIXELS = 40_000_000             # per image (width x height): decompression 
 MIN_SIDE = 8
 WORK_SIDE = 2048                    # px: a view's longest side after decoding (larger: reduced)
 DECODE_BUDGET = 256 * 2**20         # bytes of decoded pixels held by all requests at once
+DECODE_WAITING = 4                  # decodes that may wait for the budget at once
+DECODE_WAIT_S = 15.0                # the longest a decode waits for it
 BAND_PIXELS = 2**20                 # pixels converted to gray per step
 
 # A truncated image must fail to decode, never come back with its missing part black.
@@ -47,6 +51,13 @@ ImageFile.LOAD_TRUNCATED_IMAGES = False
 
 class UploadError(ValueError):
     """An upload the app refuses; the message names the file and says what to do."""
+
+
+class DecodeBusy(UploadError):
+    """Views that cannot be decoded now (other large ones hold the decode budget): retry soon.
+    The API answers it with 503 and Retry-After, the page with its message."""
+
+    retry_after_s = 2
 
 
 @dataclass
@@ -68,17 +79,33 @@ def _name(path: str | os.PathLike) -> str:
 
 class DecodeBudget:
     """Bytes of decoded pixels held at once, by all threads together; a decode that would pass
-    the limit waits until enough is released (one larger than the limit waits to be alone)."""
+    the limit waits until enough is released (one larger than the limit waits to be alone), if
+    fewer than ``max_waiting`` wait already and for at most ``wait_s``; else ``DecodeBusy``."""
 
-    def __init__(self, limit: int = DECODE_BUDGET) -> None:
+    def __init__(self, limit: int = DECODE_BUDGET, max_waiting: int = DECODE_WAITING,
+                 wait_s: float = DECODE_WAIT_S) -> None:
         self.limit, self.used = int(limit), 0
+        self.max_waiting, self.wait_s = int(max_waiting), float(wait_s)
+        self.waiting = 0
         self._cond = threading.Condition()
 
     @contextmanager
-    def hold(self, n: int):
+    def hold(self, n: int, name: str = "the views"):
         n = min(int(n), self.limit)
         with self._cond:
-            self._cond.wait_for(lambda: self.used + n <= self.limit)
+            if self.used + n > self.limit:
+                if self.waiting >= self.max_waiting:
+                    raise DecodeBusy(f"{name}: the server is decoding other large images "
+                                     f"({self.waiting} more wait); retry in a few seconds")
+                self.waiting += 1
+                try:
+                    room = self._cond.wait_for(lambda: self.used + n <= self.limit,
+                                               timeout=self.wait_s)
+                finally:
+                    self.waiting -= 1
+                if not room:
+                    raise DecodeBusy(f"{name}: the server has been decoding other large images "
+                                     f"for {self.wait_s:.0f} s; retry in a few seconds")
             self.used += n
         try:
             yield
@@ -213,7 +240,7 @@ def decode_gray(img: Image.Image, name: str) -> np.ndarray:
     try:
         if k > 1 and img.format == "JPEG":  # the decoder itself reduces by 2, 4 or 8
             img.draft(img.mode, (-(-img.size[0] // k), -(-img.size[1] // k)))
-        with BUDGET.hold(decoded_bytes(img.mode, *img.size)):
+        with BUDGET.hold(decoded_bytes(img.mode, *img.size), name):
             img.load()
             try:
                 return lean_gray(img)
