@@ -3,6 +3,7 @@ and concurrent requests batched into one forward pass."""
 
 from __future__ import annotations
 
+import base64
 import io
 import threading
 import time
@@ -206,7 +207,8 @@ def test_views_that_cannot_be_decoded_now_get_503_with_retry_after(client, monke
 def auth_server(tmp_path_factory):
     from grasp_demo.app.auth import hash_password
     root = tmp_path_factory.mktemp("api-auth")
-    users = {"ann": User("ann", hash_password("ann-pw")), "boss": User("boss", "b", "admin")}
+    users = {"ann": User("ann", hash_password("ann-pw")), "boss": User("boss", "b", "admin"),
+             "jörg": User("jörg", hash_password("pässwort"))}
     url, _ = launch("api-auth", root / "data", make_checkpoint(root / "w.pt"), users=users)
     return url
 
@@ -229,6 +231,21 @@ def test_with_auth_a_login_is_required(auth_server) -> None:
         assert r.status_code == 401 and "unknown or expired" in r.json()["detail"]
         r = c.post("/api/v1/token", auth=("boss", "wrong"))
         assert r.status_code == 401
+        # UTF-8 names and passwords (RFC 7617), as the page's login takes them
+        r = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]), auth=("jörg", "pässwort"))
+        assert r.status_code == 200, r.text
+        assert c.post("/api/v1/token", auth=("jörg", "pässwort")).status_code == 200
+        for bad in ("Basic !!!", "Basic " + base64.b64encode(b"no-colon").decode(),
+                    "Basic " + base64.b64encode(b"\xff\xfe:pw").decode()):
+            r = c.post("/api/v1/token", headers={"Authorization": bad})
+            assert r.status_code == 401 and "not valid HTTP Basic" in r.json()["detail"], bad
+            assert r.headers["www-authenticate"].startswith("Basic")
+
+
+def test_without_auth_credentials_are_ignored(client) -> None:
+    r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]),
+                    headers={"Authorization": "Basic !!!"})
+    assert r.status_code == 200, r.text
 
 
 def test_api_logins_are_throttled_like_the_page(tmp_path) -> None:

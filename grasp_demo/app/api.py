@@ -12,6 +12,8 @@ the users of the users file log in with HTTP Basic, or with a bearer token from
 from __future__ import annotations
 
 import asyncio
+import base64
+import binascii
 import secrets
 import threading
 import time
@@ -118,6 +120,34 @@ class Tokens:
         return name if until > self.clock() else None
 
 
+class Basic(HTTPBasic):
+    """HTTP Basic credentials decoded as UTF-8 (RFC 7617; FastAPI's own decodes ASCII only,
+    so a user whose name or password the page accepts could not log in here). A header that
+    is not Basic gives None; a malformed one a 401 that says how to send it when logins are
+    required (``enforce``), and None otherwise, where nobody reads credentials."""
+
+    def __init__(self, enforce: bool) -> None:
+        super().__init__(auto_error=False)
+        self.enforce = enforce
+
+    async def __call__(self, request: Request) -> HTTPBasicCredentials | None:  # type: ignore
+        scheme, _, param = (request.headers.get("Authorization") or "").partition(" ")
+        if scheme.lower() != "basic":
+            return None
+        try:
+            name, sep, password = base64.b64decode(param.strip(), validate=True
+                                                   ).decode("utf-8").partition(":")
+        except (ValueError, binascii.Error):
+            sep = ""
+        if not sep:
+            if not self.enforce:
+                return None
+            raise _refuse(401, "the Authorization header is not valid HTTP Basic: send "
+                               "'Basic ' and the base64 of name:password in UTF-8 (curl -u "
+                               "name:password does)")
+        return HTTPBasicCredentials(username=name, password=password)
+
+
 def _refuse(status: int, detail: str) -> HTTPException:
     return HTTPException(status_code=status, detail=detail,
                          headers={"WWW-Authenticate": 'Basic realm="grasp_demo"'}
@@ -156,7 +186,7 @@ def build_api(ctx: AppContext) -> FastAPI:
                                      "from POST /token.")
     api.state.batcher = batcher = Batcher()
     api.state.tokens = tokens = Tokens()
-    basic_scheme, bearer_scheme = HTTPBasic(auto_error=False), HTTPBearer(auto_error=False)
+    basic_scheme, bearer_scheme = Basic(enforce=ctx.auth_on), HTTPBearer(auto_error=False)
 
     def _checked(blobs: list[tuple[bytes, str]]) -> tuple[list[View], Engine]:
         """The decoded views and the engine now answering (off the event loop: both block)."""
