@@ -258,3 +258,4 @@ def test_api_logins_are_throttled_like_the_page(tmp_path) -> None:
         last = c.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]), auth=("ann", "ann-pw"))
     assert codes[:10] == [401] * 10 and codes[10] == 429
     assert last.status_code == 429 and "too many failed logins" in last.json()["detail"]
+    assert 0 < int(last.headers["retry-after"]) <= 300

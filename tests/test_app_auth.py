@@ -84,6 +84,28 @@ def test_throttle_locks_a_user_and_a_client_then_lets_go() -> None:
     t.check("ann", None)
 
 
+def test_guesses_from_elsewhere_do_not_lock_a_user_out_of_the_machines_they_use() -> None:
+    now = [0.0]
+    t = LoginThrottle(max_failures=3, window_s=60, lock_s=100, trust_s=1000,
+                      clock=lambda: now[0])
+    t.succeeded("ann", "10.0.0.5")  # ann logs in from her machine
+    for _ in range(3):
+        t.failed("ann", "10.0.0.1")  # someone guesses her password from elsewhere
+    with pytest.raises(LoginThrottled, match="try again in 100 s") as err:
+        t.check("ann", "10.0.0.1")
+    assert err.value.retry_after_s == 100
+    with pytest.raises(LoginThrottled, match="client 10.0.0.1"):
+        t.check("boss", "10.0.0.1")
+    with pytest.raises(LoginThrottled, match="user 'ann'"):
+        t.check("ann", "10.0.0.6")  # a machine she never logged in from
+    t.check("ann", "10.0.0.5")  # hers still lets her in
+    now[0] = 1500.0
+    for _ in range(3):
+        t.failed("ann", "10.0.0.2")
+    with pytest.raises(LoginThrottled, match="user 'ann'; try again in 100 s"):
+        t.check("ann", "10.0.0.5")  # her last login there is older than trust_s
+
+
 def test_check_login_refuses_with_a_message_after_ten_failures(tmp_path, caplog) -> None:
     from fastapi import HTTPException
     ctx = AppContext.create(tmp_path / "d", make_checkpoint(tmp_path / "w.pt"),
@@ -98,6 +120,7 @@ def test_check_login_refuses_with_a_message_after_ten_failures(tmp_path, caplog)
         finally:
             login_client.reset(token)
     assert err.value.status_code == 429 and "too many failed logins" in err.value.detail
+    assert err.value.headers == {"Retry-After": "300"}
     assert "login locked" in caplog.text
 
 

@@ -4,7 +4,9 @@ The users file holds one ``name:password[:role]`` a line. The password is either
 better, an scrypt hash written by ``python -m grasp_demo add-user`` (``scrypt$n$r$p$salt$key``,
 hex; the standard library's ``hashlib.scrypt``). Failed logins are counted per user and per
 client: after ``MAX_FAILURES`` within ``WINDOW_S`` that user or client is refused for
-``LOCK_S``, with a message that says for how long, and the lock is logged.
+``LOCK_S``, with a message that says for how long, and the lock is logged. A client that logged
+in as a user within ``TRUST_S`` is not held by that user's lock (only by its own), so guessing
+a user's password from elsewhere cannot lock that user out of the machines they use.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ SCRYPT = {"n": 2 ** 14, "r": 8, "p": 1}
 MAX_FAILURES = 10
 WINDOW_S = 300.0
 LOCK_S = 300.0
+TRUST_S = 24 * 3600.0  # a client that logged in as a user is not held by the user's lock
 
 log = logging.getLogger("grasp_demo.auth")
 # the client address of the login being checked, set by the server around the auth callback
@@ -39,7 +42,11 @@ class AuthFileError(ValueError):
 
 
 class LoginThrottled(Exception):
-    """Too many failed logins; the message says who and for how long."""
+    """Too many failed logins; the message says who and for how long (``retry_after_s``)."""
+
+    def __init__(self, message: str, retry_after_s: int) -> None:
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 def hash_password(password: str, salt: bytes | None = None) -> str:
@@ -126,24 +133,31 @@ class LoginThrottle:
     """Counts failed logins per user and per client; refuses either while it is locked."""
 
     def __init__(self, max_failures: int = MAX_FAILURES, window_s: float = WINDOW_S,
-                 lock_s: float = LOCK_S, clock=time.monotonic) -> None:
+                 lock_s: float = LOCK_S, trust_s: float = TRUST_S,
+                 clock=time.monotonic) -> None:
         self.max, self.window, self.lock_s, self.clock = max_failures, window_s, lock_s, clock
+        self.trust_s = trust_s
         self._fails: dict[str, deque] = defaultdict(deque)
         self._locked: dict[str, float] = {}
+        self._trusted: dict[tuple[str, str], float] = {}  # (user, client) -> last login
         self._mutex = threading.Lock()
 
     def _keys(self, user: str, client: str | None) -> list[str]:
         return [f"user {user!r}"] + ([f"client {client}"] if client else [])
 
     def check(self, user: str, client: str | None) -> None:
-        """Raise LoginThrottled when the user or the client is locked."""
+        """Raise LoginThrottled when the client is locked, or the user is and this client has
+        not logged in as them within ``trust_s``."""
         now = self.clock()
         with self._mutex:
-            for key in self._keys(user, client):
+            trusted = client is not None and \
+                self._trusted.get((user, client), -math.inf) > now - self.trust_s
+            for key in self._keys(user, client)[1 if trusted else 0:]:
                 until = self._locked.get(key, 0.0)
                 if until > now:
+                    wait = math.ceil(until - now)
                     raise LoginThrottled(f"too many failed logins for {key}; try again in "
-                                         f"{math.ceil(until - now)} s")
+                                         f"{wait} s", wait)
 
     def failed(self, user: str, client: str | None) -> None:
         now = self.clock()
@@ -159,6 +173,11 @@ class LoginThrottle:
                     log.warning("login locked for %.0f s: %d failures for %s within %.0f s",
                                 self.lock_s, self.max, key, self.window)
 
-    def succeeded(self, user: str) -> None:
+    def succeeded(self, user: str, client: str | None = None) -> None:
+        now = self.clock()
         with self._mutex:
             self._fails.pop(f"user {user!r}", None)
+            if client is not None:
+                self._trusted = {k: t for k, t in self._trusted.items()
+                                 if t > now - self.trust_s}
+                self._trusted[(user, client)] = now

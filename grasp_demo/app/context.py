@@ -76,11 +76,12 @@ class AppContext:
             self.throttle.check(name, client)
         except LoginThrottled as exc:
             from fastapi import HTTPException
-            raise HTTPException(status_code=429, detail=str(exc)) from None
+            raise HTTPException(status_code=429, detail=str(exc),
+                                headers={"Retry-After": str(exc.retry_after_s)}) from None
         user = (self.users or {}).get(name)
         ok = user is not None and verify_password(user.password, password)
         if ok:
-            self.throttle.succeeded(name)
+            self.throttle.succeeded(name, client)
         else:
             self.throttle.failed(name, client)
         return ok
