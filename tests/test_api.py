@@ -259,3 +259,25 @@ def test_api_logins_are_throttled_like_the_page(tmp_path) -> None:
     assert codes[:10] == [401] * 10 and codes[10] == 429
     assert last.status_code == 429 and "too many failed logins" in last.json()["detail"]
     assert 0 < int(last.headers["retry-after"]) <= 300
+
+
+def test_a_client_that_leaves_mid_upload_leaves_no_traceback(client, server, caplog) -> None:
+    import logging
+    import socket
+    from urllib.parse import urlsplit
+    url = urlsplit(server[0])
+    body = (b"--x\r\nContent-Disposition: form-data; name=\"views\"; filename=\"v.png\"\r\n"
+            b"Content-Type: image/png\r\n\r\n" + image_bytes()[:40])
+    seen = logging.getLogger("uvicorn.error")  # where the server logs a failed request
+    seen.addHandler(caplog.handler)
+    try:
+        with socket.create_connection((url.hostname, url.port), timeout=10) as s:
+            s.sendall(b"POST /api/v1/predict HTTP/1.1\r\nHost: x\r\nContent-Length: 100000\r\n"
+                      b"Content-Type: multipart/form-data; boundary=x\r\n\r\n" + body)
+        # the server notices the closed connection; the next request is answered as usual
+        r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS[:1]))
+        time.sleep(0.5)
+    finally:
+        seen.removeHandler(caplog.handler)
+    assert r.status_code == 200
+    assert "Traceback" not in caplog.text and "ClientDisconnect" not in caplog.text, caplog.text

@@ -29,6 +29,7 @@ from fastapi.security import (
 from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, Field
 from starlette.datastructures import UploadFile
+from starlette.requests import ClientDisconnect
 from starlette.routing import Mount
 
 from ..spec import MAX_VIEWS
@@ -248,31 +249,11 @@ def build_api(ctx: AppContext) -> FastAPI:
             raise HTTPException(413, f"the request is {int(size) / 2 ** 20:.0f} MB, more than "
                                      f"{MAX_VIEWS} views at {MAX_FILE_BYTES // 2 ** 20} MB; "
                                      "compress or downscale the views")
-        async with request.form(max_files=4 * MAX_VIEWS, max_fields=16) as form:
-            files = form.getlist("views")
-            others = [] if files else sorted({k for k, v in form.multi_items()
-                                              if isinstance(v, UploadFile)})
-            if others:  # files under other part names
-                raise HTTPException(400, "no views: the files came in parts named "
-                                         f"{', '.join(map(repr, others))}; name each part "
-                                         "'views' (curl -F views=@v0.png -F views=@v1.png)")
-            try:
-                check_count(len(files))
-            except UploadError as exc:
-                raise HTTPException(400, str(exc)) from None
-            if not all(isinstance(f, UploadFile) for f in files):
-                raise HTTPException(400, "views must be files: send each view as a file part "
-                                         "named 'views' (curl -F views=@v0.png)")
-            beam = _form_int(form, "beam", 3, MAX_BEAM)
-            n_best = _form_int(form, "n_best", 3, MAX_BEAM + 1)
-            blobs = []
-            for k, f in enumerate(files):
-                name = f.filename or f"view {k + 1}"
-                try:  # refused before it is read
-                    check_size(f.size if f.size is not None else 1, name)
-                except UploadError as exc:
-                    raise HTTPException(400, str(exc)) from None
-                blobs.append((await f.read(), name))
+        try:
+            blobs, beam, n_best = await _read_form(request)
+        except ClientDisconnect:  # the client went away mid-upload: nobody to answer
+            raise HTTPException(400, "the upload was cut short: the client disconnected "
+                                     "before the views arrived; send them again") from None
         try:
             batcher.check_room()  # refused before its views are decoded
             views, engine = await run_in_threadpool(_checked, blobs)
@@ -283,6 +264,37 @@ def build_api(ctx: AppContext) -> FastAPI:
         return answer(Answered(pred, views=len(views), total_ms=1e3 * (time.perf_counter() - t0)))
 
     return api
+
+
+async def _read_form(request: Request) -> tuple[list[tuple[bytes, str]], int, int]:
+    """The multipart form's views (bytes, name) and its beam and n_best; HTTPException 400 or
+    422 for a form the API does not take."""
+    async with request.form(max_files=4 * MAX_VIEWS, max_fields=16) as form:
+        files = form.getlist("views")
+        others = [] if files else sorted({k for k, v in form.multi_items()
+                                          if isinstance(v, UploadFile)})
+        if others:  # files under other part names
+            raise HTTPException(400, "no views: the files came in parts named "
+                                     f"{', '.join(map(repr, others))}; name each part "
+                                     "'views' (curl -F views=@v0.png -F views=@v1.png)")
+        try:
+            check_count(len(files))
+        except UploadError as exc:
+            raise HTTPException(400, str(exc)) from None
+        if not all(isinstance(f, UploadFile) for f in files):
+            raise HTTPException(400, "views must be files: send each view as a file part "
+                                     "named 'views' (curl -F views=@v0.png)")
+        beam = _form_int(form, "beam", 3, MAX_BEAM)
+        n_best = _form_int(form, "n_best", 3, MAX_BEAM + 1)
+        blobs = []
+        for k, f in enumerate(files):
+            name = f.filename or f"view {k + 1}"
+            try:  # refused before it is read
+                check_size(f.size if f.size is not None else 1, name)
+            except UploadError as exc:
+                raise HTTPException(400, str(exc)) from None
+            blobs.append((await f.read(), name))
+    return blobs, beam, n_best
 
 
 def answer(a: Answered) -> dict:
