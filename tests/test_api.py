@@ -110,6 +110,9 @@ def test_docs_and_schema_are_served_offline(client) -> None:
     schema = client.get("/api/v1/openapi.json").json()
     body = schema["paths"]["/predict"]["post"]["requestBody"]["content"]["multipart/form-data"]
     assert body["schema"]["properties"]["views"]["maxItems"] == 12
+    r = client.post("/api/v1/token")  # this server runs without --auth: as the schema says
+    assert r.status_code == 404 and "without --auth" in r.json()["detail"]
+    assert "404" in schema["paths"]["/token"]["post"]["responses"]
 
 
 def _views_of(name: str, n: int) -> list[str]:

@@ -226,8 +226,9 @@ def build_api(ctx: AppContext) -> FastAPI:
             return name
         return basic_login(request, basic)
 
-    @api.post("/token", response_model=TokenOut, responses={401: ERRORS[401],
-                                                            429: ERRORS[429]})
+    @api.post("/token", response_model=TokenOut, responses={
+        401: ERRORS[401], 404: {"description": "the app runs without --auth: no tokens"},
+        429: ERRORS[429]})
     def token(request: Request, basic: HTTPBasicCredentials | None = Depends(basic_scheme)):
         """A bearer token for the user of the HTTP Basic credentials (only with --auth)."""
         if not ctx.auth_on:
