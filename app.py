@@ -36,7 +36,7 @@ def get_args_parser() -> argparse.ArgumentParser:
                    help=f"shipped model weights = version 1 (default {DEFAULT_WEIGHTS})")
     p.add_argument("--no-warm-up", dest="warm_up", action="store_false",
                    help="do not build the retraining's regression set in the background at "
-                        "start (the first retraining then builds it, about 75 s longer)")
+                        "start (the first retraining then builds it, about 5 minutes longer)")
     return p
 
 
