@@ -16,6 +16,7 @@ The scenes are outside the §4 margins, so each example is clearly what it says.
 
 from __future__ import annotations
 
+import argparse
 import subprocess
 import sys
 import tempfile
@@ -31,7 +32,8 @@ from grasp_demo.world.labeler import Dims, canonical  # noqa: E402
 GENERATE = ["generate", "--n", "70", "--seed", "7", "--balanced", "--margins", "--quiet"]
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
+    argparse.ArgumentParser(description=__doc__.split("\n\n")[0]).parse_args(argv)  # --help
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "pool"
         subprocess.run([sys.executable, "-m", "grasp_demo", *GENERATE, "--out", str(src)],
