@@ -271,3 +271,27 @@ def test_record_from_dict_accepts_the_spec_example() -> None:
     rec = record_from_dict(example)
     assert rec.azimuth_deg == [0.0, 60.0, 120.0, 180.0, 240.0, 300.0]
     assert json.loads(rec.to_json()) == example
+
+
+def test_a_terminated_generate_leaves_nothing(tmp_path: Path) -> None:
+    """``kill`` (SIGTERM) stops ``generate`` as Ctrl-C does: status 143, one line, no hidden
+    partial folder."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "ds"
+    proc = subprocess.Popen([sys.executable, "-m", "grasp_demo", "generate", "--out", str(out),
+                             "--n", "5000", "--workers", "2", "--quiet"],
+                            cwd=Path(__file__).resolve().parents[1], stderr=subprocess.PIPE,
+                            text=True)
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".ds.partial-*/*")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.glob(".ds.partial-*")), "the write never began"
+    time.sleep(0.5)  # scenes are being written
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143, err
+    assert "terminated" in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
