@@ -129,8 +129,9 @@ def test_decompression_bomb_is_refused_before_decoding(tmp_path) -> None:
     # 20000 x 20000 = 400 MP of zeros compresses to a few hundred kB; PIL must never decode it.
     bomb = tmp_path / "bomb.png"
     Image.new("1", (20000, 20000)).save(bomb, optimize=True)
-    with pytest.raises(I.UploadError, match="too large|more than the limit"):
-        I.read_views([str(bomb)])
+    with pytest.raises(I.UploadError, match="bomb.png: 400,000,000 pixels is more than the "
+                                             "limit of 40,000,000 pixels; downscale"):
+        I.read_views([str(bomb)])  # PIL's own check fires first, in the app's words
 
 
 def test_common_size_crops_to_squares() -> None:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import math
 import os
+import re
 import struct
 import threading
 import warnings
@@ -198,8 +199,11 @@ def _open_checked(data: bytes, name: str) -> Image.Image:
 
 def _pil_error(exc: Exception, name: str) -> UploadError:
     if isinstance(exc, (Image.DecompressionBombError, Image.DecompressionBombWarning)):
-        return UploadError(f"{name}: the image is too large to decode safely ({exc}); "
-                           "downscale it and upload again")
+        # PIL's own bomb check, which fires at opening, before the app's smaller limit is read
+        size = re.search(r"\((\d+) pixels\)", str(exc))
+        what = f"{int(size.group(1)):,} pixels is" if size else "the image has"
+        return UploadError(f"{name}: {what} more than the limit of {MAX_PIXELS:,} pixels; "
+                           "downscale the image and upload again")
     if isinstance(exc, Image.UnidentifiedImageError):
         return UploadError(f"{name}: not an image file (or a format the app cannot read); "
                            "upload PNG, JPEG, WebP, BMP or TIFF")
