@@ -44,7 +44,7 @@ from grasp_demo.data.scenes import scene_set_of  # noqa: E402
 from grasp_demo.metrics import paired_counts  # noqa: E402
 from grasp_demo.model.batch import SceneSet  # noqa: E402
 from grasp_demo.training.fine_tune import FineTuneOptions  # noqa: E402
-from grasp_demo.training.regression import right_answers  # noqa: E402
+from grasp_demo.training.regression import scores_of  # noqa: E402
 from grasp_demo.world.sampler import SamplerOptions  # noqa: E402
 from grasp_demo.world.shapes import FAMILIES, OPT_IN  # noqa: E402
 
@@ -135,7 +135,8 @@ def _pair(old: list[bool], new: list[bool]) -> dict:
 def score(old, child: Path, sets: dict) -> dict:
     """Parent model ``old`` against the child checkpoint, scene by scene on each set."""
     new = load_checkpoint(child).model
-    return {name: _pair(right_answers(old, s), right_answers(new, s)) for name, s in sets.items()}
+    return {name: _pair(scores_of(old, s).right, scores_of(new, s).right)
+            for name, s in sets.items()}
 
 
 def _warmed_up(data: Path, since: float, timeout: float = 600.0) -> float:

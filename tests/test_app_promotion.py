@@ -11,8 +11,10 @@ from grasp_demo.training.regression import (
     Likelier,
     Paired,
     RegressionRecipe,
-    cached_right,
+    Scores,
+    cached_scores,
     one_builder,
+    stratified_right,
 )
 
 
@@ -87,17 +89,55 @@ def test_likelier_pairs_the_labels_probability_scene_by_scene() -> None:
 
 def test_scores_are_computed_once_per_version_and_set(tmp_path) -> None:
     calls = []
+    want = Scores([True, False, True], [0.9, 0.4, 0.99])
 
     def compute():
         calls.append(1)
-        return [True, False, True]
-    assert cached_right(tmp_path, 3, "k", compute) == [True, False, True]
-    assert cached_right(tmp_path, 3, "k", compute) == [True, False, True]
+        return want
+    assert cached_scores(tmp_path, 3, "k", compute) == want
+    assert cached_scores(tmp_path, 3, "k", compute) == want
     assert len(calls) == 1
-    cached_right(tmp_path, 4, "k", compute)  # another version is scored anew
+    cached_scores(tmp_path, 4, "k", compute)  # another version is scored anew
     assert len(calls) == 2
     (tmp_path / "v3_k.json").write_text("{not json")  # a damaged cache is recomputed
-    assert cached_right(tmp_path, 3, "k", compute) == [True, False, True] and len(calls) == 3
+    assert cached_scores(tmp_path, 3, "k", compute) == want and len(calls) == 3
+    # a cache written before probabilities were kept is scored again, once
+    (tmp_path / "v3_k.json").write_text('{"version": 3, "set": "k", "right": [1, 0, 1]}')
+    assert cached_scores(tmp_path, 3, "k", compute) == want and len(calls) == 4
+    assert cached_scores(tmp_path, 3, "k", compute) == want and len(calls) == 4
+
+
+def _child(right: list[bool], prob: list[float]):
+    """A child's ``score(indices)``, recording which scenes it was asked for."""
+    asked: list[int] = []
+
+    def score(index):
+        asked.extend(index)
+        return Scores([right[i] for i in index], [prob[i] for i in index])
+    return score, asked
+
+
+def test_a_child_is_scored_where_its_parent_was_unsure_and_on_a_check_of_the_rest() -> None:
+    n = 80
+    old = Scores([i % 5 != 0 for i in range(n)], [0.6 if i % 4 == 0 else 0.99 for i in range(n)])
+    unsure = [i for i in range(n) if i % 4 == 0]
+    sure = [i for i in range(n) if i % 4 != 0]
+    # the child changes only scenes its parent was unsure of: the check sees no change
+    right = [not r if i in (0, 8, 20) else r for i, r in enumerate(old.right)]
+    score, asked = _child(right, [0.7] * n)
+    got, full, scored = stratified_right(old, score)
+    assert sorted(asked) == sorted(unsure + sure[::8]) and scored == len(asked) == 28
+    assert got == right and full is None  # the same vector as scoring every scene
+    p = Paired.of(old.right, got, scored)
+    assert (p.only_old, p.only_new, p.scored) == (1, 2, 28)
+    assert "new model scored on 28 of them" in decide(p, _pair(20, 5, 0, 10)).reason
+    # a change the check sees: every scene is scored, and the child's scores are complete
+    right = [not r if i in (0, sure[8]) else r for i, r in enumerate(old.right)]
+    score, asked = _child(right, [0.7] * n)
+    got, full, scored = stratified_right(old, score)
+    assert sorted(asked) == list(range(n)) and scored == n and got == right
+    assert full == Scores(right, [0.7] * n)
+    assert Paired.of(old.right, got, scored).scored is None  # all of them
 
 
 def test_the_regression_set_follows_the_shipped_recipe() -> None:
@@ -154,15 +194,16 @@ def test_the_parents_evidence_is_built_once_then_read_back(tmp_path, monkeypatch
     from grasp_demo.checkpoint import DEFAULT_WEIGHTS
 
     w = str(DEFAULT_WEIGHTS)
-    _, recipe, scenes, right = retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4)
-    assert len(scenes) == len(right) == 4 and recipe.n == 4
+    _, recipe, scenes, old = retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4)
+    assert len(scenes) == len(old.right) == len(old.prob) == 4 and recipe.n == 4
+    assert all(0 < p <= 1 for p in old.prob)
 
     def refuse(*a, **k):
         raise AssertionError("built again")
     monkeypatch.setattr(gen, "generate_dataset", refuse)
-    monkeypatch.setattr(retrain, "right_answers", refuse)
-    _, _, again, right_again = retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4)
-    assert right_again == right and again.valids == scenes.valids
+    monkeypatch.setattr(retrain, "scores_of", refuse)
+    _, _, again, old_again = retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4)
+    assert old_again == old and again.valids == scenes.valids
     import grasp_demo.data.scenes as data_scenes
     monkeypatch.setattr(data_scenes, "load_scene_set", refuse)  # the warm-up reads nothing
     assert retrain.parent_evidence(w, 1, w, str(tmp_path), regression_n=4, load=False) is None

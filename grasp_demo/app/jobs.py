@@ -24,7 +24,7 @@ from pathlib import Path
 
 from ..tethered import tethered_process
 from ..training.fine_tune import FineTuneOptions
-from ..training.regression import REGRESSION_N, Likelier, Paired, cached_right
+from ..training.regression import REGRESSION_N, Likelier, Paired, Scores, write_scores
 from ..training.retrain import RetrainSpec, child_main, run, warm_main
 from . import corrections, events
 from .images import common_size
@@ -323,8 +323,9 @@ class Retrainer:
                                               "likelier": r.get("likelier"),
                                               "decision": decision.to_dict()},
                                      note=f"retrained by job {job_id}")
-        cached_right(self.store.data_dir / "scores", vid, r["regression_key"],
-                     lambda: [bool(x) for x in r["new_regression_right"]])
+        if r.get("new_regression"):  # scored on every scene: no need to score it again
+            write_scores(self.store.data_dir / "scores", vid, r["regression_key"],
+                         Scores(**r["new_regression"]))
         return {"version": vid, "parent": parent, "metrics": metrics, "comparison": comparison,
                 "likelier": r.get("likelier"), "decision": decision.to_dict(),
                 "steps": r.get("steps"), "elapsed_s": r.get("elapsed_s")}

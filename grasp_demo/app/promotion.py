@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-from ..training.regression import Likelier, Paired
+from ..training.regression import CHECK_EVERY, CONFIDENT_P, Likelier, Paired
 
 MAX_LOSS = 0.005  # a regression-set loss the admin may accept without a confirmation
 
@@ -27,8 +27,12 @@ class Decision:
 
 
 def _line(name: str, p: Paired) -> str:
+    part = "" if p.scored is None else (
+        f"; the new model scored on {p.scored} of them: those the old answered with p < "
+        f"{CONFIDENT_P}, and 1 in {CHECK_EVERY} of the rest, where it changed none")
     return (f"{name}: {p.old_valid:.3f} -> {p.new_valid:.3f} on {p.n} scenes "
-            f"({p.only_new} right only by the new, {p.only_old} only by the old, p = {p.p:.3g})")
+            f"({p.only_new} right only by the new, {p.only_old} only by the old, p = {p.p:.3g}"
+            f"{part})")
 
 
 def _likelier_line(q: Likelier) -> str:

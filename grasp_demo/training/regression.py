@@ -4,7 +4,10 @@ Two sets decide, both scored as the app answers (beam 3, mirror averaging):
 
 - the **regression set**: a fixed set of generated scenes drawn like the shipped weights' own
   training recipe (its families, balanced, margins, jittered cameras), so forgetting shows. Each
-  version's answers on it are scored once and cached in ``<data dir>/scores/``;
+  version's answers on it (right or not, and their probability) are scored once and cached in
+  ``<data dir>/scores/``. A retrained model is scored where its parent was unsure and on a
+  check of the rest (``stratified_right``): no retraining measured changed an answer its parent
+  gave with p >= ``CONFIDENT_P``;
 - the **held-out corrections**: the corrections the job did not train on, where the gain shows.
 
 For each set the old and new answers are paired scene by scene: the scenes right only by the old
@@ -33,6 +36,12 @@ from ..model.batch import SceneSet
 REGRESSION_N = 4000  # twice the iid test set: a loss of 0.005 shows (docs/fine_tuning.md)
 REGRESSION_SEED = 40_001   # no README test set, no benchmark uses it
 SIGNIFICANT_P = 0.05
+# Where the parent answered this surely, no retraining measured changed an answer (four
+# children, 222 changed answers on 3 000 scenes, none above p = 0.94: docs/fine_tuning.md),
+# so a child is scored there only on every CHECK_EVERY-th scene, and on all of them when that
+# check finds a change of right and wrong.
+CONFIDENT_P = 0.95
+CHECK_EVERY = 8
 
 
 @dataclass(frozen=True)
@@ -109,31 +118,79 @@ def answers(model, scenes: SceneSet):
     return predict_scenes(model, scenes, beam=3, mirror=True)
 
 
-def right_answers(model, scenes: SceneSet) -> list[bool]:
-    """Which scenes the model answers with a valid sequence, as the app answers."""
-    return answered_right(answers(model, scenes).preds, scenes.valids)
+@dataclass(frozen=True)
+class Scores:
+    """A model's answers on a set, scene by scene: right (a valid sequence) or not, and the
+    probability it gave its answer."""
+
+    right: list[bool]
+    prob: list[float]
+
+
+def scores_of(model, scenes: SceneSet) -> Scores:
+    """Which scenes the model answers with a valid sequence, as the app answers, and how
+    surely."""
+    out = answers(model, scenes)
+    return Scores(answered_right(out.preds, scenes.valids), [float(p) for p in out.probs])
 
 
 def score_path(cache_dir: Path, version: int, set_key: str) -> Path:
-    """Where a version's right/wrong vector on a set is cached."""
+    """Where a version's scores on a set are cached."""
     return Path(cache_dir) / f"v{int(version)}_{set_key}.json"
 
 
-def cached_right(cache_dir: Path, version: int, set_key: str, compute) -> list[bool]:
-    """A version's right/wrong vector on a fixed set, computed once (``compute()``) and cached."""
+def write_scores(cache_dir: Path, version: int, set_key: str, scores: Scores) -> None:
     path = score_path(cache_dir, version, set_key)
-    if path.is_file():
-        try:
-            return [bool(x) for x in json.loads(path.read_text())["right"]]
-        except (OSError, ValueError, KeyError):
-            pass  # a damaged cache is recomputed
-    right = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps({"version": int(version), "set": set_key,
-                               "right": [int(r) for r in right]}))
+                               "right": [int(r) for r in scores.right],
+                               "prob": [float(p) for p in scores.prob]}))
     os.replace(tmp, path)
-    return right
+
+
+def read_scores(cache_dir: Path, version: int, set_key: str) -> Scores | None:
+    """A version's cached scores on a set; None when there are none, when they were written
+    before probabilities were kept, or when the file is damaged."""
+    try:
+        d = json.loads(score_path(cache_dir, version, set_key).read_text())
+        right, prob = [bool(x) for x in d["right"]], [float(x) for x in d["prob"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return Scores(right, prob) if len(right) == len(prob) else None
+
+
+def cached_scores(cache_dir: Path, version: int, set_key: str, compute) -> Scores:
+    """A version's scores on a fixed set, computed once (``compute()``) and cached."""
+    scores = read_scores(cache_dir, version, set_key)
+    if scores is not None:
+        return scores
+    scores = compute()
+    write_scores(cache_dir, version, set_key, scores)
+    return scores
+
+
+def stratified_right(old: Scores, score) -> tuple[list[bool], Scores | None, int]:
+    """The new model's right/wrong vector on the whole set, from scoring it (``score(indices)
+    -> Scores`` of those scenes) on every scene the old model answered with p < CONFIDENT_P
+    and on every CHECK_EVERY-th of the rest; where that check finds a scene right by one model
+    only, on the rest too. Unscored scenes count as the old model answered them. Returns (the
+    vector, the new model's full Scores when every scene was scored else None, scenes scored)."""
+    n = len(old.right)
+    sure = [i for i in range(n) if old.prob[i] >= CONFIDENT_P]
+    check = sure[::CHECK_EVERY]
+    right, prob = list(old.right), [None] * n
+
+    def take(index: list[int]) -> None:
+        if index:
+            got = score(index)
+            for i, r, p in zip(index, got.right, got.prob):
+                right[i], prob[i] = bool(r), float(p)
+    take(sorted(set(range(n)) - set(sure) | set(check)))
+    if any(right[i] != old.right[i] for i in check):
+        take(sorted(set(sure) - set(check)))
+    scored = sum(p is not None for p in prob)
+    return right, (Scores(right, prob) if scored == n else None), scored
 
 
 @dataclass(frozen=True)
@@ -146,13 +203,15 @@ class Paired:
     only_old: int
     only_new: int
     p: float
+    scored: int | None = None  # scenes the new model was scored on, where not all (above)
 
     @classmethod
-    def of(cls, old: list[bool], new: list[bool]) -> "Paired":
+    def of(cls, old: list[bool], new: list[bool], scored: int | None = None) -> "Paired":
         c = paired_counts(old, new)
         n = len(old)
         return cls(n=n, old_valid=sum(old) / max(1, n), new_valid=sum(new) / max(1, n),
-                   only_old=c["only_a"], only_new=c["only_b"], p=c["sign_p"])
+                   only_old=c["only_a"], only_new=c["only_b"], p=c["sign_p"],
+                   scored=None if scored is None or scored >= n else int(scored))
 
     @property
     def significantly_worse(self) -> bool:

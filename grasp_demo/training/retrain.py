@@ -23,11 +23,12 @@ from .regression import (
     REGRESSION_N,
     Paired,
     RegressionRecipe,
-    cached_right,
+    cached_scores,
     held_out_pairs,
     one_builder,
-    right_answers,
-    score_path,
+    read_scores,
+    scores_of,
+    stratified_right,
 )
 
 Example = tuple[np.ndarray, list[str]]  # views (V, H, W) uint8 and the corrected tokens
@@ -59,8 +60,8 @@ def parent_evidence(source: str, parent: int, shipped: str, cache_dir: str,
     """The parent's side of a comparison: the regression set (built once and kept as a dataset
     folder) and the parent's answers on it (scored once and cached). One process at a time
     builds them; another waits, then reads them. Returns (parent checkpoint, recipe, scenes,
-    the parent's right/wrong vector); with ``load`` False (the warm-up), None without reading
-    the scenes when both are already there."""
+    the parent's ``Scores``); with ``load`` False (the warm-up), None without reading the
+    scenes when both are already there."""
     from ..checkpoint import load_checkpoint
 
     old = load_checkpoint(source)
@@ -69,18 +70,19 @@ def parent_evidence(source: str, parent: int, shipped: str, cache_dir: str,
     size, sets = int(old.config.image_size), Path(cache_dir) / "sets"
     folder = recipe.folder(sets, size)
     with one_builder(Path(cache_dir), folder.name):
-        if not load and folder.is_dir() and score_path(cache_dir, parent, recipe.key).is_file():
+        if not load and folder.is_dir() and read_scores(cache_dir, parent, recipe.key):
             return None
         scenes = recipe.scenes(size, cache=sets)
-        old_right = cached_right(Path(cache_dir), parent, recipe.key,
-                                 lambda: right_answers(old.model, scenes))
-    return old, recipe, scenes, old_right
+        old_scores = cached_scores(Path(cache_dir), parent, recipe.key,
+                                   lambda: scores_of(old.model, scenes))
+    return old, recipe, scenes, old_scores
 
 
 def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> dict:
     """Fine-tune, then pair old and new answers; returns the weights' path, the fine-tune's
     steps and time, the paired counts per set, the held-out corrections' probabilities and the
-    new model's regression answers."""
+    new model's regression scores (None where it was scored on part of the set only:
+    ``stratified_right``)."""
     from ..checkpoint import load_checkpoint
 
     torch.set_num_threads(max(1, spec.threads))
@@ -88,18 +90,19 @@ def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> di
                          progress=progress)
     if progress is not None:
         progress({"phase": "evaluating"})
-    old, recipe, scenes, old_right = parent_evidence(spec.source, spec.parent, spec.shipped,
-                                                     spec.cache_dir, spec.regression_n)
+    old, recipe, scenes, old_scores = parent_evidence(spec.source, spec.parent, spec.shipped,
+                                                      spec.cache_dir, spec.regression_n)
     new = load_checkpoint(path)
-    new_right = right_answers(new.model, scenes)
-    pairs, likelier = {"regression": Paired.of(old_right, new_right)}, None
+    new_right, new_scores, scored = stratified_right(
+        old_scores, lambda index: scores_of(new.model, scenes.subset(index)))
+    pairs, likelier = {"regression": Paired.of(old_scores.right, new_right, scored)}, None
     if spec.held:
         pairs["corrections"], likelier = held_out_pairs(
             old.model, new.model, _held_set(spec.held, int(old.config.image_size)))
     return {"path": str(path), "steps": ft.get("steps"), "elapsed_s": ft.get("elapsed_s"),
             "pairs": {k: asdict(v) for k, v in pairs.items()},
             "likelier": asdict(likelier) if likelier else None, "regression_key": recipe.key,
-            "new_regression_right": [int(r) for r in new_right]}
+            "new_regression": asdict(new_scores) if new_scores else None}
 
 
 def warm_main(source: str, parent: int, shipped: str, cache_dir: str, regression_n: int) -> None:
