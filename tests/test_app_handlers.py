@@ -233,6 +233,22 @@ def test_versions_promote_and_rollback(ctx, tmp_path) -> None:
         ctx.registry.register(ctx.registry.shipped, parent=1, data={}, metrics={})
 
 
+def test_an_app_that_warms_up_does_so_again_for_each_version_made_active(ctx,
+                                                                          monkeypatch) -> None:
+    warmed = []
+    monkeypatch.setattr(ctx, "keep_warm", False)  # and back to what it was, after
+    monkeypatch.setattr(ctx.retrainer, "warm_up", lambda n: warmed.append(
+        ctx.registry.active_id()))
+    newer = make_checkpoint(ctx.store.data_dir / "models" / "v2.pt", seed=1)
+    vid = ctx.registry.register(newer, parent=1, data={}, metrics={})
+    A.promote(ctx, None, "admin", vid)
+    assert warmed == []  # started without the warm-up (--no-warm-up, tests): none later
+    ctx.warm_up()
+    A.rollback(ctx, None, "admin", None)
+    A.promote(ctx, None, "admin", vid)
+    assert warmed == [vid, 1, vid]  # at start, then each version made active
+
+
 def test_missing_weights_give_a_clear_message(tmp_path) -> None:
     ctx = AppContext.create(tmp_path / "d", tmp_path / "no" / "grasp_net.pt")
     assert "version 1 cannot be loaded" in ctx.registry.load_error

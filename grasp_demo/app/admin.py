@@ -251,6 +251,7 @@ def _activate(ctx: AppContext, version, user: str, action: str) -> str:
         v = ctx.registry.activate(whole_number(version, "version"), user, action)
     except (StoreError, ValueError, TypeError) as exc:
         raise fail(exc) from exc
+    ctx.activated()  # its regression scores, before the next job needs them
     return f"Model version {v.id} ({v.source}) is now answering."
 
 

@@ -46,6 +46,7 @@ class AppContext:
     throttle: LoginThrottle = field(default_factory=LoginThrottle)
     regression_n: int = REGRESSION_N  # scenes of the regression set a retraining is judged on
     outbox: Outbox = field(default_factory=Outbox)  # copies of stored files handed to users
+    keep_warm: bool = False  # warm up again for each version made active (``warm_up``)
 
     @classmethod
     def create(cls, data_dir: str | os.PathLike = "data",
@@ -61,8 +62,15 @@ class AppContext:
                    examples_dir=Path(examples_dir), regression_n=int(regression_n))
 
     def warm_up(self):
-        """Prepare the first retraining's evidence in the background (``Retrainer.warm_up``)."""
+        """Prepare the next retraining's evidence in the background (``Retrainer.warm_up``):
+        at start, and from then on again whenever a version is made active (``activated``)."""
+        self.keep_warm = True
         return self.retrainer.warm_up(self.regression_n)
+
+    def activated(self):
+        """A version was promoted or rolled back to: score it on the regression set in the
+        background where the app warms up (a retrained version was scored on part of it)."""
+        return self.warm_up() if self.keep_warm else None
 
     @property
     def auth_on(self) -> bool:
