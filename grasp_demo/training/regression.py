@@ -36,11 +36,11 @@ from ..model.batch import SceneSet
 REGRESSION_N = 4000  # twice the iid test set: a loss of 0.005 shows (docs/fine_tuning.md)
 REGRESSION_SEED = 40_001   # no README test set, no benchmark uses it
 SIGNIFICANT_P = 0.05
-# Where the parent answered this surely, no retraining measured changed an answer (four
-# children, 222 changed answers on 3 000 scenes, none above p = 0.94: docs/fine_tuning.md),
+# Where the parent answered this surely, no retraining measured moved a scene between right and
+# wrong (five children, 235 such scenes of 4 000, the surest at p = 0.962: docs/fine_tuning.md),
 # so a child is scored there only on every CHECK_EVERY-th scene, and on all of them when that
-# check finds a change of right and wrong.
-CONFIDENT_P = 0.95
+# check finds such a scene.
+CONFIDENT_P = 0.98
 CHECK_EVERY = 8
 
 
