@@ -23,6 +23,7 @@ from .regression import (
     REGRESSION_N,
     Paired,
     RegressionRecipe,
+    Scores,
     cached_scores,
     held_out_pairs,
     one_builder,
@@ -78,6 +79,16 @@ def parent_evidence(source: str, parent: int, shipped: str, cache_dir: str,
     return old, recipe, scenes, old_scores
 
 
+def _scores_at(model, scenes, index: list[int], chunk: int = 256):
+    """``scores_of`` the scenes at ``index``, copied out of the set a chunk at a time (not
+    half the set at once)."""
+    right, prob = [], []
+    for k in range(0, len(index), chunk):
+        part = scores_of(model, scenes.subset(index[k:k + chunk]))
+        right, prob = right + part.right, prob + part.prob
+    return Scores(right, prob)
+
+
 def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> dict:
     """Fine-tune, then pair old and new answers; returns the weights' path, the fine-tune's
     steps and time, the paired counts per set, the held-out corrections' probabilities and the
@@ -94,7 +105,7 @@ def run(spec: RetrainSpec, progress: Callable[[dict], None] | None = None) -> di
                                                       spec.cache_dir, spec.regression_n)
     new = load_checkpoint(path)
     new_right, new_scores, scored = stratified_right(
-        old_scores, lambda index: scores_of(new.model, scenes.subset(index)))
+        old_scores, lambda index: _scores_at(new.model, scenes, index))
     pairs, likelier = {"regression": Paired.of(old_scores.right, new_right, scored)}, None
     if spec.held:
         pairs["corrections"], likelier = held_out_pairs(
