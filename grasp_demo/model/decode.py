@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+import numpy as np
 import torch
 
 from .vocab import BOS_ID, EOS_ID, MAX_STEPS, allowed_mask
@@ -112,7 +113,8 @@ class LSTMCellStepper:
         return (*state, d.merge(feat)) if d.merge is not None else state
 
     def step(self, prev, state, t):
-        h, c = self._cell(torch.addmm(self.tables.gates_in[prev], state[0], self.tables.w_hh_t),
+        h, c = self._cell(torch.addmm(self.tables.gates_in.index_select(0, prev), state[0],
+                                      self.tables.w_hh_t),
                           state[1])
         out = h + state[2] if len(state) == 3 else h  # (N, Hd)
         logits = torch.addmm(self.tables.b_out, out, self.tables.w_out_t)  # (N, V)
@@ -196,26 +198,29 @@ def _search(stepper: Stepper, B: int, k: int, n_best: int, max_steps: int, with_
     The rows stepped together are the alive beams (B*K, scene-major), then one greedy row per
     scene while any greedy row is unfinished; each part leaves the batch when it is done.
     Returns every finished beam hypothesis per scene, and the greedy hypotheses (or []).
+    The stepper's log-probs stay tensors; the choices among them are made in NumPy on the same
+    values (a dozen tiny arrays a step, where each torch call costs microseconds of dispatch).
     """
     state = stepper.start(B)
     G = B if with_greedy else 0
     if G:  # the greedy rows start from the same state as each scene's first beam
         state = stepper.reorder(state, torch.arange(B).repeat(2))
     prev = torch.full((B + G,), BOS_ID, dtype=torch.long)
-    scores = torch.zeros(B, 1)  # (B, K) alive beam scores, K = 1 at the start
-    seqs = torch.zeros(B, 1, 0, dtype=torch.long)  # (B, K, t)
-    lps = torch.zeros(B, 1, 0)  # (B, K, t) per-token log-probs
+    scores = np.zeros((B, 1), dtype=np.float32)  # (B, K) alive beam scores, K = 1 at the start
+    seqs = np.zeros((B, 1, 0), dtype=np.int64)  # (B, K, t)
+    lps = np.zeros((B, 1, 0), dtype=np.float32)  # (B, K, t) per-token log-probs
     finished: list[list[Hypothesis]] = [[] for _ in range(B)]
     greedy_hyps = [Hypothesis([]) for _ in range(G)]
-    greedy_done = torch.zeros(G, dtype=torch.bool)
+    greedy_done = np.zeros(G, dtype=bool)
     beam_on = True
     for t in range(max_steps):
-        logp, state = stepper.step(prev, state, t)  # (B*K [+ G], V)
-        n_beam = scores.numel() if beam_on else 0
+        logp_t, state = stepper.step(prev, state, t)  # (B*K [+ G], V)
+        logp = logp_t.detach().cpu().numpy()
+        n_beam = scores.size if beam_on else 0
         index, nxt = [], []
         if G:
             tok = _greedy_step(logp[n_beam:], greedy_hyps, greedy_done)  # (G,)
-            G = 0 if bool(greedy_done.all()) else G
+            G = 0 if greedy_done.all() else G
         if beam_on:
             beam_on, flat, tok_b, scores, seqs, lps = _beam_step(
                 logp[:n_beam], scores, seqs, lps, finished, k, n_best)
@@ -223,28 +228,27 @@ def _search(stepper: Stepper, B: int, k: int, n_best: int, max_steps: int, with_
                 index.append(flat)
                 nxt.append(tok_b)
         if G:
-            index.append(n_beam + torch.arange(G))
+            index.append(n_beam + np.arange(G))
             nxt.append(tok)
         if not index:
             break
-        index_t = torch.cat(index) if len(index) > 1 else index[0]
-        state = stepper.reorder(state, index_t)
-        prev = torch.cat(nxt) if len(nxt) > 1 else nxt[0]
+        state = stepper.reorder(state, torch.from_numpy(np.concatenate(index)).to(logp_t.device))
+        prev = torch.from_numpy(np.concatenate(nxt)).to(logp_t.device)
     return finished, greedy_hyps
 
 
-def _greedy_step(logp: torch.Tensor, hyps: list[Hypothesis], done: torch.Tensor) -> torch.Tensor:
+def _greedy_step(logp: np.ndarray, hyps: list[Hypothesis], done: np.ndarray) -> np.ndarray:
     """Greedy's choice for its rows logp (G, V); records it for the unfinished ones (in place)."""
-    tok = logp.argmax(dim=-1)  # (G,)
-    lp = logp.gather(1, tok[:, None]).squeeze(1)  # (G,)
-    for b in (~done).nonzero().flatten().tolist():
+    tok = logp.argmax(axis=-1)  # (G,): the first of equal maxima, as torch.argmax
+    lp = logp[np.arange(len(tok)), tok]  # (G,)
+    for b in np.flatnonzero(~done).tolist():
         hyps[b].ids.append(int(tok[b]))
         hyps[b].token_logprobs.append(float(lp[b]))
     done |= tok == EOS_ID
     return tok
 
 
-def _beam_step(logp: torch.Tensor, scores: torch.Tensor, seqs: torch.Tensor, lps: torch.Tensor,
+def _beam_step(logp: np.ndarray, scores: np.ndarray, seqs: np.ndarray, lps: np.ndarray,
                finished: list[list[Hypothesis]], k: int, n_best: int):
     """One beam step from the beams' log-probs (B*K, V): finished hypotheses go to ``finished``.
 
@@ -253,26 +257,26 @@ def _beam_step(logp: torch.Tensor, scores: torch.Tensor, seqs: torch.Tensor, lps
     """
     B, K = scores.shape
     V = logp.shape[-1]
-    logp = logp.view(B, K, V)
-    cand = scores.unsqueeze(-1) + logp  # (B, K, V)
-    for b, j in torch.isfinite(cand[:, :, EOS_ID]).nonzero().tolist():
+    logp = logp.reshape(B, K, V)
+    cand = scores[:, :, None] + logp  # (B, K, V)
+    for b, j in zip(*np.nonzero(np.isfinite(cand[:, :, EOS_ID]))):
         finished[b].append(Hypothesis(seqs[b, j].tolist() + [EOS_ID],
                                       lps[b, j].tolist() + [float(logp[b, j, EOS_ID])]))
-    cand[:, :, EOS_ID] = float("-inf")
-    top, idx = cand.view(B, K * V).topk(min(k, K * V), dim=1)  # (B, k)
+    cand[:, :, EOS_ID] = -np.inf
+    flat_c = cand.reshape(B, K * V)
+    top_t, idx_t = torch.from_numpy(flat_c).topk(min(k, K * V), dim=1)  # torch's order of ties
+    top, idx = top_t.numpy(), idx_t.numpy()  # (B, k), best first
     src, tok = idx // V, idx % V  # (B, k) source beam and new token
-    if not bool(torch.isfinite(top).any()) or _settled(finished, top, n_best):
+    if not np.isfinite(top).any() or _settled(finished, top, n_best):
         return False, None, None, scores, seqs, lps
-    flat = (torch.arange(B).unsqueeze(1) * K + src).flatten()  # (B*k,)
-    step_lp = logp.gather(1, src.unsqueeze(-1).expand(-1, -1, V)).gather(2, tok.unsqueeze(-1))
-    seqs = torch.cat([seqs.gather(1, src.unsqueeze(-1).expand(-1, -1, seqs.shape[2])),
-                      tok.unsqueeze(-1)], dim=2)
-    lps = torch.cat([lps.gather(1, src.unsqueeze(-1).expand(-1, -1, lps.shape[2])),
-                     step_lp], dim=2)
-    return True, flat, tok.flatten(), top, seqs, lps
+    rows = np.arange(B)[:, None]
+    flat = (rows * K + src).ravel()  # (B*k,)
+    seqs = np.concatenate([seqs[rows, src], tok[:, :, None]], axis=2)
+    lps = np.concatenate([lps[rows, src], logp[rows, src, tok][:, :, None]], axis=2)
+    return True, flat, tok.ravel(), top, seqs, lps
 
 
-def _settled(finished: list[list[Hypothesis]], alive: torch.Tensor, n_best: int) -> bool:
+def _settled(finished: list[list[Hypothesis]], alive: np.ndarray, n_best: int) -> bool:
     """True when no alive beam can still enter any scene's n-best (log-probs only fall)."""
     for b, f in enumerate(finished):
         if len(f) < n_best:
