@@ -88,11 +88,25 @@ def test_bad_uploads_get_a_4xx_with_a_message(client, monkeypatch) -> None:
         "beam must be a whole number from 1 to 8": (422, [("views", ("a.png", png))],
                                                     {"beam": "9"}),
         "n_best must be a whole number": (422, [("views", ("a.png", png))], {"n_best": "x"}),
+        "beam was sent 2 times; send it once": (422, [("views", ("a.png", png))],
+                                                {"beam": ["1", "3"]}),
+        "beam must be a form field holding a whole number from 1 to 8, not a file":
+            (422, [("views", ("a.png", png)), ("beam", ("b.txt", b"3", "text/plain"))], {}),
+        "a.png: a damaged PNG file: its header cannot be read":
+            (400, [("views", ("a.png", _bad_checksum(png), "image/png"))], {}),
+        "the multipart form cannot be read": (400, [("views", ("x" * 5000, png))], {}),
+        "the form was refused: Too many files": (400, [("views", ("a.png", png))] * 49, {}),
     }
     for message, (status, files, data) in bad.items():
         r = client.post("/api/v1/predict", files=files or None, data=data)
         assert r.status_code == status, (message, r.text)
         assert message in r.json()["detail"], (message, r.text)
+    only_star = (b"--x\r\nContent-Disposition: form-data; name=\"views\"; "  # RFC 5987 alone
+                 b"filename*=UTF-8''%E2%9C%93.png\r\nContent-Type: image/png\r\n\r\n" + png
+                 + b"\r\n--x--\r\n")
+    r = client.post("/api/v1/predict", content=only_star,
+                    headers={"content-type": "multipart/form-data; boundary=x"})
+    assert r.status_code == 400 and "only filename*=" in r.json()["detail"], r.text
     chunks = iter([b"--x\r\n", b"never read"])  # a stream of unknown length
     r = client.post("/api/v1/predict", content=chunks,
                     headers={"content-type": "multipart/form-data; boundary=x"})
@@ -100,6 +114,13 @@ def test_bad_uploads_get_a_4xx_with_a_message(client, monkeypatch) -> None:
     monkeypatch.setattr(A, "MAX_BODY", 1000)  # a request past the body limit is not parsed
     r = client.post("/api/v1/predict", files=parts(EXAMPLE_VIEWS))
     assert r.status_code == 413 and "compress or downscale" in r.json()["detail"]
+
+
+def _bad_checksum(png: bytes) -> bytes:
+    """The PNG with one byte of its IHDR chunk's CRC flipped (bytes 29..32 hold it)."""
+    out = bytearray(png)
+    out[29] ^= 0xFF
+    return bytes(out)
 
 
 def test_docs_and_schema_are_served_offline(client) -> None:

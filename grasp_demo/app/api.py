@@ -29,6 +29,7 @@ from fastapi.security import (
 from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, Field
 from starlette.datastructures import UploadFile
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.routing import Mount
 
@@ -156,9 +157,15 @@ def _refuse(status: int, detail: str) -> HTTPException:
 
 
 def _form_int(form, key: str, default: int, high: int) -> int:
-    raw = form.get(key)
+    given = form.getlist(key)
+    if len(given) > 1:
+        raise HTTPException(422, f"{key} was sent {len(given)} times; send it once")
+    raw = given[0] if given else None
     if raw is None or raw == "":
         return default
+    if isinstance(raw, UploadFile):
+        raise HTTPException(422, f"{key} must be a form field holding a whole number from 1 to "
+                                 f"{high}, not a file (curl -F {key}=3)")
     try:
         value = int(str(raw))
     except ValueError:
@@ -270,7 +277,16 @@ def build_api(ctx: AppContext) -> FastAPI:
 async def _read_form(request: Request) -> tuple[list[tuple[bytes, str]], int, int]:
     """The multipart form's views (bytes, name) and its beam and n_best; HTTPException 400 or
     422 for a form the API does not take."""
-    async with request.form(max_files=4 * MAX_VIEWS, max_fields=16) as form:
+    try:
+        form = await request.form(max_files=4 * MAX_VIEWS, max_fields=16)
+    except StarletteHTTPException as exc:  # Starlette's refusal of the multipart body
+        if exc.detail != "Invalid multipart data.":
+            raise HTTPException(400, f"the form was refused: {exc.detail}") from None
+        raise HTTPException(400, "the multipart form cannot be read: a part is malformed, or "
+                                 "its header is too long (a file name of thousands of "
+                                 "characters?); send each view as a file part named 'views' "
+                                 "with a short file name") from None
+    try:
         files = form.getlist("views")
         others = [] if files else sorted({k for k, v in form.multi_items()
                                           if isinstance(v, UploadFile)})
@@ -284,7 +300,9 @@ async def _read_form(request: Request) -> tuple[list[tuple[bytes, str]], int, in
             raise HTTPException(400, str(exc)) from None
         if not all(isinstance(f, UploadFile) for f in files):
             raise HTTPException(400, "views must be files: send each view as a file part "
-                                     "named 'views' (curl -F views=@v0.png)")
+                                     "named 'views' with a filename parameter (curl -F "
+                                     "views=@v0.png); a part without one, or with only "
+                                     "filename*=, is read as text")
         beam = _form_int(form, "beam", 3, MAX_BEAM)
         n_best = _form_int(form, "n_best", 3, MAX_BEAM + 1)
         blobs = []
@@ -295,6 +313,8 @@ async def _read_form(request: Request) -> tuple[list[tuple[bytes, str]], int, in
             except UploadError as exc:
                 raise HTTPException(400, str(exc)) from None
             blobs.append((await f.read(), name))
+    finally:
+        await form.close()
     return blobs, beam, n_best
 
 

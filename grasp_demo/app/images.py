@@ -191,13 +191,15 @@ def _open_checked(data: bytes, name: str) -> Image.Image:
     except UploadError:
         raise
     except Exception as exc:
-        raise _pil_error(exc, name) from exc
+        raise _pil_error(exc, name, data[:12]) from exc
     if fmt == "PNG":
         check_png_rows(data, name)
     return img
 
 
-def _pil_error(exc: Exception, name: str) -> UploadError:
+def _pil_error(exc: Exception, name: str, head: bytes = b"") -> UploadError:
+    """PIL's failure in the app's words; ``head``, the file's first bytes, tells a damaged file
+    of an accepted format from one that is not an image at all."""
     if isinstance(exc, (Image.DecompressionBombError, Image.DecompressionBombWarning)):
         # PIL's own bomb check, which fires at opening, before the app's smaller limit is read
         size = re.search(r"\((\d+) pixels\)", str(exc))
@@ -205,6 +207,11 @@ def _pil_error(exc: Exception, name: str) -> UploadError:
         return UploadError(f"{name}: {what} more than the limit of {MAX_PIXELS:,} pixels; "
                            "downscale the image and upload again")
     if isinstance(exc, Image.UnidentifiedImageError):
+        fmt = _signature(head)
+        if fmt:  # it starts as one of the accepted formats, but its header does not read
+            return UploadError(f"{name}: a damaged {fmt} file: its header cannot be read (a "
+                               "bad checksum, or the file was cut short); export it again and "
+                               "upload the new file")
         return UploadError(f"{name}: not an image file (or a format the app cannot read); "
                            "upload PNG, JPEG, WebP, BMP or TIFF")
     if isinstance(exc, (OSError, SyntaxError, ValueError, struct.error, EOFError)):
@@ -212,6 +219,17 @@ def _pil_error(exc: Exception, name: str) -> UploadError:
                            "again and upload the new file")
     return UploadError(f"{name}: the image cannot be read ({type(exc).__name__}: {exc}); "
                        "save it as an 8-bit or 16-bit PNG and upload again")
+
+
+SIGNATURES = ((b"\x89PNG\r\n\x1a\n", "PNG"), (b"\xff\xd8\xff", "JPEG"), (b"BM", "BMP"),
+              (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"))
+
+
+def _signature(head: bytes) -> str | None:
+    """The accepted format whose signature a file's first bytes are, if any."""
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "WebP"
+    return next((fmt for sig, fmt in SIGNATURES if head.startswith(sig)), None)
 
 
 def _reduction(w: int, h: int) -> int:
