@@ -108,6 +108,10 @@ def test_bad_uploads_have_clear_messages(tmp_path, monkeypatch) -> None:
     assert "13 views is too many" in _err(tmp_path, [good] * 13)
     text = write(tmp_path / "notes.png", b"this is not an image at all")
     assert "notes.png: not an image" in _err(tmp_path, [text])
+    for fmt, head in (("PNG", image_bytes()[:16]), ("JPEG", image_bytes("JPEG")[:3] + b"\0" * 9),
+                      ("WebP", b"RIFF\0\0\0\0WEBPjunk")):  # the signature, then a broken header
+        bad = write(tmp_path / f"bad.{fmt.lower()}", head + b"\xff" * 64)
+        assert f"a damaged {fmt} file: its header cannot be read" in _err(tmp_path, [bad]), fmt
     trunc = write(tmp_path / "cut.png", image_bytes(size=(200, 200))[:300])
     assert "cut.png" in _err(tmp_path, [trunc]) and "truncated" in _err(tmp_path, [trunc])
     gif = tmp_path / "anim.gif"

@@ -221,14 +221,16 @@ def _pil_error(exc: Exception, name: str, head: bytes = b"") -> UploadError:
                        "save it as an 8-bit or 16-bit PNG and upload again")
 
 
-SIGNATURES = ((b"\x89PNG\r\n\x1a\n", "PNG"), (b"\xff\xd8\xff", "JPEG"), (b"BM", "BMP"),
-              (b"II*\x00", "TIFF"), (b"MM\x00*", "TIFF"))
+SIGNATURES = ((b"\x89PNG\r\n\x1a\n", "PNG"), (b"\xff\xd8\xff", "JPEG"), (b"II*\x00", "TIFF"),
+              (b"MM\x00*", "TIFF"))
 
 
 def _signature(head: bytes) -> str | None:
     """The accepted format whose signature a file's first bytes are, if any."""
     if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
         return "WebP"
+    if head[:2] == b"BM" and head[6:10] == b"\0\0\0\0":  # "BM", the size, 4 reserved zeros
+        return "BMP"
     return next((fmt for sig, fmt in SIGNATURES if head.startswith(sig)), None)
 
 
