@@ -1,7 +1,7 @@
 """Latency and throughput of the default model on 2 CPU threads, and the thesis-scale ratio.
 
     python benchmarks/bench_predict.py [--weights weights/grasp_net.pt] [--repeats 30]
-                                       [--fovea 64 --context-size 64]
+                                       [--fovea 64 --context-size 64] [OTHER_TREE ...]
 
 Measures, with random inputs: one prediction (6 views, 128 px, beam 3, n-best 3, preprocessing
 included) and one explanation (Grad-CAM of the best sequence) through ``Predictor``, as the app
@@ -15,6 +15,10 @@ thesis-scale setup) for the speed ratio.
 Without trained weights a randomly initialised default model is timed (same architecture).
 With ``--fovea F`` a randomly initialised model with that fovea (and ``--context-size``) is timed
 too, in the same run, and its ratio to the default model printed.
+With other checkouts of the repository (``OTHER_TREE``), one prediction and one pass of 8 scenes
+(``predict_many``) are also timed for this tree and each of them, with the same weights, each tree
+in its own process and the trees taking turns for ``--rounds`` rounds (so that a shared machine's
+drift falls on all of them alike); the least median of each tree is printed.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -109,6 +114,43 @@ def timings(p: Predictor, views: list, repeats: int, batch: int) -> tuple[float,
     return pred, expl, throughput(p, batch, p.size)
 
 
+TREE_CHILD = """
+import statistics, sys, time
+import numpy as np, torch
+sys.path.insert(0, ".")
+from grasp_demo.inference import Predictor
+torch.set_num_threads(int(sys.argv[1]))
+p = Predictor(sys.argv[2])
+rng = np.random.default_rng(0)
+views = [rng.integers(0, 256, (p.size, p.size), dtype=np.uint8) for _ in range(6)]
+sets = [[rng.integers(0, 256, (p.size, p.size), dtype=np.uint8) for _ in range(6)]
+        for _ in range(8)]
+def med(fn, n):
+    for _ in range(3):
+        fn()
+    ts = []
+    for _ in range(n):
+        t = time.perf_counter(); fn(); ts.append(time.perf_counter() - t)
+    return 1e3 * statistics.median(ts)
+print(med(lambda: p.predict(views, beam=3, n_best=3), int(sys.argv[3])),
+      med(lambda: p.predict_many(sets, beam=3, n_best=3), max(4, int(sys.argv[3]) // 4)))
+"""
+
+
+def beside_trees(trees: list[Path], weights: Path, threads: int, repeats: int, rounds: int
+                 ) -> dict[Path, list[tuple[float, float]]]:
+    """Per tree (this one first), each round's median ms of one prediction and of a pass of 8."""
+    out: dict[Path, list[tuple[float, float]]] = {t: [] for t in trees}
+    for _ in range(rounds):
+        for tree in trees:
+            run = subprocess.run([sys.executable, "-c", TREE_CHILD, str(threads),
+                                  str(weights.resolve()), str(repeats)],
+                                 cwd=tree, capture_output=True, text=True, check=True)
+            one, many = map(float, run.stdout.split())
+            out[tree].append((one, many))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
@@ -117,6 +159,9 @@ def main() -> int:
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--fovea", type=int, default=0, help="also time a model with this fovea")
     ap.add_argument("--context-size", type=int, default=0, help="its context size (with --fovea)")
+    ap.add_argument("trees", nargs="*", type=Path,
+                    help="other checkouts whose predictor to time beside this one's")
+    ap.add_argument("--rounds", type=int, default=3, help="turns of the trees (with OTHER_TREE)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
@@ -176,6 +221,19 @@ def main() -> int:
         print(f"  predict {fov_pred:8.1f} ms ({fov_pred / pred:.2f} x the model above), "
               f"explain {fov_expl:8.1f} ms ({fov_expl / expl:.2f} x), "
               f"throughput {fov_tput:8.1f} scenes/s ({fov_tput / tput:.2f} x)")
+    if args.trees:
+        if not args.weights.exists():
+            print("other trees: need the shipped weights (--weights) to time them alike")
+            return 1
+        here = Path(__file__).resolve().parent.parent
+        side = beside_trees([here, *[t.resolve() for t in args.trees]], args.weights,
+                            args.threads, args.repeats, args.rounds)
+        print(f"beside other trees ({args.rounds} rounds, least median; predict / a pass of 8):")
+        base = min(r[0] for r in side[here]), min(r[1] for r in side[here])
+        for tree, rows in side.items():
+            one, many = min(r[0] for r in rows), min(r[1] for r in rows)
+            print(f"  {str(tree):40s} {one:6.1f} ms ({one / base[0]:.2f} x)  "
+                  f"{many:6.1f} ms ({many / base[1]:.2f} x)")
     return 0
 
 
