@@ -437,6 +437,11 @@ def test_retraining_progress_gives_a_fraction_and_the_time_left(ctx, monkeypatch
            "result": {}, "progress": {"step": 0, "total": None, "epoch": 1, "epochs": 2}}
     monkeypatch.setattr(A, "job_row", lambda store, job_id=None: job)
     assert "starting the training process" in A.retrain_status(ctx)["line"]
+    for state in ("cancelled", "failed"):  # ended before its first step was counted
+        job["state"] = state
+        o = A.retrain_status(ctx)
+        assert o["line"] == f"Job 3 (boss): {state} · training" and o["bar"] is None
+    job["state"] = "running"
     job["progress"] = {"step": 5, "total": 20, "loss": 0.5, "epoch": 1, "epochs": 2,
                        "since": [now - 4, 1], "at": now, "history": [[1, 0.9], [5, 0.5]]}
     o = A.retrain_status(ctx)

@@ -184,8 +184,9 @@ def retrain_status(ctx: AppContext, job_id=None) -> dict:
     p = job["progress"]
     line = f"Job {job['id']} ({job['started_by']}): {job['state']}"
     bar = None
-    if p.get("step") is not None and job["state"] in LIVE and not p.get("total"):
-        line += " · starting the training process (loading the model and the data)"
+    if p.get("step") is not None and not p.get("total"):  # no step counted yet
+        if job["state"] in LIVE:  # (a job cancelled or failed then has none to show)
+            line += " · starting the training process (loading the model and the data)"
     elif p.get("step") is not None:
         loss = "-" if p.get("loss") is None else f"{p['loss']:.3f}"
         line += f" · epoch {p.get('epoch')}/{p.get('epochs')} · step {p['step']}/{p.get('total')}"\
