@@ -175,20 +175,27 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
                          ("strategy-EDGE", "4")):
             expect(page.locator(f"#{btn}")).to_contain_text(f"(Alt+{key})")
         page.keyboard.press("Alt+a")
+        note = page.locator("#note textarea")
+        note.fill("the first item's note")
         page.keyboard.press("Alt+s")
         expect(page.locator("#status textarea, #status input").first).to_have_value(
             re.compile(r"^quinn accepted the prediction as record 1\."), timeout=15_000)
         expect(page.locator(progress).first).to_have_value(  # counted at once
             re.compile(r"^1 of 8 done\. Saved as record 1"), timeout=15_000)
         expect(page.locator("#session input")).to_have_value(f"{sid}: tiny (1 of 8 done)")
+        expect(note).to_have_value("")  # the note went with its record
+        assert ctx.store.query("SELECT note FROM corrections WHERE id = 1")[0][0] == \
+            "the first item's note"
         page.keyboard.press("Alt+n")
         expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done\. Now"),
                                                            timeout=15_000)
         expect(page.locator("#save-btn")).to_be_enabled(timeout=20_000)
         second = _scene(page)
+        note.fill("a note for the item about to be skipped")
         page.keyboard.press("Alt+k")  # skip: another item, and the claim is released
         expect(page.locator(progress).first).to_have_value(
             re.compile(r"^1 of 8 done\. Skipped; now: scene"), timeout=15_000)
+        expect(note).to_have_value("")  # a new item starts without the last one's note
         assert _scene(page) != second
         skipped = ctx.store.query("SELECT id FROM session_items WHERE scene_id = ?",
                                   (second,))[0][0]

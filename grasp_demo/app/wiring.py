@@ -229,15 +229,17 @@ def _wire_correct(page: Page) -> None:
             shown_in=w.status, fmt=to_status, api_name="accept")
     def page_save(files, predicted, corrected, annotator, note, model_version, item,
                   prediction_id, session_id, trail, request: gr.Request):
-        """The page's Save: the record and the queue's progress line in one server call."""
+        """The page's Save: the record and the queue's progress line in one server call; the
+        note went with the record, so the box is emptied for the next one (a refused save
+        keeps it)."""
         out = save(files, predicted, corrected, annotator, note, model_version, item,
                    prediction_id, request)
-        return (*out, *_queue_line(ctx, session_id, trail))
+        return (*out, *_queue_line(ctx, session_id, trail), "")
 
     fields = [w.views, w.predicted, w.corrected, w.annotator, w.note, w.version, w.item,
               w.prediction_id]
     page.on(w.save_btn.click, page_save, [*fields, w.session, w.trail],
-                    [w.status, w.last_id, w.item, w.progress, w.session], event="save",
+                    [w.status, w.last_id, w.item, w.progress, w.session, w.note], event="save",
                     shown_in=w.status, fmt=_says("Not saved"), concurrency_limit=8, **PRIVATE)
     # the table is refreshed when its tab is opened, not after every save: re-sending every
     # row to a hidden table at each save slowed the queue as the records grew
@@ -326,11 +328,12 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
             o = moves[kind](annotator, session_id, item, trail, request)
             if o["item"] is None:  # the queue is empty: the page stays cleared
                 off = gr.update(interactive=False)
-                return (*served(o, session_id), *(gr.skip() for _ in outs), EMPTY, off, off)
+                return (*served(o, session_id), *(gr.skip() for _ in outs), EMPTY, off, off,
+                        gr.skip())
             answer = predict(o["files"], beam, n_best)
             on = gr.update(interactive=True)
             return (*served(o, session_id), *answer, headline(answer[0], LOW_CONFIDENCE),
-                    on, on)
+                    on, on, "")  # a new item starts without the last one's note
         return fn
 
     def import_session(annotator, folder, name, request: gr.Request,
@@ -345,7 +348,7 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
     for btn, kind in ((w.next_btn, "next_item"), (w.skip_btn, "skip_item"),
                       (w.back_btn, "back_item")):
         ev = page.on(btn.click, page_move(kind), [*inputs, w.beam, w.n_best],
-                     [*moved, *outs, w.headline, w.accept_btn, w.save_btn], event=kind,
+                     [*moved, *outs, w.headline, w.accept_btn, w.save_btn, w.note], event=kind,
                      shown_in=w.progress, fmt=_says("Not moved"), concurrency_limit=4,
                      **PRIVATE)
         answer_then_pictures(ev, w.item, name=f"pictures_{kind}", arm=False, later=True)
