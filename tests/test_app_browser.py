@@ -484,6 +484,12 @@ def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_
         page.locator("#retrain-btn").click()
         expect(page.locator(line).first).to_have_value(re.compile(r"^Job 1 \(admin\)"),
                                                        timeout=20_000)
+        page.locator("#retrain-btn").click()  # a second job is refused, in a line of its own
+        msg = _field(page, "retrain-msg")
+        expect(msg).to_have_value(re.compile(r"^Not started: .*job 1 is still running"),
+                                  timeout=20_000)
+        time.sleep(2.5)  # the status timer (1 s) rewrites the status line, not this one
+        expect(msg).to_have_value(re.compile(r"^Not started: .*job 1 is still running"))
         expect(page.locator("#retrain-bar [role=progressbar]")).to_be_visible(
             timeout=120_000)
         expect(page.locator("#loss-plot")).to_be_visible(timeout=60_000)

@@ -247,6 +247,9 @@ def _retrain_panel(w: SimpleNamespace) -> None:
             w.retrain_btn = gr.Button("Start retraining (admin)", elem_id="retrain-btn",
                                       variant="primary")
             w.cancel_btn = gr.Button("Cancel", elem_id="cancel-btn")
+        # what Start and Cancel answered: apart from the status line, which the timer rewrites
+        w.retrain_msg = gr.Textbox(label="Start / Cancel", elem_id="retrain-msg",
+                                   interactive=False)
     w.retrain_bar = gr.HTML(elem_id="retrain-bar")
     w.retrain_line = gr.Textbox(label="Retraining", elem_id="retrain-status", interactive=False)
     w.loss_plot = gr.LinePlot(x="step", y="loss", title="Training loss", elem_id="loss-plot",

@@ -408,14 +408,15 @@ def _wire_retrain(page: Page) -> None:
     bars = [w.retrain_bar, w.loss_plot]
     # in the order of ``retrain``'s parameters (and of the API's /retrain)
     form = [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr, w.again]
-    page.on(w.retrain_btn.click, retrain, form, status_outs, event="retrain",
-            shown_in=w.retrain_line, fmt=_says("Not started"), api_name="retrain").success(
-        lambda: _progress(ctx), None, bars, **PRIVATE)
+    started = page.on(w.retrain_btn.click, retrain, form, status_outs, event="retrain",
+                      shown_in=w.retrain_msg, fmt=_says("Not started"), api_name="retrain")
+    started.success(lambda: _progress(ctx), None, bars, **PRIVATE)
+    started.success(lambda: "", None, w.retrain_msg, queue=False, **PRIVATE)
     w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
                  show_progress="hidden").then(lambda: _progress(ctx), None, bars,
                                               show_progress="hidden", **PRIVATE)
-    page.on(w.cancel_btn.click, cancel, w.annotator, w.retrain_line, event="cancel",
-            shown_in=w.retrain_line, fmt=_says("Not cancelled"), api_name="cancel_retrain")
+    page.on(w.cancel_btn.click, cancel, w.annotator, w.retrain_msg, event="cancel",
+            shown_in=w.retrain_msg, fmt=_says("Not cancelled"), api_name="cancel_retrain")
     for btn, fn, inputs, api in ((w.promote_btn, promote, [w.annotator, w.version_no,
                                                            w.promote_anyway], "promote"),
                                  (w.rollback_btn, rollback, [w.annotator, w.version_no],
