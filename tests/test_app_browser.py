@@ -174,6 +174,7 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
                          ("accept-btn", "A"), ("save-btn", "S"), ("predict-btn", "P"),
                          ("strategy-EDGE", "4")):
             expect(page.locator(f"#{btn}")).to_contain_text(f"(Alt+{key})")
+        first = _scene(page)
         page.keyboard.press("Alt+a")
         note = page.locator("#note textarea")
         note.fill("the first item's note")
@@ -186,6 +187,18 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
         expect(note).to_have_value("")  # the note went with its record
         assert ctx.store.query("SELECT note FROM corrections WHERE id = 1")[0][0] == \
             "the first item's note"
+        page.locator("#undo-btn").click()  # the item just saved is open again, and bound
+        expect(page.locator("#status textarea, #status input").first).to_have_value(
+            re.compile(r"^Undid record 1 .*Its work-queue item is open again"), timeout=15_000)
+        expect(page.locator(progress).first).to_have_value(
+            "0 of 8 done. Record 1 undone; this item is open again: Save (Alt+S) saves it anew.",
+            timeout=15_000)
+        page.keyboard.press("Alt+s")
+        expect(page.locator(progress).first).to_have_value(
+            re.compile(r"^1 of 8 done\. Saved as record 2"), timeout=15_000)
+        saved = ctx.store.query("SELECT i.scene_id FROM session_items i JOIN corrections c "
+                                "ON c.id = i.correction_id WHERE c.id = 2")
+        assert [r["scene_id"] for r in saved] == [first]  # the same item, done once
         page.keyboard.press("Alt+n")
         expect(page.locator(progress).first).to_have_value(re.compile(r"^1 of 8 done\. Now"),
                                                            timeout=15_000)

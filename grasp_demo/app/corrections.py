@@ -147,10 +147,19 @@ def _owner(store: Store, cid: int) -> str:
     return found[0]["annotator"]
 
 
+@dataclass(frozen=True)
+class Reopened:
+    """The work-queue item a deleted record had done, now open again, and the prediction the
+    record was saved from (an answer can be saved once, so it can be saved again now)."""
+
+    item: int
+    prediction_id: str | None
+
+
 def delete(store: Store, cid: int, user: str, *, admin: bool = False,
-           undo: bool = False) -> None:
+           undo: bool = False) -> Reopened | None:
     """Delete one correction: your own, or anyone's for an admin. Its view files go too, unless
-    another record or a work-queue item uses them."""
+    another record or a work-queue item uses them. Returns the queue item it reopens, if any."""
     owner = _owner(store, cid)
     if owner != user and not admin:
         raise PermissionDenied(f"correction {cid} was saved by {owner!r}; only they or an admin "
@@ -158,23 +167,27 @@ def delete(store: Store, cid: int, user: str, *, admin: bool = False,
     with store.releasing_views() as (con, release):
         shas = [r["sha256"] for r in con.execute(
             "SELECT sha256 FROM correction_views WHERE correction_id = ?", (int(cid),))]
-        row = con.execute("SELECT corrected FROM corrections WHERE id = ?", (int(cid),)).fetchone()
+        row = con.execute("SELECT corrected, prediction_id FROM corrections WHERE id = ?",
+                          (int(cid),)).fetchone()
+        item = con.execute("SELECT id FROM session_items WHERE correction_id = ?",
+                           (int(cid),)).fetchone()
         con.execute("UPDATE session_items SET done = NULL, done_by = NULL, correction_id = NULL "
                     "WHERE correction_id = ?", (int(cid),))
         con.execute("DELETE FROM corrections WHERE id = ?", (int(cid),))
         release(shas)
         events.log(con, user, "delete", cid, annotator=owner, undo=undo,
                    corrected=row["corrected"] if row else None)
+    return Reopened(int(item["id"]), row["prediction_id"] if row else None) if item else None
 
 
-def undo_last(store: Store, user: str) -> int:
-    """Delete the user's most recent correction; returns its id."""
+def undo_last(store: Store, user: str) -> tuple[int, Reopened | None]:
+    """Delete the user's most recent correction; returns its id and the queue item it
+    reopens."""
     found = store.query("SELECT MAX(id) AS id FROM corrections WHERE annotator = ?", (user,))
     if not found or found[0]["id"] is None:
         raise StoreError(f"{user!r} has no saved correction to undo")
     cid = int(found[0]["id"])
-    delete(store, cid, user, undo=True)
-    return cid
+    return cid, delete(store, cid, user, undo=True)
 
 
 def review(store: Store, cid: int, reviewer: str, decision: str) -> None:

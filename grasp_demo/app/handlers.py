@@ -326,12 +326,19 @@ def list_corrections(ctx: AppContext, annotator: str = "", version=None, strateg
 
 
 def undo(ctx: AppContext, request, annotator: str) -> str:
+    return undo_reopening(ctx, request, annotator)[0]
+
+
+def undo_reopening(ctx: AppContext, request, annotator: str
+                   ) -> tuple[str, int, corrections.Reopened | None]:
+    """``undo``'s message, the record undone and the queue item it reopens (if any)."""
     user = identify(ctx, request, annotator)
     try:
-        cid = corrections.undo_last(ctx.store, user)
+        cid, reopened = corrections.undo_last(ctx.store, user)
     except StoreError as exc:
         raise fail(exc) from exc
-    return f"Undid record {cid} (the last one {user} saved)."
+    again = " Its work-queue item is open again." if reopened else ""
+    return f"Undid record {cid} (the last one {user} saved).{again}", cid, reopened
 
 
 def delete(ctx: AppContext, request, annotator: str, cid) -> str:

@@ -132,6 +132,7 @@ def _editor(w: SimpleNamespace) -> None:
         w.note = gr.Textbox(label="Note (optional)", elem_id="note", max_lines=3, lines=1)
     w.status = gr.Textbox(label="Status", elem_id="status", interactive=False, max_lines=3)
     w.save_api = gr.Button(visible=False)  # the API's save_correction (the page's Save does more)
+    w.undo_api = gr.Button(visible=False)  # the API's undo (the page's Undo also reopens the item)
     # kept for the events, out of sight: the headline shows the version, the status the record
     w.version = gr.Number(label="Model version", elem_id="model-version", interactive=False,
                           precision=0, visible=False)

@@ -251,7 +251,22 @@ def _wire_correct(page: Page) -> None:
     def undo(annotator, request: gr.Request):
         return handlers.undo(ctx, request, annotator)
 
-    page.on(w.undo_btn.click, undo, w.annotator, w.status, event="undo", shown_in=w.status,
+    def page_undo(annotator, prediction_id, session_id, trail, request: gr.Request):
+        """The page's Undo: when the record undone is the one of the answer shown (a queue
+        item just saved), the item is bound again, so the next Save does it anew."""
+        message, cid, reopened = handlers.undo_reopening(ctx, request, annotator)
+        shown = reopened is not None and bool(prediction_id) and \
+            reopened.prediction_id == prediction_id
+        o = admin.after_undo(ctx, session_id, trail, cid, shown)
+        return (message, reopened.item if shown else gr.skip(),
+                *((o["progress"], gr.update(choices=o["choices"], value=session_id)) if o
+                  else (gr.skip(), gr.skip())))
+
+    page.on(w.undo_btn.click, page_undo, [w.annotator, w.prediction_id, w.session, w.trail],
+            [w.status, w.item, w.progress, w.session], event="undo", shown_in=w.status,
+            fmt=_says("Nothing undone"), **PRIVATE).success(
+        listing, _filters(w), w.table, **PRIVATE)
+    page.on(w.undo_api.click, undo, w.annotator, w.status, event="undo_api", shown_in=w.status,
             fmt=_says("Nothing undone"), api_name="undo").success(
         listing, _filters(w), w.table, api_name="refresh_after_undo", **UNDOC)
     page.on(w.list_btn.click, listing, _filters(w), w.table, event="list",
