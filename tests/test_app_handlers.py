@@ -222,7 +222,9 @@ def test_versions_promote_and_rollback(ctx, tmp_path) -> None:
     assert ctx.registry.engine is not before and ctx.registry.engine.version == 2
     assert H.predict(ctx, EXAMPLE_VIEWS[:1]).to_json()["model_version"] == 2
     with pytest.raises(gr.Error, match="earlier version"):
-        A.rollback(ctx, None, "admin", 3)
+        A.rollback(ctx, None, "admin", 2)
+    with pytest.raises(gr.Error, match="there is no model version 5"):  # not "use promote"
+        A.rollback(ctx, None, "admin", 5)
     assert "version 1" in A.rollback(ctx, None, "admin", None)  # back to the parent
     broken = write(tmp_path / "broken.pt", b"garbage")
     bad = ctx.registry.register(broken, parent=1, data={}, metrics={})
@@ -447,6 +449,12 @@ def test_retraining_progress_gives_a_fraction_and_the_time_left(ctx, monkeypatch
     o = A.retrain_status(ctx)
     assert o["bar"]["fraction"] == 0.25 and o["bar"]["eta_s"] == pytest.approx(15, abs=0.5)
     assert o["losses"] == [[1, 0.9], [5, 0.5]]
+    from grasp_demo.app import wiring as W
+    done = {"running": True, "bar": {"fraction": 1.0, "eta_s": 0.0}, "losses": []}
+    monkeypatch.setattr(W.admin, "retrain_status", lambda ctx: done)  # steps done, still on
+    assert "100 % of the training steps · now scoring the new model" in W._progress(ctx)[0]
+    monkeypatch.undo()
+    monkeypatch.setattr(A, "job_row", lambda store, job_id=None: job)
     job.update(state="succeeded", result={"version": 1})  # the version answering now
     assert "version 1 is answering now" in A.retrain_status(ctx)["line"]
     job.update(result={"version": 2})

@@ -296,6 +296,10 @@ def rollback(ctx: AppContext, request, annotator: str, version=None) -> str:
         raise fail(exc) from exc
     if target is None:
         raise fail(f"version {active.id} has no parent; give the version to roll back to")
+    try:
+        ctx.registry.get(int(target))  # a version that does not exist is named as such
+    except StoreError as exc:
+        raise fail(exc) from exc
     if int(target) >= active.id:
         raise fail(f"rollback goes to an earlier version than {active.id}; use promote for "
                    f"version {target}")

@@ -392,6 +392,8 @@ def _progress(ctx: AppContext):
         eta = bar["eta_s"]
         left = "" if eta is None else f" · about {eta:.0f} s left" if eta < 120 else \
             f" · about {eta / 60:.0f} min left"
+        if o["running"] and bar["fraction"] >= 1:  # the steps are done, the verdict is not
+            left = " · now scoring the new model against the old one"
         pct = 100 * bar["fraction"]
         html = (f'<div class="bar" role="progressbar" aria-valuenow="{pct:.0f}" '
                 f'aria-valuemin="0" aria-valuemax="100"><div style="width:{pct:.1f}%"></div>'
