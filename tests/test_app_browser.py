@@ -95,9 +95,15 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
 
         new_first = "flip" if not predicted.startswith("flip") else "fail"
         _pick(page, "edit-token", new_first)
+        status = page.locator("#status textarea, #status input").first
+        page.locator("#edit-step input").fill("9")  # no such step: refused, in Status
+        page.locator("#edit-btn").click()
+        expect(status).to_have_value(re.compile(r"^Not done: "), timeout=10_000)
+        page.locator("#edit-step input").fill("1")
         page.locator("#edit-btn").click()
         expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
             " ".join([new_first, *predicted.split()[1:]]), timeout=10_000)
+        expect(status).to_have_value("", timeout=10_000)  # the refusal went with the success
         page.keyboard.press("Alt+a")  # shortcut: accept the prediction as right
         expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(
             predicted, timeout=10_000)

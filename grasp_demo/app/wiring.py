@@ -44,6 +44,12 @@ def _says(prefix: str):
     return lambda message: f"{prefix}: {message}"
 
 
+def _clears(prefix: str):
+    """A success listener that empties a message box holding an earlier refusal of the same
+    kind (``_says(prefix)``'s), and leaves any other message there."""
+    return lambda message: "" if str(message or "").startswith(f"{prefix}: ") else gr.skip()
+
+
 class Page:
     """One page's wiring: the context, its components, and the inline-error store."""
 
@@ -213,10 +219,13 @@ def _wire_correct(page: Page) -> None:
         return handlers.list_corrections(ctx, annotator, version, strategy, review)
 
     to_status = _says("Not done")
-    page.on(w.edit_btn.click, handlers.edit_sequence, [w.corrected, w.op, w.step, w.token],
-            w.corrected, event="edit", shown_in=w.status, fmt=to_status, api_name="edit_step")
-    page.on(w.strategy.input, handlers.set_strategy, w.strategy, w.corrected, event="strategy",
-            shown_in=w.status, fmt=to_status, api_name="use_strategy")
+    for ev in (page.on(w.edit_btn.click, handlers.edit_sequence,
+                       [w.corrected, w.op, w.step, w.token], w.corrected, event="edit",
+                       shown_in=w.status, fmt=to_status, api_name="edit_step"),
+               page.on(w.strategy.input, handlers.set_strategy, w.strategy, w.corrected,
+                       event="strategy", shown_in=w.status, fmt=to_status,
+                       api_name="use_strategy")):
+        ev.success(_clears("Not done"), w.status, w.status, queue=False, **PRIVATE)
     for name, btn in w.strategy_btns.items():  # in the browser: no round trip for a key press
         btn.click(None, None, w.corrected, js=f"() => {json.dumps(handlers.set_strategy(name))}",
                   queue=False)
@@ -270,7 +279,8 @@ def _wire_correct(page: Page) -> None:
             fmt=_says("Nothing undone"), api_name="undo").success(
         listing, _filters(w), w.table, api_name="refresh_after_undo", **UNDOC)
     page.on(w.list_btn.click, listing, _filters(w), w.table, event="list",
-            shown_in=w.table_msg, fmt=_says("Not listed"), api_name="list_corrections")
+            shown_in=w.table_msg, fmt=_says("Not listed"), api_name="list_corrections").success(
+        _clears("Not listed"), w.table_msg, w.table_msg, queue=False, **PRIVATE)
 
 
 def _wire_table(page: Page) -> None:
