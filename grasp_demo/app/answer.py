@@ -154,8 +154,8 @@ def headline(result: dict | None, low_confidence: float) -> str:
 def waiting() -> str:
     """The headline while new views wait for their answer."""
     return ('<div class="answer answer-empty">New views: their answer shows here once the model '
-            "has answered (press <b>Predict</b> for views you uploaded). Accept and Save wait "
-            "for it.</div>")
+            "has answered. A queue item's comes with it; for an example set or views you "
+            "uploaded, press <b>Predict</b> (Alt+P). Accept and Save wait for it.</div>")
 
 
 def failed(action: str, message: str) -> str:

@@ -57,7 +57,8 @@ def _inputs_panel(ctx: AppContext, w: SimpleNamespace) -> None:
             w.views = gr.File(label="Views (1 to 12 images, in ring order)", elem_id="views",
                               file_count="multiple", type="filepath", height=150)
         with gr.Column(scale=2, min_width=260):
-            gr.Markdown("Or one click on an example set (one scene per strategy):",
+            gr.Markdown("Or load an example set (one scene per strategy), then press "
+                        "**Predict**:",
                         elem_classes=["small-note"])
             with gr.Row(elem_id="examples"):
                 w.example_btns = {name: gr.Button(name, elem_id=f"example-{name}", size="sm",
