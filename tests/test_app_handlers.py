@@ -113,6 +113,11 @@ def test_edit_sequence_only_allows_vocabulary_tokens() -> None:
     assert H.edit_sequence(s, "append", None, "fail") == "reach:top close:pinch fail"
     assert H.edit_sequence(s, "remove", 1, None) == "close:pinch"
     assert H.edit_sequence(s, "move down", 1, None) == "close:pinch reach:top"
+    assert H.edit_sequence(s, "move up", 2, None) == "close:pinch reach:top"
+    with pytest.raises(gr.Error, match="step 1 is already first; nothing moved"):
+        H.edit_sequence(s, "move up", 1, None)
+    with pytest.raises(gr.Error, match="step 2 is already last; nothing moved"):
+        H.edit_sequence(s, "move down", 2, None)
     with pytest.raises(gr.Error, match="choose a token"):
         H.edit_sequence(s, "replace", 1, "<b>jump</b>")
     with pytest.raises(gr.Error, match="step 5 does not exist"):

@@ -248,9 +248,13 @@ def edit_sequence(sequence: str, op: str, step: int | float | None, token: str |
             toks.insert(i, token)
         elif op == "remove":
             toks.pop(i)
-        elif op == "move up" and i > 0:
+        elif op == "move up":
+            if i == 0:
+                raise fail("step 1 is already first; nothing moved")
             toks[i - 1], toks[i] = toks[i], toks[i - 1]
-        elif op == "move down" and i < len(toks) - 1:
+        elif op == "move down":
+            if i == len(toks) - 1:
+                raise fail(f"step {i + 1} is already last; nothing moved")
             toks[i + 1], toks[i] = toks[i], toks[i + 1]
     if len(toks) > MAX_PRIMITIVES:
         raise fail(f"a sequence has at most {MAX_PRIMITIVES} steps; remove one first")

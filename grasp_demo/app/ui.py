@@ -268,7 +268,7 @@ def _retrain_panel(w: SimpleNamespace) -> None:
     w.timer = gr.Timer(1.0, active=False)  # polls retrain_status while a job runs
     w.versions = gr.Dataframe(headers=admin.VERSION_COLUMNS, label="Model versions",
                               elem_id="versions", interactive=False, wrap=True,
-                              column_widths=[72, 64, 80, 64, 170, 130, 150, 140, 300])
+                              column_widths=[88, 76, 80, 76, 170, 130, 150, 140, 260])
     with gr.Row(equal_height=True) as w.version_form:
         w.version_no = gr.Number(label="Version", precision=0, elem_id="version-number")
         w.promote_btn = gr.Button("Promote (admin)", elem_id="promote-btn")
