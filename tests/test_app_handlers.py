@@ -217,6 +217,10 @@ def test_session_queue_serves_least_confident_first(ctx, tiny_dataset) -> None:
     assert A.next_item(ctx, None, "ann", sid)["progress"].startswith("1 of 8")
     with pytest.raises(gr.Error, match="not a folder"):
         A.import_session(ctx, None, "admin", "/nonexistent/folder")
+    with pytest.raises(gr.Error, match=rf"session {sid} already holds .* as 'tiny'; work in"):
+        A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")  # its scenes twice
+    again = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny, second pass")["id"]
+    assert again != sid  # under another name it is a deliberate second session
 
 
 def test_versions_promote_and_rollback(ctx, tmp_path) -> None:

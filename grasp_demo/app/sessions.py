@@ -37,8 +37,15 @@ class Item:
 
 def import_dataset(store: Store, folder: str | Path, engine: Engine | None, *, user: str,
                    name: str = "", progress: Callable[[int, int], None] | None = None) -> int:
-    """Import a §6 dataset folder (labels optional) as a new session; returns its id."""
+    """Import a §6 dataset folder (labels optional) as a new session; returns its id. The same
+    folder under the same name again is refused: its scenes would be handed out twice."""
     folder = Path(folder).expanduser()
+    label = name or folder.name
+    twin = store.query("SELECT id FROM sessions WHERE name = ? AND source = ?",
+                       (label, str(folder)))
+    if twin:
+        raise StoreError(f"session {twin[0]['id']} already holds {folder} as {label!r}; work "
+                         "in that one, or give this import another name")
     try:
         records = read_manifest(folder)
     except DatasetError as exc:
