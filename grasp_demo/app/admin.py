@@ -145,13 +145,13 @@ def after_save(ctx: AppContext, session_id, trail=None) -> dict | None:
             "choices": session_choices(ctx)}
 
 
-def after_undo(ctx: AppContext, session_id, trail, cid: int, reopened: bool) -> dict | None:
-    """The progress line once a save was undone (None outside a session); ``reopened``: the
-    undone record was the shown item's, which the next Save saves again."""
+def after_undo(ctx: AppContext, session_id, trail, cid: int, bound: bool) -> dict | None:
+    """The progress line once an undo reopened a queue item (None outside a session);
+    ``bound``: it is the item shown, which the next Save saves again."""
     if session_id in (None, "") or _trail(trail)["shown"] is None:
         return None
     done, total = sessions.progress(ctx.store, int(session_id))
-    what = ("this item is open again: Save (Alt+S) saves it anew" if reopened else
+    what = ("this item is open again: Save (Alt+S) saves it anew" if bound else
             "its item goes back to the queue")
     return {"progress": f"{done} of {total} done. Record {cid} undone; {what}.",
             "choices": session_choices(ctx)}

@@ -264,8 +264,9 @@ def _wire_correct(page: Page) -> None:
         """The page's Undo: when the record undone is the one of the answer shown (a queue
         item just saved), the item is bound again, so the next Save does it anew."""
         message, cid, reopened = handlers.undo_reopening(ctx, request, annotator)
-        shown = reopened is not None and bool(prediction_id) and \
-            reopened.prediction_id == prediction_id
+        if reopened is None:  # a save outside the queue: the item and the progress stay
+            return message, gr.skip(), gr.skip(), gr.skip()
+        shown = bool(prediction_id) and reopened.prediction_id == prediction_id
         o = admin.after_undo(ctx, session_id, trail, cid, shown)
         return (message, reopened.item if shown else gr.skip(),
                 *((o["progress"], gr.update(choices=o["choices"], value=session_id)) if o
