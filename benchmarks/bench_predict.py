@@ -35,7 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, os.environ.get("BENCH_TREE") or str(ROOT))  # --child: another checkout's code
 
 from grasp_demo.checkpoint import DEFAULT_WEIGHTS, save_checkpoint  # noqa: E402
 from grasp_demo.inference import Predictor  # noqa: E402
@@ -114,27 +115,14 @@ def timings(p: Predictor, views: list, repeats: int, batch: int) -> tuple[float,
     return pred, expl, throughput(p, batch, p.size)
 
 
-TREE_CHILD = """
-import statistics, sys, time
-import numpy as np, torch
-sys.path.insert(0, ".")
-from grasp_demo.inference import Predictor
-torch.set_num_threads(int(sys.argv[1]))
-p = Predictor(sys.argv[2])
-rng = np.random.default_rng(0)
-views = [rng.integers(0, 256, (p.size, p.size), dtype=np.uint8) for _ in range(6)]
-sets = [[rng.integers(0, 256, (p.size, p.size), dtype=np.uint8) for _ in range(6)]
-        for _ in range(8)]
-def med(fn, n):
-    for _ in range(3):
-        fn()
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter(); fn(); ts.append(time.perf_counter() - t)
-    return 1e3 * statistics.median(ts)
-print(med(lambda: p.predict(views, beam=3, n_best=3), int(sys.argv[3])),
-      med(lambda: p.predict_many(sets, beam=3, n_best=3), max(4, int(sys.argv[3]) // 4)))
-"""
+def _time_here(weights: Path, repeats: int) -> tuple[float, float]:
+    """Median ms of one prediction and of a pass of 8 scenes, with the code on ``sys.path``."""
+    p = Predictor(weights)
+    rng = np.random.default_rng(0)
+    scene = [[rng.integers(0, 256, (p.size, p.size), dtype=np.uint8) for _ in range(6)]
+             for _ in range(9)]
+    return (median_ms(lambda: p.predict(scene[0], beam=3, n_best=3), repeats),
+            median_ms(lambda: p.predict_many(scene[1:], beam=3, n_best=3), max(4, repeats // 4)))
 
 
 def beside_trees(trees: list[Path], weights: Path, threads: int, repeats: int, rounds: int
@@ -143,9 +131,10 @@ def beside_trees(trees: list[Path], weights: Path, threads: int, repeats: int, r
     out: dict[Path, list[tuple[float, float]]] = {t: [] for t in trees}
     for _ in range(rounds):
         for tree in trees:
-            run = subprocess.run([sys.executable, "-c", TREE_CHILD, str(threads),
-                                  str(weights.resolve()), str(repeats)],
-                                 cwd=tree, capture_output=True, text=True, check=True)
+            run = subprocess.run([sys.executable, __file__, "--child", "--threads", str(threads),
+                                  "--weights", str(weights.resolve()), "--repeats", str(repeats)],
+                                 env=dict(os.environ, BENCH_TREE=str(tree)), cwd=tree,
+                                 capture_output=True, text=True, check=True)
             one, many = map(float, run.stdout.split())
             out[tree].append((one, many))
     return out
@@ -162,8 +151,12 @@ def main() -> int:
     ap.add_argument("trees", nargs="*", type=Path,
                     help="other checkouts whose predictor to time beside this one's")
     ap.add_argument("--rounds", type=int, default=3, help="turns of the trees (with OTHER_TREE)")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.child:  # one tree's figures, for beside_trees
+        print(*_time_here(args.weights, args.repeats))
+        return 0
     rng = np.random.default_rng(0)
     with tempfile.TemporaryDirectory() as tmp:
         ours = predictor_for(GraspNetConfig(), args.weights, Path(tmp))
@@ -225,7 +218,7 @@ def main() -> int:
         if not args.weights.exists():
             print("other trees: need the shipped weights (--weights) to time them alike")
             return 1
-        here = Path(__file__).resolve().parent.parent
+        here = ROOT
         side = beside_trees([here, *[t.resolve() for t in args.trees]], args.weights,
                             args.threads, args.repeats, args.rounds)
         print(f"beside other trees ({args.rounds} rounds, least median; predict / a pass of 8):")
