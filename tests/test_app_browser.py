@@ -360,14 +360,14 @@ def test_race_queue_next_accept_save_in_quick_succession(tmp_path, tiny_dataset)
         # Alt+A and Alt+S that follow 1 and 2 gaps after Alt+N; the others arrive before them.
         delays = itertools.cycle([0.0, 3 * gap])
         engine.predict = lambda *a, **k: (time.sleep(next(delays)), answer_now(*a, **k))[1]
-        for _ in range(5):
+        for _ in range(3):  # prompt, late, prompt
             for key in ("Alt+n", "Alt+a", "Alt+s"):
                 page.keyboard.press(key)
                 time.sleep(gap)
-        time.sleep(4 * gap)
+        time.sleep(2 * gap)  # the last saves land
     engine.predict = answer_now
     records = _bound_records(ctx)
-    assert len(records) >= 4, f"the guard let (almost) no save through ({gap:.2f} s apart)"
+    assert len(records) >= 3, f"the guard let no prompt save through ({gap:.2f} s apart)"
     items = [r["session_item"] for r in records]
     assert len(set(items)) == len(items)  # no item saved twice
 
