@@ -410,13 +410,17 @@ def test_with_logins_an_annotator_sees_no_admin_controls(tmp_path) -> None:
         expect(page.locator("#promote-btn")).to_be_visible()
 
 
-def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path) -> None:
+def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path, tiny_dataset) -> None:
     """?example=edge opens that example with its answer; at 390 px the answer comes before
-    the inputs; ?tab= opens a tab."""
+    the inputs; ?tab= opens a tab; in the work queue Next / Skip / Back stay on the screen
+    beside Save."""
     from playwright.sync_api import expect
 
+    from grasp_demo.app import admin as A
+
     weights = os.environ.get("APP_WEIGHTS") or make_checkpoint(tmp_path / "w.pt")
-    url, _ = launch("phone", tmp_path / "data", weights)
+    url, demo = launch("phone", tmp_path / "data", weights)
+    sid = A.import_session(demo.grasp_ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     shot = os.environ.get("APP_SCREENSHOT_PHONE") or str(tmp_path / "app_phone.png")
     with browser_page(390, 844) as page:
         page.goto(f"{url}?example=edge")
@@ -435,6 +439,22 @@ def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path) -> Non
         page.goto(f"{url}?tab=corrections")
         expect(page.locator("#corrections")).to_be_visible(timeout=20_000)
         expect(page.locator("#workspace")).to_be_hidden()
+        expect(page.locator("#next-btn")).to_be_hidden()  # the queue's bar is the queue's
+
+        page.goto(f"{url}?tab=queue")
+        _field(page, "annotator").fill("pat")
+        _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
+        page.locator("#next-btn").click()
+        save = page.locator("#save-btn")
+        expect(save).to_be_enabled(timeout=30_000)
+        save.scroll_into_view_if_needed()
+        boxes = {b: page.locator(f"#{b}-btn").bounding_box() for b in ("save", "next", "skip",
+                                                                      "back")}
+        assert all(0 <= b["y"] and b["y"] + b["height"] <= 844 for b in boxes.values()), boxes
+        assert boxes["save"]["y"] + boxes["save"]["height"] <= boxes["next"]["y"], boxes
+        shown = _value(page, "progress")
+        page.locator("#skip-btn").click()  # the bar at the foot of the screen works
+        expect(_field(page, "progress")).not_to_have_value(shown, timeout=30_000)
     assert os.path.getsize(shot) > 10_000
 
 

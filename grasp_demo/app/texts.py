@@ -154,6 +154,13 @@ CSS = """
   #workspace-row > #answer-col { order: -1; }
   #steps table, #alternatives table { font-size: 0.8em; table-layout: fixed !important; }
   #steps [role=gridcell], #alternatives [role=gridcell] { font-size: 0.8em; }
+  /* the queue's Next / Skip / Back at the foot of the screen, near Save wherever it is (the
+     answer comes first, so the tab's own row is thousands of pixels below it) */
+  #queue-btns { position: fixed; left: 0; right: 0; bottom: 0; z-index: 60; margin: 0;
+    padding: 8px 12px; gap: 8px; flex-wrap: nowrap; background: var(--background-fill-primary);
+    border-top: 1px solid var(--border-color-primary); box-shadow: 0 -2px 8px rgba(0,0,0,.08); }
+  #queue-btns > button { min-width: 0 !important; }
+  .gradio-container { padding-bottom: 72px !important; }
 /*NARROW*/  /* two views a row, so their captions are whole */
   #input-gallery .grid-container { --grid-cols: 2 !important; }
 }

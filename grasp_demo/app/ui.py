@@ -81,12 +81,14 @@ def _queue_panel(ctx: AppContext, w: SimpleNamespace) -> None:
         w.session = gr.Dropdown(admin.session_choices(ctx), label="Correction session",
                                 elem_id="session", value=None, scale=3, min_width=220,
                                 show_label=False, container=False)
-        w.next_btn = gr.Button("Next item (Alt+N)", elem_id="next-btn", variant="primary",
-                               scale=1, min_width=120, size="md")
-        w.skip_btn = gr.Button("Skip (Alt+K)", elem_id="skip-btn", scale=1, min_width=100,
-                               size="md")
-        w.back_btn = gr.Button("Back (Alt+B)", elem_id="back-btn", scale=1, min_width=100,
-                               size="md")
+        # a row of their own: on a phone it stays at the foot of the screen (texts.CSS)
+        with gr.Row(equal_height=True, elem_id="queue-btns", scale=3):
+            w.next_btn = gr.Button("Next item (Alt+N)", elem_id="next-btn", variant="primary",
+                                   scale=1, min_width=120, size="md")
+            w.skip_btn = gr.Button("Skip (Alt+K)", elem_id="skip-btn", scale=1, min_width=100,
+                                   size="md")
+            w.back_btn = gr.Button("Back (Alt+B)", elem_id="back-btn", scale=1, min_width=100,
+                                   size="md")
     w.progress = gr.Textbox(label="Progress", elem_id="progress", interactive=False,
                             max_lines=2, show_label=False, container=False,
                             placeholder="Choose a session, then press Next item")
