@@ -333,6 +333,10 @@ def test_the_bad_values_of_the_issue_each_get_their_message(server) -> None:
                                             "meta": {"_type": "gradio.FileData"}}], TOP])):
         got = call(url, api_name, args) or ""
         assert "not a file uploaded to this server" in got, (api_name, got)
+    got = call(url, "edit_step", ["reach:top fail", "replace", 0, "reach:top"]) or ""
+    assert got == "Step: 0 is out of range; give a number 1 or more", got
+    got = message(lambda: c.predict(uploaded, 99, 3, api_name="/predict"))
+    assert "Beam width: 99 is out of range; give a number from 1 to 8" in got, got
     assert "out of range" in (call(url, "list_corrections",
                                    ["", "99999999999999999999999", "", ""]) or "")
     assert "no parent" in (call(url, "rollback", ["ann", ""]) or "")

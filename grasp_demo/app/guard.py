@@ -67,10 +67,29 @@ def _label(block) -> str:
         type(block).__name__
 
 
+def _num(x) -> str:
+    return f"{x:g}" if isinstance(x, float) else str(x)
+
+
+def _check_range(block, payload) -> None:
+    """A number or slider outside its bounds is refused naming the field and what it takes
+    (Gradio's own refusal names neither)."""
+    if not isinstance(payload, (int, float)) or isinstance(payload, bool):
+        return
+    lo, hi = block.minimum, block.maximum
+    if (lo is None or payload >= lo) and (hi is None or payload <= hi):
+        return
+    takes = (f"from {_num(lo)} to {_num(hi)}" if lo is not None and hi is not None else
+             f"{_num(lo)} or more" if lo is not None else f"{_num(hi)} or less")
+    raise fail(f"{_label(block)}: {_num(payload)} is out of range; give a number {takes}")
+
+
 def _guarded_preprocess(block, payload):
     """A component's preprocess, refusing a value it cannot take with the field's name."""
     if isinstance(block, gr.Number) and isinstance(payload, str) and not payload.strip():
         payload = None  # an empty number field: not given
+    if isinstance(block, (gr.Number, gr.Slider)):
+        _check_range(block, payload)
     try:
         return type(block).preprocess(block, payload)
     except gr.Error:
