@@ -125,6 +125,10 @@ def test_catching_keeps_each_tabs_message_for_its_failure_listener() -> None:
     assert errors.pop(_Req("tab-2"), "save") == "bad y"
     assert errors.pop(_Req("tab-1"), "save") == "bad x"
     assert errors.pop(_Req("tab-1"), "save") == UNKNOWN  # read once
+    refusal = gr.Error("Step: 0 is out of range")  # of the inputs, before the function ran
+    wrapped.keep_refusal("tab-1", refusal)
+    assert errors.pop(_Req("tab-1"), "save") == "Step: 0 is out of range"
+    assert refusal.visible is False  # no toast
     p = catching(errors, "plain", plain)
     assert p(_Req("t"), 1) == 3 and p(_Req("t"), 1, 5) == 6
     with pytest.raises(gr.Error):

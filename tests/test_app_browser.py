@@ -70,6 +70,17 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
         expect(page.locator(".toast-body")).to_have_count(0)  # no toast over the corner
         expect(page.locator("#headline")).to_contain_text("Predict failed")
 
+        # a refused upload says so in the answer's place at once, in no toast
+        fake = tmp_path / "fake.png"
+        fake.write_text("not an image")
+        page.locator("#views input[type=file]").set_input_files([str(fake)])
+        expect(page.locator("#headline")).to_contain_text(
+            "Reading the views failed: fake.png: not an image", timeout=15_000)
+        time.sleep(0.5)
+        expect(page.locator(".toast-body")).to_have_count(0)
+        page.locator("#views button[aria-label=Clear]").click()
+        expect(page.locator("#views tr")).to_have_count(0, timeout=15_000)
+
         page.locator("#annotator textarea, #annotator input").first.fill("alice")
         page.locator("#views input[type=file]").set_input_files(EXAMPLE_VIEWS[:2])
         expect(page.locator("#views tr")).to_have_count(2, timeout=15_000)
@@ -99,6 +110,11 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
         page.locator("#edit-step input").fill("9")  # no such step: refused, in Status
         page.locator("#edit-btn").click()
         expect(status).to_have_value(re.compile(r"^Not done: "), timeout=10_000)
+        page.locator("#edit-step input").fill("0")  # refused before the edit runs: inline too
+        page.locator("#edit-btn").click()
+        expect(status).to_have_value(
+            "Not done: Step: 0 is out of range; give a number 1 or more", timeout=10_000)
+        expect(page.locator(".toast-body")).to_have_count(0)
         page.locator("#edit-step input").fill("1")
         page.locator("#edit-btn").click()
         expect(page.locator("#corrected textarea, #corrected input").first).to_have_value(

@@ -1,6 +1,6 @@
 """Every refusal that reaches a client carries a message, and only uploads are read as files.
 
-Installed on the finished page (``install(demo)``), at three places Gradio offers no setting for:
+Installed on the finished page (``install(demo)``), at four places Gradio offers no setting for:
 
 - before an event's inputs are processed: every file reference must name a file uploaded to this
   server (Gradio's upload folder). A path such as ``/etc/passwd``, a file in the data folder or a
@@ -8,7 +8,9 @@ Installed on the finished page (``install(demo)``), at three places Gradio offer
 - each input component's own processing: a value it cannot take (``"abc"`` for a number, a
   malformed file object) is refused naming the field; an empty number field means "not given";
 - each event's function: an exception that is not already a ``gr.Error`` (which would reach the
-  client as ``{"error": null}``) becomes one saying what failed; unexpected ones are logged.
+  client as ``{"error": null}``) becomes one saying what failed; unexpected ones are logged;
+- the call of an event: a refusal of its inputs is written where the event writes its own errors
+  (``inline.catching``), not in a toast.
 """
 
 from __future__ import annotations
@@ -145,6 +147,23 @@ def install(demo: gr.Blocks) -> None:
                        "lists") from exc
 
     demo.preprocess_data = preprocess_data
+    process_api = demo.process_api
+
+    async def process_api_inline(*args, **kwargs):
+        """A refusal of an event's inputs goes where the event's own errors are written
+        (``inline.catching``), not into a toast."""
+        try:
+            return await process_api(*args, **kwargs)
+        except gr.Error as exc:
+            block_fn = kwargs["block_fn"] if "block_fn" in kwargs else args[0]
+            if isinstance(block_fn, int):
+                block_fn = demo.fns[block_fn]
+            keep = getattr(block_fn.fn, "keep_refusal", None)
+            if keep is not None and exc.visible:  # not yet kept: the function never ran
+                keep(kwargs.get("session_hash"), exc)
+            raise
+
+    demo.process_api = process_api_inline
     seen: set[int] = set()
     for block_fn in demo.fns.values():
         for block in block_fn.inputs:

@@ -16,8 +16,7 @@ from collections.abc import Callable
 
 import gradio as gr
 
-UNKNOWN = ("the server refused the request before it ran (the toast in the corner says why); "
-           "check the input and try again")
+UNKNOWN = "the server refused the request before it ran; check the input and try again"
 
 
 class Errors:
@@ -28,19 +27,16 @@ class Errors:
         self._lock = threading.Lock()
         self.cap = cap
 
-    @staticmethod
-    def _key(request, event: str) -> tuple[str, str]:
-        return (str(getattr(request, "session_hash", None)), event)
-
-    def put(self, request, event: str, message: str) -> None:
+    def put(self, session_hash: str | None, event: str, message: str) -> None:
         with self._lock:
-            self._last[self._key(request, event)] = message
+            self._last[(str(session_hash), event)] = message
             while len(self._last) > self.cap:  # tabs that never read theirs
                 self._last.popitem(last=False)
 
     def pop(self, request, event: str) -> str:
+        key = (str(getattr(request, "session_hash", None)), event)
         with self._lock:
-            return self._last.pop(self._key(request, event), None) or UNKNOWN
+            return self._last.pop(key, None) or UNKNOWN
 
     def shown(self, event: str, fmt: Callable[[str], object]) -> Callable:
         """A failure listener: the message of ``event``'s last error, formatted for its place."""
@@ -53,7 +49,9 @@ def catching(errors: Errors, event: str, fn: Callable) -> Callable:
     """``fn`` with its ``gr.Error`` messages kept in ``errors`` under ``event`` (and re-raised).
 
     The wrapper takes the request first (Gradio fills it in) and passes it on if ``fn`` wants it;
-    every other parameter, Progress and EventData included, keeps its name and place.
+    every other parameter, Progress and EventData included, keeps its name and place. Its
+    ``keep_refusal(session_hash, error)`` keeps a refusal of the event's inputs, which comes
+    before ``fn`` runs (``guard.install`` calls it).
     """
     sig = inspect.signature(fn)
     wants = "request" in sig.parameters
@@ -69,10 +67,14 @@ def catching(errors: Errors, event: str, fn: Callable) -> Callable:
         try:
             return fn(**call)
         except gr.Error as exc:
-            errors.put(request, event, str(exc.message))
-            exc.visible = False  # written inline: no toast over the page (API callers get it)
+            keep(getattr(request, "session_hash", None), exc)
             raise
 
+    def keep(session_hash, exc: gr.Error) -> None:
+        errors.put(session_hash, event, str(exc.message))
+        exc.visible = False  # written inline: no toast over the page (API callers get it)
+
+    wrapper.keep_refusal = keep
     wrapper.__signature__ = sig.replace(parameters=[first, *rest])
     wrapper.__annotations__ = {**getattr(fn, "__annotations__", {}), "request": gr.Request}
     return wrapper

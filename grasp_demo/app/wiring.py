@@ -159,7 +159,10 @@ def _wire_demo(page: Page):
                              [w.views, w.predicted, queue_item], pictures,
                              api_name=name, concurrency_limit=4, **UNDOC)
 
-    w.views.change(handlers.preview, w.views, w.gallery, api_name="preview")
+    # a refused upload (not an image, too many views) says so in the answer's place at once
+    page.on(w.views.change, handlers.preview, w.views, w.gallery, event="preview",
+            shown_in=w.headline, fmt=lambda message: failed("Reading the views", message),
+            api_name="preview")
     # what the user does to the views; views the server sets (an example, a queue item) come
     # after a press that cleared already, or with their own answer
     for listener in (w.views.upload, w.views.clear, w.views.delete):
