@@ -30,17 +30,34 @@ pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
                                 reason="Debian's chromium is not installed (.ci/run installs it)")
 
 
+_CHROMIUM: list = []  # (playwright, browser), started by the first test of this module
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_chromium():
+    """One Chromium for the module's tests (each gets its own context: no cookies, storage or
+    cache shared), stopped after the last."""
+    yield
+    if _CHROMIUM:
+        playwright, browser = _CHROMIUM.pop()
+        browser.close()
+        playwright.stop()
+
+
 @contextmanager
 def browser_page(width: int, height: int):
-    """A fresh page of that size in Debian's Chromium, closed afterwards."""
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        try:
-            yield browser.new_page(viewport={"width": width, "height": height})
-        finally:
-            browser.close()
+    """A fresh page of that size, in a fresh context of the module's Chromium, closed
+    afterwards."""
+    if not _CHROMIUM:
+        from playwright.sync_api import sync_playwright
+        playwright = sync_playwright().start()
+        _CHROMIUM.append((playwright, playwright.chromium.launch(executable_path=CHROMIUM,
+                                                                 args=ARGS)))
+    context = _CHROMIUM[0][1].new_context(viewport={"width": width, "height": height})
+    try:
+        yield context.new_page()
+    finally:
+        context.close()
 
 
 def _value(page, elem_id: str) -> str:
