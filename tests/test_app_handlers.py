@@ -244,6 +244,30 @@ def test_versions_promote_and_rollback(ctx, tmp_path) -> None:
         ctx.registry.register(ctx.registry.shipped, parent=1, data={}, metrics={})
 
 
+def test_a_promotion_by_another_process_is_seen_within_refresh_s(ctx) -> None:
+    """Two registries on one data folder, as two app processes have: a promotion made by one
+    is answered by the other once REFRESH_S has passed, without a database read per request
+    before that."""
+    from grasp_demo.app.versions import REFRESH_S, Registry
+
+    now = [0.0]
+    other = Registry(ctx.store, ctx.registry.shipped, clock=lambda: now[0])
+    newer = make_checkpoint(ctx.store.data_dir / "models" / "v2.pt", seed=1)
+    vid = ctx.registry.register(newer, parent=1, data={}, metrics={})
+    other.refresh()
+    A.promote(ctx, None, "admin", vid)  # in the first process: answering at once there
+    assert ctx.registry.engine.version == vid and other.engine.version == 1
+    now[0] = REFRESH_S / 2
+    reads = []
+    other.store = type("Counting", (), {"get_setting": lambda self, *a: reads.append(a)})()
+    other.refresh()
+    assert reads == [] and other.engine.version == 1  # looked a moment ago: no read
+    other.store = ctx.store
+    now[0] = REFRESH_S
+    other.refresh()
+    assert other.engine.version == vid
+
+
 def test_an_app_that_warms_up_does_so_again_for_each_version_made_active(ctx,
                                                                           monkeypatch) -> None:
     warmed = []

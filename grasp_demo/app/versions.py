@@ -20,6 +20,9 @@ from .engine import Engine
 from .store import Store, StoreError
 
 ACTIVE_KEY = "active_version"
+# how often a request looks whether another process sharing the data folder promoted a model:
+# at most this stale, and not a database read for every prediction
+REFRESH_S = 1.0
 
 
 @dataclass
@@ -45,8 +48,9 @@ def _version(row) -> Version:
 class Registry:
     """Versions in the store plus the loaded active engine (one per process)."""
 
-    def __init__(self, store: Store, shipped: str | Path) -> None:
+    def __init__(self, store: Store, shipped: str | Path, clock=time.monotonic) -> None:
         self.store = store
+        self._clock, self._looked = clock, -float("inf")
         self.shipped = Path(shipped).resolve()
         self.models_dir = store.data_dir / "models"
         self._lock = threading.Lock()
@@ -146,7 +150,12 @@ class Registry:
         return v
 
     def refresh(self) -> None:
-        """Pick up a promotion made by another process sharing the data folder."""
+        """Pick up a promotion made by another process sharing the data folder (looked for
+        once per REFRESH_S; this process's own promotions take effect at once)."""
+        now = self._clock()
+        if self._engine is not None and now - self._looked < REFRESH_S:
+            return
+        self._looked = now
         if self._engine is None or self._engine.version != self.active_id():
             with self._lock:
                 self._load_active()
