@@ -163,6 +163,12 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
         expect(table).to_contain_text("<b>not bold</b>")  # the note is text, not HTML
         expect(table).to_contain_text("accepted as is")  # headers in words
         assert table.locator("b").count() == 0
+        page.locator("#record-id input").fill("999")  # refused in the tab's line, no toast
+        page.locator("#history-btn").click()
+        expect(_field(page, "table-status")).to_have_value(
+            "Not done: record 999 has no history: no such record was ever saved",
+            timeout=10_000)
+        expect(page.locator(".toast-body")).to_have_count(0)
         table.get_by_role("gridcell", name="alice").click()  # a row picks its record
         expect(page.locator("#record-id input")).to_have_value("1", timeout=10_000)
         expect(page.locator("#record-views img")).to_have_count(2, timeout=10_000)

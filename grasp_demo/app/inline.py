@@ -45,6 +45,17 @@ class Errors:
         return show
 
 
+def says(prefix: str) -> Callable[[str], str]:
+    """A refusal's format for a message box shared by several actions: "<prefix>: <message>"."""
+    return lambda message: f"{prefix}: {message}"
+
+
+def clears(prefix: str) -> Callable[[str], object]:
+    """A success listener that empties a message box holding an earlier refusal of the same
+    kind (``says(prefix)``'s), and leaves any other message there."""
+    return lambda message: "" if str(message or "").startswith(f"{prefix}: ") else gr.skip()
+
+
 def catching(errors: Errors, event: str, fn: Callable) -> Callable:
     """``fn`` with its ``gr.Error`` messages kept in ``errors`` under ``event`` (and re-raised).
 

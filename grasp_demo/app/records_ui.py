@@ -9,6 +9,7 @@ import gradio as gr
 
 from . import records
 from .context import AppContext
+from .inline import clears, says
 
 
 def panel() -> SimpleNamespace:
@@ -28,9 +29,10 @@ def panel() -> SimpleNamespace:
     return w
 
 
-def wire(ctx: AppContext, w: SimpleNamespace) -> None:
-    """Events of ``panel`` (``w`` also holds the annotator, record id, record views and export
-    file boxes)."""
+def wire(ctx: AppContext, w: SimpleNamespace, on) -> None:
+    """Events of ``panel`` (``w`` also holds the annotator, record id, record views, export file
+    boxes and the tab's message line); ``on`` is ``wiring.Page.on``, so a refusal is written in
+    that line, not in a toast."""
     def history(annotator, record_id, request: gr.Request):
         return records.record_history(ctx, request, annotator, record_id)
 
@@ -43,8 +45,12 @@ def wire(ctx: AppContext, w: SimpleNamespace) -> None:
     def download(annotator, export_id, request: gr.Request):
         return records.download_export(ctx, request, annotator, export_id)
 
-    w.history_btn.click(history, [w.annotator, w.record], w.history, api_name="record_history")
-    w.views_btn.click(views, [w.annotator, w.record], w.record_views, api_name="record_views")
-    w.exports_btn.click(exports, w.annotator, w.exports, api_name="list_exports")
-    w.download_btn.click(download, [w.annotator, w.exports], w.export_files,
-                         api_name="download_export")
+    for btn, fn, inputs, out, api in (
+            (w.history_btn, history, [w.annotator, w.record], w.history, "record_history"),
+            (w.views_btn, views, [w.annotator, w.record], w.record_views, "record_views"),
+            (w.exports_btn, exports, [w.annotator], w.exports, "list_exports"),
+            (w.download_btn, download, [w.annotator, w.exports], w.export_files,
+             "download_export")):
+        on(btn.click, fn, inputs, out, event=api, shown_in=w.table_msg, fmt=says("Not done"),
+           api_name=api).success(clears("Not done"), w.table_msg, w.table_msg, queue=False,
+                                 api_visibility="private")

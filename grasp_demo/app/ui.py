@@ -306,8 +306,8 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
                     _retrain_panel(w)
             with gr.Column(elem_id="workspace") as w.workspace:
                 _workspace(w)
-        wire(ctx, demo, w)
-        records_ui.wire(ctx, SimpleNamespace(**vars(w), **vars(rec)))
+        page = wire(ctx, demo, w)
+        records_ui.wire(ctx, SimpleNamespace(**vars(w), **vars(rec)), page.on)
     guard.install(demo)  # after every event exists
     demo.grasp_ctx = ctx
     return demo

@@ -15,7 +15,7 @@ import gradio as gr
 from . import admin, handlers, records, sessions
 from .answer import LOW_CONFIDENCE, Answered, failed, headline, sequence_hint, waiting
 from .context import AppContext
-from .inline import Errors, catching
+from .inline import Errors, catching, clears, says
 from .texts import TABS, VIEWS_CHANGED, clear_answer_js
 
 PRIVATE = dict(api_visibility="private")
@@ -38,16 +38,6 @@ def cleared_answer() -> tuple:
             gr.update(value={"headers": handlers.STEP_COLUMNS, "data": []}),
             gr.update(value={"headers": handlers.ALT_COLUMNS, "data": []}), "", None, None, None,
             waiting(), off, off)
-
-
-def _says(prefix: str):
-    return lambda message: f"{prefix}: {message}"
-
-
-def _clears(prefix: str):
-    """A success listener that empties a message box holding an earlier refusal of the same
-    kind (``_says(prefix)``'s), and leaves any other message there."""
-    return lambda message: "" if str(message or "").startswith(f"{prefix}: ") else gr.skip()
 
 
 class Page:
@@ -153,7 +143,7 @@ def _wire_demo(page: Page):
         if queue_item is None:
             return page.on(event.success, visualize, [w.views, w.predicted], pictures,
                            event="visualize", shown_in=w.info,
-                           fmt=_says("Drawing the explanations failed"), api_name="visualize",
+                           fmt=says("Drawing the explanations failed"), api_name="visualize",
                            concurrency_limit=2)
         return event.success(item_pictures if later else queue_pictures,
                              [w.views, w.predicted, queue_item], pictures,
@@ -183,7 +173,7 @@ def _wire_demo(page: Page):
                                  api_name="predict", concurrency_limit=2))
     page.on(w.explain_token.input, explain, [w.views, w.predicted, w.explain_token],
             [w.saliency, w.share], event="explain", shown_in=w.info,
-            fmt=_says("Explaining failed"), api_name="explain", concurrency_limit=2)
+            fmt=says("Explaining failed"), api_name="explain", concurrency_limit=2)
 
     def explain_row(files, predicted, evt: gr.SelectData):
         choices = handlers.token_choices(handlers.parse_tokens(predicted))
@@ -192,7 +182,7 @@ def _wire_demo(page: Page):
 
     page.on(w.steps.select, explain_row, [w.views, w.predicted],
             [w.explain_token, w.saliency, w.share], event="explain", shown_in=w.info,
-            fmt=_says("Explaining failed"), api_name="explain_row", concurrency_limit=2,
+            fmt=says("Explaining failed"), api_name="explain_row", concurrency_limit=2,
             **UNDOC)
     return predict, outs, answer_then_pictures
 
@@ -221,14 +211,14 @@ def _wire_correct(page: Page) -> None:
     def listing(annotator, version, strategy, review):
         return handlers.list_corrections(ctx, annotator, version, strategy, review)
 
-    to_status = _says("Not done")
+    to_status = says("Not done")
     for ev in (page.on(w.edit_btn.click, handlers.edit_sequence,
                        [w.corrected, w.op, w.step, w.token], w.corrected, event="edit",
                        shown_in=w.status, fmt=to_status, api_name="edit_step"),
                page.on(w.strategy.input, handlers.set_strategy, w.strategy, w.corrected,
                        event="strategy", shown_in=w.status, fmt=to_status,
                        api_name="use_strategy")):
-        ev.success(_clears("Not done"), w.status, w.status, queue=False, **PRIVATE)
+        ev.success(clears("Not done"), w.status, w.status, queue=False, **PRIVATE)
     for name, btn in w.strategy_btns.items():  # in the browser: no round trip for a key press
         btn.click(None, None, w.corrected, js=f"() => {json.dumps(handlers.set_strategy(name))}",
                   queue=False)
@@ -252,12 +242,12 @@ def _wire_correct(page: Page) -> None:
               w.prediction_id]
     page.on(w.save_btn.click, page_save, [*fields, w.session, w.trail],
                     [w.status, w.last_id, w.item, w.progress, w.session, w.note], event="save",
-                    shown_in=w.status, fmt=_says("Not saved"), concurrency_limit=8, **PRIVATE)
+                    shown_in=w.status, fmt=says("Not saved"), concurrency_limit=8, **PRIVATE)
     # the table is refreshed when its tab is opened, not after every save: re-sending every
     # row to a hidden table at each save slowed the queue as the records grew
     w.tab_table.select(listing, _filters(w), w.table, api_name="refresh_on_open", **UNDOC)
     page.on(w.save_api.click, save, fields, [w.status, w.last_id, w.item], event="save_api",
-            shown_in=w.status, fmt=_says("Not saved"), api_name="save_correction",
+            shown_in=w.status, fmt=says("Not saved"), api_name="save_correction",
             concurrency_limit=8)
 
     def undo(annotator, request: gr.Request):
@@ -277,14 +267,14 @@ def _wire_correct(page: Page) -> None:
 
     page.on(w.undo_btn.click, page_undo, [w.annotator, w.prediction_id, w.session, w.trail],
             [w.status, w.item, w.progress, w.session], event="undo", shown_in=w.status,
-            fmt=_says("Nothing undone"), **PRIVATE).success(
+            fmt=says("Nothing undone"), **PRIVATE).success(
         listing, _filters(w), w.table, **PRIVATE)
     page.on(w.undo_api.click, undo, w.annotator, w.status, event="undo_api", shown_in=w.status,
-            fmt=_says("Nothing undone"), api_name="undo").success(
+            fmt=says("Nothing undone"), api_name="undo").success(
         listing, _filters(w), w.table, api_name="refresh_after_undo", **UNDOC)
     page.on(w.list_btn.click, listing, _filters(w), w.table, event="list",
-            shown_in=w.table_msg, fmt=_says("Not listed"), api_name="list_corrections").success(
-        _clears("Not listed"), w.table_msg, w.table_msg, queue=False, **PRIVATE)
+            shown_in=w.table_msg, fmt=says("Not listed"), api_name="list_corrections").success(
+        clears("Not listed"), w.table_msg, w.table_msg, queue=False, **PRIVATE)
 
 
 def _wire_table(page: Page) -> None:
@@ -316,7 +306,7 @@ def _wire_table(page: Page) -> None:
         return int(row[0]), [(f, f"view {k + 1}") for k, f in enumerate(files)]
 
     w.table.select(pick, None, [w.record, w.record_views], queue=False, **PRIVATE)
-    to_msg = _says("Not done")
+    to_msg = says("Not done")
     actions = [(w.delete_btn, delete, "delete_correction", "refresh_after_delete"),
                (w.accept_rec, review("accepted"), "review_accept", "refresh_after_accept"),
                (w.reject_rec, review("rejected"), "review_reject", "refresh_after_reject")]
@@ -326,7 +316,7 @@ def _wire_table(page: Page) -> None:
             listing, _filters(w), w.table, api_name=refresh, **UNDOC)
     page.on(w.export_btn.click, export, [w.annotator, w.export_name, *_filters(w)],
             [w.export_files, w.table_msg], event="export", shown_in=w.table_msg,
-            fmt=_says("Not exported"), api_name="export")
+            fmt=says("Not exported"), api_name="export")
 
 
 def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
@@ -378,14 +368,14 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
                       (w.back_btn, "back_item")):
         ev = page.on(btn.click, page_move(kind), [*inputs, w.beam, w.n_best],
                      [*moved, *outs, w.headline, w.accept_btn, w.save_btn, w.note], event=kind,
-                     shown_in=w.progress, fmt=_says("Not moved"), concurrency_limit=4,
+                     shown_in=w.progress, fmt=says("Not moved"), concurrency_limit=4,
                      **PRIVATE)
         answer_then_pictures(ev, w.item, name=f"pictures_{kind}", arm=False, later=True)
         page.on(w.queue_api.click, api(kind), inputs, moved, event=f"api_{kind}",
-                shown_in=w.progress, fmt=_says("Not moved"), api_name=kind)
+                shown_in=w.progress, fmt=says("Not moved"), api_name=kind)
     page.on(w.import_btn.click, import_session, [w.annotator, w.folder, w.session_name],
             [w.session, w.progress], event="import", shown_in=w.progress,
-            fmt=_says("Not imported"), api_name="import_session", show_progress="minimal")
+            fmt=says("Not imported"), api_name="import_session", show_progress="minimal")
 
 
 def _status(ctx: AppContext):
@@ -440,20 +430,20 @@ def _wire_retrain(page: Page) -> None:
     # in the order of ``retrain``'s parameters (and of the API's /retrain)
     form = [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr, w.again]
     started = page.on(w.retrain_btn.click, retrain, form, status_outs, event="retrain",
-                      shown_in=w.retrain_msg, fmt=_says("Not started"), api_name="retrain")
+                      shown_in=w.retrain_msg, fmt=says("Not started"), api_name="retrain")
     started.success(lambda: _progress(ctx), None, bars, **PRIVATE)
     started.success(lambda: "", None, w.retrain_msg, queue=False, **PRIVATE)
     w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
                  show_progress="hidden").then(lambda: _progress(ctx), None, bars,
                                               show_progress="hidden", **PRIVATE)
     page.on(w.cancel_btn.click, cancel, w.annotator, w.retrain_msg, event="cancel",
-            shown_in=w.retrain_msg, fmt=_says("Not cancelled"), api_name="cancel_retrain")
+            shown_in=w.retrain_msg, fmt=says("Not cancelled"), api_name="cancel_retrain")
     for btn, fn, inputs, api in ((w.promote_btn, promote, [w.annotator, w.version_no,
                                                            w.promote_anyway], "promote"),
                                  (w.rollback_btn, rollback, [w.annotator, w.version_no],
                                   "rollback")):
         page.on(btn.click, fn, inputs, [w.version_msg, w.versions], event=api,
-                shown_in=w.version_msg, fmt=_says("Not done"), api_name=api).success(
+                shown_in=w.version_msg, fmt=says("Not done"), api_name=api).success(
             lambda: _status(ctx), None, status_outs, **PRIVATE)
     w.versions_btn.click(lambda: admin.versions_table(ctx), None, w.versions,
                          api_name="list_versions")
@@ -521,8 +511,9 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
                          w.prediction_id, name="pictures_linked")
 
 
-def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
-    """Connect every event of the page."""
+def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> Page:
+    """Connect every event of the page; returns the page, for the parts wired elsewhere
+    (``records_ui.wire``)."""
     page = Page(ctx, w)
     predict, outs, answer_then_pictures = _wire_demo(page)
     _wire_correct(page)
@@ -531,3 +522,4 @@ def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> None:
     _wire_retrain(page)
     _wire_tabs(w)
     _wire_load(page, demo, predict, outs, answer_then_pictures)
+    return page
