@@ -172,6 +172,14 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
         table.get_by_role("gridcell", name="alice").click()  # a row picks its record
         expect(page.locator("#record-id input")).to_have_value("1", timeout=10_000)
         expect(page.locator("#record-views img")).to_have_count(2, timeout=10_000)
+        page.locator("#f-version input").fill("abc")  # a bad filter, met as the tab opens
+        page.get_by_role("tab", name="Predict").click()
+        page.get_by_role("tab", name="Corrections").click()
+        expect(_field(page, "table-status")).to_have_value(re.compile(
+            r"^Not listed: the filter's model version 'abc' is not a whole number"),
+            timeout=10_000)
+        expect(page.locator(".toast-body")).to_have_count(0)
+        page.locator("#f-version input").fill("")
         page.get_by_role("tab", name="Predict").click()
         time.sleep(0.5)  # let the plot finish drawing before the screenshot
         page.screenshot(path=shot, full_page=True)

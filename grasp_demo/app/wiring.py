@@ -53,6 +53,15 @@ class Page:
         ev.failure(self.errors.shown(event, fmt), None, shown_in, queue=False, **PRIVATE)
         return ev
 
+    def listing(self, annotator, version, strategy, review):
+        return handlers.list_corrections(self.ctx, annotator, version, strategy, review)
+
+    def list_on(self, listener, **kw):
+        """The corrections table listed again on ``listener``, a refused filter written in
+        the tab's line."""
+        return self.on(listener, self.listing, _filters(self.w), self.w.table, event="list",
+                       shown_in=self.w.table_msg, fmt=says("Not listed"), **kw)
+
 
 def _guard(ctx: AppContext, w: SimpleNamespace):
     """Accept and Save are disabled the moment the views change (in the browser, no round
@@ -208,9 +217,6 @@ def _wire_correct(page: Page) -> None:
                               model_version, item, prediction_id)
         return o["message"], o["id"], None
 
-    def listing(annotator, version, strategy, review):
-        return handlers.list_corrections(ctx, annotator, version, strategy, review)
-
     to_status = says("Not done")
     for ev in (page.on(w.edit_btn.click, handlers.edit_sequence,
                        [w.corrected, w.op, w.step, w.token], w.corrected, event="edit",
@@ -245,7 +251,7 @@ def _wire_correct(page: Page) -> None:
                     shown_in=w.status, fmt=says("Not saved"), concurrency_limit=8, **PRIVATE)
     # the table is refreshed when its tab is opened, not after every save: re-sending every
     # row to a hidden table at each save slowed the queue as the records grew
-    w.tab_table.select(listing, _filters(w), w.table, api_name="refresh_on_open", **UNDOC)
+    page.list_on(w.tab_table.select, api_name="refresh_on_open", **UNDOC)
     page.on(w.save_api.click, save, fields, [w.status, w.last_id, w.item], event="save_api",
             shown_in=w.status, fmt=says("Not saved"), api_name="save_correction",
             concurrency_limit=8)
@@ -265,23 +271,20 @@ def _wire_correct(page: Page) -> None:
                 *((o["progress"], gr.update(choices=o["choices"], value=session_id)) if o
                   else (gr.skip(), gr.skip())))
 
-    page.on(w.undo_btn.click, page_undo, [w.annotator, w.prediction_id, w.session, w.trail],
-            [w.status, w.item, w.progress, w.session], event="undo", shown_in=w.status,
-            fmt=says("Nothing undone"), **PRIVATE).success(
-        listing, _filters(w), w.table, **PRIVATE)
-    page.on(w.undo_api.click, undo, w.annotator, w.status, event="undo_api", shown_in=w.status,
-            fmt=says("Nothing undone"), api_name="undo").success(
-        listing, _filters(w), w.table, api_name="refresh_after_undo", **UNDOC)
-    page.on(w.list_btn.click, listing, _filters(w), w.table, event="list",
-            shown_in=w.table_msg, fmt=says("Not listed"), api_name="list_corrections").success(
+    page.list_on(page.on(w.undo_btn.click, page_undo,
+                         [w.annotator, w.prediction_id, w.session, w.trail],
+                         [w.status, w.item, w.progress, w.session], event="undo",
+                         shown_in=w.status, fmt=says("Nothing undone"), **PRIVATE).success,
+                 **PRIVATE)
+    page.list_on(page.on(w.undo_api.click, undo, w.annotator, w.status, event="undo_api",
+                         shown_in=w.status, fmt=says("Nothing undone"), api_name="undo").success,
+                 api_name="refresh_after_undo", **UNDOC)
+    page.list_on(w.list_btn.click, api_name="list_corrections").success(
         clears("Not listed"), w.table_msg, w.table_msg, queue=False, **PRIVATE)
 
 
 def _wire_table(page: Page) -> None:
     ctx, w = page.ctx, page.w
-
-    def listing(annotator, version, strategy, review):
-        return handlers.list_corrections(ctx, annotator, version, strategy, review)
 
     def review(decision):
         def fn(annotator, record_id, request: gr.Request):
@@ -311,9 +314,9 @@ def _wire_table(page: Page) -> None:
                (w.accept_rec, review("accepted"), "review_accept", "refresh_after_accept"),
                (w.reject_rec, review("rejected"), "review_reject", "refresh_after_reject")]
     for btn, fn, api, refresh in actions:
-        page.on(btn.click, fn, [w.annotator, w.record], w.table_msg, event=api,
-                shown_in=w.table_msg, fmt=to_msg, api_name=api).success(
-            listing, _filters(w), w.table, api_name=refresh, **UNDOC)
+        page.list_on(page.on(btn.click, fn, [w.annotator, w.record], w.table_msg, event=api,
+                             shown_in=w.table_msg, fmt=to_msg, api_name=api).success,
+                     api_name=refresh, **UNDOC)
     page.on(w.export_btn.click, export, [w.annotator, w.export_name, *_filters(w)],
             [w.export_files, w.table_msg], event="export", shown_in=w.table_msg,
             fmt=says("Not exported"), api_name="export")
