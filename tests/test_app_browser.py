@@ -69,20 +69,36 @@ def _pick(page, elem_id: str, option: str) -> None:
     page.get_by_role("option", name=option, exact=True).click()
 
 
-def test_upload_predict_correct_save_in_a_real_browser(tmp_path) -> None:
+def test_upload_predict_correct_save_in_a_real_browser(tmp_path, monkeypatch) -> None:
     from playwright.sync_api import expect
+
+    from grasp_demo.app import handlers as H
 
     weights = os.environ.get("APP_WEIGHTS") or make_checkpoint(tmp_path / "w.pt")
     url, _ = launch("browser", tmp_path / "data", weights)
     shot = os.environ.get("APP_SCREENSHOT") or str(tmp_path / "app.png")
+    loading, loaded, listed = [True], [], H.list_corrections
+
+    def slow_first_listing(*args, **kwargs):  # the page's load event: it ends after Predict's
+        if loading:
+            loading.clear()
+            time.sleep(3.0)
+        out = listed(*args, **kwargs)
+        loaded.append(True)
+        return out
+
+    monkeypatch.setattr(H, "list_corrections", slow_first_listing)
     with browser_page(1280, 900) as page:
         page.goto(url)
-        # a refused Predict: the message is written where the answer goes, and stays;
-        # no "Error" pill covers the controls
+        # a refused Predict, pressed while the page still loads: the message is written where
+        # the answer goes, and stays when the load ends; no "Error" pill covers the controls
         page.locator("#predict-btn").click()
         expect(page.locator("#headline")).to_contain_text("Predict failed: no views",
                                                           timeout=15_000)
-        time.sleep(0.5)
+        assert not loaded, "Predict was answered after the load; the race was not run"
+        while not loaded:
+            time.sleep(0.1)
+        time.sleep(2.0)  # what follows the load event (a deep link's answer: none here) is done
         assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
         expect(page.locator(".toast-body")).to_have_count(0)  # no toast over the corner
         expect(page.locator("#headline")).to_contain_text("Predict failed")

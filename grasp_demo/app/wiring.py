@@ -145,9 +145,11 @@ def _wire_demo(page: Page):
         """Once an answer is in: its headline, Accept and Save armed if it is for the views
         shown (``arm``: unless the event did both), and its pictures (a second event: the answer
         shows first; ``later``: a queue item's, see ``item_pictures``)."""
-        if arm:
-            event.success(lambda result: headline(result, LOW_CONFIDENCE), w.result,
-                          w.headline, queue=False, **PRIVATE)
+        if arm:  # no answer (a page load without a deep link): the headline is left as is,
+            # so a refusal written there meanwhile (Predict pressed during the load) stays
+            event.success(lambda result: gr.skip() if result is None else
+                          headline(result, LOW_CONFIDENCE), w.result, w.headline, queue=False,
+                          **PRIVATE)
             arm_after(event)
         if queue_item is None:
             return page.on(event.success, visualize, [w.views, w.predicted], pictures,
