@@ -3,22 +3,28 @@
     python benchmarks/bench_generate.py [--n 1500]
 
 Prints one line per setup and the ratio to the target of 200 scenes/s to disk on 2 cores. The
-last row writes as the generator did before 2026-12-22 (the parent process encoding every PNG at
-zlib level 6), for the ratio.
+last rows write as the generator did before 2026-12-24 (the workers encoding with Pillow at zlib
+level 1, each with OpenBLAS's own threads), for the ratio, and the encoders' time a scene alone.
 """
 
 from __future__ import annotations
 
 import argparse
+import io
+import signal
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+from PIL import Image
+
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from grasp_demo.data import dataset_io  # noqa: E402
-from grasp_demo.data.generate import generate, generate_dataset  # noqa: E402
+from grasp_demo.data.generate import _mp_context, generate, generate_dataset, make_scene  # noqa: E402
+from grasp_demo.data.png import encode_gray  # noqa: E402
 from grasp_demo.world.sampler import SamplerOptions  # noqa: E402
 
 TARGET = 200.0
@@ -28,6 +34,48 @@ def rate(fn, n: int) -> float:
     t0 = time.perf_counter()
     fn()
     return n / (time.perf_counter() - t0)
+
+
+def pillow_views(views: np.ndarray) -> dataset_io.PngViews:
+    """The views as the writer before 2026-12-24 encoded them: Pillow, zlib level 1."""
+    out = []
+    for view in views:
+        buf = io.BytesIO()
+        Image.fromarray(view).save(buf, format="PNG", compress_level=1)
+        out.append(buf.getvalue())
+    return dataset_io.PngViews(tuple(views.shape), tuple(out))
+
+
+def _pillow_job(args: tuple) -> tuple:
+    n_views, size, opts, index = args
+    record, views = make_scene(0, index, n_views, size, opts)
+    return record, pillow_views(views)
+
+
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def write_before(out: str, n: int, n_views: int, size: int, opts: SamplerOptions) -> None:
+    """To disk as before 2026-12-24: the same pool, chunks and writer, Pillow in the workers,
+    and no limit on their BLAS threads."""
+    with _mp_context().Pool(2, initializer=_ignore_sigint) as pool:
+        jobs = ((n_views, size, opts, i) for i in range(n))
+        dataset_io.write_dataset(out, pool.imap(_pillow_job, jobs,
+                                                chunksize=max(1, min(16, n // 16))))
+
+
+def encoder_ms(n_views: int, size: int, opts: SamplerOptions, n: int = 60) -> dict[str, float]:
+    """ms a scene to encode its views: this encoder, and Pillow at level 1, on the same scenes."""
+    scenes = [make_scene(0, i, n_views, size, opts)[1] for i in range(n)]
+    out = {}
+    for name, fn in (("this encoder", lambda v: [encode_gray(x) for x in v]),
+                     ("Pillow, level 1", pillow_views)):
+        t0 = time.perf_counter()
+        for views in scenes:
+            fn(views)
+        out[name] = (time.perf_counter() - t0) * 1000 / n
+    return out
 
 
 def main() -> None:
@@ -49,17 +97,17 @@ def main() -> None:
         r = rate(lambda: generate_dataset(f"{tmp}/ds", args.n, 0, args.views, args.size, opts,
                                           workers=2, progress=False), args.n)
         rows.append(("to disk (PNG + manifest), 2 workers", r))
-        level, dataset_io.PNG_LEVEL = dataset_io.PNG_LEVEL, 6
-        try:  # arrays to the parent, which encodes them: the writer before 2026-12-22
-            r = rate(lambda: dataset_io.write_dataset(
-                f"{tmp}/old", generate(args.n, 0, args.views, args.size, opts, 2, False)), args.n)
-        finally:
-            dataset_io.PNG_LEVEL = level
-        rows.append(("to disk, the parent encoding (level 6)", r))
+        r = rate(lambda: write_before(f"{tmp}/old", args.n, args.views, args.size, opts), args.n)
+        rows.append(("to disk, as before 2026-12-24", r))
     print(f"GraspWorld generator: {args.views} views, {args.size} px, balanced, jitter, "
           f"{args.n} scenes per row")
     for name, r in rows:
         print(f"  {name:40s} {r:7.1f} scenes/s   ({r / TARGET:.2f}x the target of {TARGET:.0f})")
+    print(f"  to disk against before: {rows[2][1] / rows[3][1]:.2f}x")
+    enc = encoder_ms(args.views, args.size, opts)
+    print("  encoding a scene's views, one core: "
+          + ", ".join(f"{k} {v:.2f} ms" for k, v in enc.items())
+          + f" ({enc['Pillow, level 1'] / enc['this encoder']:.1f}x)")
 
 
 if __name__ == "__main__":

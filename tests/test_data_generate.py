@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from grasp_demo.data import generate as gen
 from grasp_demo.data.dataset_io import load_dataset
 from grasp_demo.data.generate import draw_label, generate, generate_dataset, make_scene
 from grasp_demo.spec import STRATEGY_ORDER
@@ -47,6 +49,50 @@ def test_files_written_hold_the_pixels_generated_in_memory(tmp_path: Path) -> No
     assert [r.id for r in records] == [r.id for r, _ in made]
     for (_, views), got in zip(made, stored):
         assert got.shape == views.shape == (2, 40, 40) and np.array_equal(got, views)
+
+
+@pytest.mark.parametrize("error", [RuntimeError("disk full"), KeyboardInterrupt()])
+@pytest.mark.parametrize("when", ["mid-stream", "manifest"])
+def test_a_failed_dataset_leaves_nothing_and_stops_the_workers(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, error: BaseException, when: str) -> None:
+    """The workers write the PNGs into the hidden folder; when the parent fails (or Ctrl-C
+    comes) while they still write, or at the manifest, the workers are stopped and the folder
+    removed: nothing is left."""
+    def fail(*args, **kwargs):
+        raise error
+
+    class Bar:  # tqdm's stand-in: fails at the fifth scene, the workers still busy
+        def __init__(self, *args, **kwargs):
+            self.n = 0
+
+        def update(self, k):
+            self.n += k
+            if self.n == 5:
+                fail()
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(gen, *(("tqdm", Bar) if when == "mid-stream" else
+                               ("write_manifest", fail)))
+    with pytest.raises(type(error)):
+        generate_dataset(tmp_path / "ds", 60, seed=3, n_views=2, size=24, workers=2,
+                         progress=False)
+    time.sleep(0.3)  # a worker left running would write on into the folder meanwhile
+    assert list(tmp_path.iterdir()) == []
+
+
+def _blas_threads(_: int) -> list[int]:
+    from threadpoolctl import threadpool_info
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_each_worker_uses_one_blas_thread() -> None:
+    """Two workers on two cores: OpenBLAS's own threads (one a core each) only slowed them."""
+    with gen._mp_context().Pool(2, initializer=gen._worker_init,
+                                initargs=(gen.WORKER_BLAS_THREADS,)) as pool:
+        counts = pool.map(_blas_threads, range(2))
+    assert gen.WORKER_BLAS_THREADS == 1 and counts and all(c == [1] for c in counts)
 
 
 def test_scenes_come_in_index_order_with_spec_fields() -> None:

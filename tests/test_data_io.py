@@ -201,15 +201,15 @@ def test_failed_write_leaves_nothing(tmp_path: Path) -> None:
 
 def test_interrupted_write_leaves_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     calls = []
-    real_save = Image.Image.save
+    real_write = Path.write_bytes
 
-    def save(self, *args, **kwargs):
+    def write_bytes(self, data):
         calls.append(1)
-        if len(calls) == 7:
+        if len(calls) == 7:  # the third scene's first view
             raise KeyboardInterrupt
-        return real_save(self, *args, **kwargs)
+        return real_write(self, data)
 
-    monkeypatch.setattr(Image.Image, "save", save)
+    monkeypatch.setattr(Path, "write_bytes", write_bytes)
     with pytest.raises(KeyboardInterrupt):
         write_dataset(tmp_path / "ds", _items(5))
     assert list(tmp_path.iterdir()) == []

@@ -14,14 +14,14 @@ that is not empty unless asked to, and never one that is not a dataset.
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
 import re
 import shutil
 import uuid
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -30,15 +30,13 @@ import numpy as np
 from PIL import Image, ImageOps
 
 from ..spec import sequence_problem
+from .png import encode_gray
 
 MANIFEST = "manifest.jsonl"
 INFO = "info.json"  # optional: how the dataset was made (not part of §6; readers ignore it)
 VALID_SUM_TOL = 1e-3  # a manifest's p may be rounded by its writer; they must still sum to ~1
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # ids the writer turns into folder names
 _SCENE_NUMBERS = ("w", "l", "h", "e", "yaw_deg")
-
-
-PNG_LEVEL = 1  # zlib level of written views: a quarter of level 6's time, files ~20 % larger
 
 
 class DatasetError(Exception):
@@ -56,13 +54,7 @@ class PngViews:
 
     @classmethod
     def encode(cls, views: np.ndarray) -> "PngViews":
-        out = []
-        for view in views:
-            buf = io.BytesIO()
-            Image.fromarray(np.ascontiguousarray(view)).save(buf, format="PNG",
-                                                             compress_level=PNG_LEVEL)
-            out.append(buf.getvalue())
-        return cls(tuple(int(n) for n in views.shape), tuple(out))
+        return cls(tuple(int(n) for n in views.shape), tuple(encode_gray(v) for v in views))
 
 
 @dataclass
@@ -353,33 +345,45 @@ def _checked_pngs(rec: Record, views: Any) -> PngViews:
     return PngViews.encode(views)
 
 
+def write_scene(folder: Path, rec: Record, views: np.ndarray | PngViews) -> Record:
+    """Write one scene's views as ``folder/<id>/vNN.png`` and return its record with those view
+    paths, checked first as the reader would check it (the generator's workers call this for
+    the scenes they make, the parent only writing the manifest)."""
+    views = _checked_pngs(rec, views)
+    rec = replace(rec, views=[f"{rec.id}/v{k:02d}.png" for k in range(len(views.pngs))])
+    try:
+        record_from_dict(rec.to_dict())  # never write what the reader would reject
+    except _Invalid as exc:
+        raise DatasetError(f"scene {rec.id!r}: {exc}") from exc
+    (folder / rec.id).mkdir()
+    for rel, png in zip(rec.views, views.pngs):
+        (folder / rel).write_bytes(png)
+    return rec
+
+
+def write_manifest(folder: Path, records: list[Record], info: dict | None) -> None:
+    """The manifest of the scenes written into ``folder``, and ``info.json`` when given."""
+    if not records:
+        raise DatasetError("no scenes to write")
+    with open(folder / MANIFEST, "w", encoding="utf-8", newline="\n") as fh:
+        fh.writelines(r.to_json() + "\n" for r in records)
+    if info is not None:
+        with open(folder / INFO, "w", encoding="utf-8", newline="\n") as fh:
+            json.dump(info, fh, indent=2, allow_nan=False)
+            fh.write("\n")
+
+
 def _write_into(tmp: Path, items: Iterable[tuple[Record, np.ndarray | PngViews]],
                 info: dict | None) -> list[Record]:
     """Write every scene's PNGs and then the manifest into ``tmp``; return the written records."""
     records: list[Record] = []
     seen: set[str] = set()
     for rec, views in items:
-        views = _checked_pngs(rec, views)
         if rec.id in seen:
             raise DatasetError(f"scene id {rec.id!r} appears twice")
         seen.add(rec.id)
-        rec = replace(rec, views=[f"{rec.id}/v{k:02d}.png" for k in range(len(views.pngs))])
-        try:
-            record_from_dict(rec.to_dict())  # never write what the reader would reject
-        except _Invalid as exc:
-            raise DatasetError(f"scene {rec.id!r}: {exc}") from exc
-        (tmp / rec.id).mkdir()
-        for rel, png in zip(rec.views, views.pngs):
-            (tmp / rel).write_bytes(png)
-        records.append(rec)
-    if not records:
-        raise DatasetError("no scenes to write")
-    with open(tmp / MANIFEST, "w", encoding="utf-8", newline="\n") as fh:
-        fh.writelines(r.to_json() + "\n" for r in records)
-    if info is not None:
-        with open(tmp / INFO, "w", encoding="utf-8", newline="\n") as fh:
-            json.dump(info, fh, indent=2, allow_nan=False)
-            fh.write("\n")
+        records.append(write_scene(tmp, rec, views))
+    write_manifest(tmp, records, info)
     return records
 
 
@@ -422,16 +426,25 @@ def write_dataset(out_dir: str | os.PathLike,
     Raises:
         DatasetError: for a target that must not be replaced, a bad id, bad views or labels.
     """
+    with partial_folder(out_dir, overwrite) as tmp:
+        return _write_into(tmp, items, info)
+
+
+@contextmanager
+def partial_folder(out_dir: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
+    """A hidden temporary sibling folder of ``out_dir`` to write a dataset into: renamed to
+    ``out_dir`` when the block ends, removed on any error or interrupt (``out_dir`` is then left
+    as it was). The target is checked before and again after (see :func:`write_dataset`)."""
     out = Path(out_dir)
     _check_target(out, overwrite)  # fail before any work
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:12]}"
     tmp.mkdir()  # not mkdtemp: the finished folder should get the usual permissions (umask)
     try:
-        records = _write_into(tmp, items, info)
+        yield tmp
         _check_target(out, overwrite)  # again: something may have appeared meanwhile
         _move_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return records
+

@@ -9,13 +9,15 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import closing
 from dataclasses import asdict
 from functools import partial
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from .. import __version__
@@ -24,7 +26,9 @@ from ..world.camera import nominal_azimuths
 from ..world.labeler import valid_sequences
 from ..world.render import render_views
 from ..world.sampler import SamplerOptions, family_names, sample_scene
-from .dataset_io import PngViews, Record, write_dataset
+from .dataset_io import PngViews, Record, partial_folder, write_manifest, write_scene
+
+T = TypeVar("T")
 
 # What the generator accepts (the CLI checks the same bounds).
 MIN_SIZE = 1            # §3: any S is accepted (a tiny view shows next to nothing)
@@ -34,6 +38,9 @@ MAX_WORKERS = 64
 # has vertices at the object's extremes along its axes and keeps its w, l and h exactly.
 MIN_FACETS, MAX_FACETS = 8, 64
 LABEL_STREAM = 1        # the label's random stream is default_rng([seed, index, LABEL_STREAM])
+# BLAS threads a worker process uses (None: the library's own count, one per core). The workers
+# already fill the cores; OpenBLAS's threads, which spin while they wait, only slowed them.
+WORKER_BLAS_THREADS: int | None = 1
 
 
 def scene_id(index: int) -> str:
@@ -98,18 +105,28 @@ def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,
     return record, views
 
 
-def _make_indexed(seed: int, n_views: int, size: int, options: SamplerOptions, encode: bool,
-                  index: int) -> tuple[Record, np.ndarray | PngViews]:
-    """``make_scene`` with the index last, for ``Pool.imap`` over indices; ``encode``: the
-    views as PNG files, encoded in the worker."""
+def _make_indexed(seed: int, n_views: int, size: int, options: SamplerOptions,
+                  index: int) -> tuple[Record, np.ndarray]:
+    """``make_scene`` with the index last, for ``Pool.imap`` over indices."""
+    return make_scene(seed, index, n_views, size, options)
+
+
+def _make_written(seed: int, n_views: int, size: int, options: SamplerOptions, folder: str,
+                  index: int) -> Record:
+    """Make scene ``index`` and write its views into the dataset ``folder`` being made: the
+    workers encode and write in parallel, and only the record crosses back to the parent."""
     record, views = make_scene(seed, index, n_views, size, options)
-    return record, (PngViews.encode(views) if encode else views)
+    return write_scene(Path(folder), record, PngViews.encode(views))
 
 
-def _worker_init() -> None:
+def _worker_init(blas_threads: int | None) -> None:
     """Workers ignore Ctrl-C: the parent gets it, stops the pool and cleans up, so one interrupt
-    gives one message instead of a traceback per worker."""
+    gives one message instead of a traceback per worker. Each uses ``blas_threads`` BLAS threads
+    (the bits are the same: a thread computes each product's element as one thread would)."""
+    global _limits
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if blas_threads is not None:
+        _limits = threadpool_limits(blas_threads, user_api="blas")
 
 
 def _mp_context() -> mp.context.BaseContext:
@@ -121,8 +138,7 @@ def _mp_context() -> mp.context.BaseContext:
 
 def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
              options: SamplerOptions = SamplerOptions(), workers: int = 2,
-             progress: bool = True, encode: bool = False
-             ) -> Iterator[tuple[Record, np.ndarray | PngViews]]:
+             progress: bool = True) -> Iterator[tuple[Record, np.ndarray]]:
     """Yield (record, views) for scenes 0..n-1, in index order.
 
     Args:
@@ -133,19 +149,23 @@ def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
         options: sampler options (balanced, margins, families, jitter, near).
         workers: processes rendering in parallel (1: render in this process).
         progress: show a tqdm progress bar on stderr.
-        encode: yield the views as ``PngViews`` (encoded by the workers) instead of arrays.
     Raises:
         ValueError: for an argument out of bounds (checked before any work starts).
     """
     check_args(n, seed, n_views, size, options, workers)
-    job = partial(_make_indexed, seed, n_views, size, options, encode)
+    return _run(partial(_make_indexed, seed, n_views, size, options), n, workers, progress)
+
+
+def _run(job: Callable[[int], T], n: int, workers: int, progress: bool) -> Iterator[T]:
+    """``job(i)`` for i in 0..n-1, in index order, on ``workers`` processes (1: this one)."""
     bar = tqdm(total=n, desc="generate", unit="scene", disable=not progress, dynamic_ncols=True)
     pool = None
     try:
         if workers == 1 or n == 1:
-            results: Iterator[tuple[Record, np.ndarray | PngViews]] = map(job, range(n))
+            results: Iterator[T] = map(job, range(n))
         else:
-            pool = _mp_context().Pool(min(workers, n), initializer=_worker_init)
+            pool = _mp_context().Pool(min(workers, n), initializer=_worker_init,
+                                      initargs=(WORKER_BLAS_THREADS,))
             chunk = max(1, min(16, n // (workers * 8)))
             results = pool.imap(job, range(n), chunksize=chunk)
         for item in results:
@@ -168,16 +188,20 @@ def generate_dataset(out: str | os.PathLike, n: int, seed: int = 0, n_views: int
                      overwrite: bool = False) -> list[Record]:
     """Generate ``n`` scenes and write them as a §6 dataset at ``out`` (atomically).
 
-    ``info.json`` beside the manifest records the arguments, so a set can be made again.
-    Returns the records written. See :func:`generate` and
-    :func:`grasp_demo.data.dataset_io.write_dataset` (which raises DatasetError for a target that
-    must not be replaced).
+    The workers write each scene's PNGs into a hidden folder beside ``out``, which becomes
+    ``out`` once the manifest is written (``dataset_io.partial_folder``). ``info.json`` beside
+    the manifest records the arguments, so a set can be made again. Returns the records written.
+    See :func:`generate`; raises DatasetError for a target that must not be replaced (as
+    :func:`grasp_demo.data.dataset_io.write_dataset` does).
     """
     check_args(n, seed, n_views, size, options, workers)
     info = {"generator": f"grasp_demo {__version__}", "n": n, "seed": seed, "views": n_views,
             "size": size, "options": {k: (list(v) if isinstance(v, tuple) else v)
                                       for k, v in asdict(options).items()}}
-    # closing(): if writing fails, stop the workers now rather than when the generator is collected
-    with closing(generate(n, seed, n_views, size, options, workers, progress,
-                          encode=True)) as scenes:
-        return write_dataset(Path(out), scenes, overwrite=overwrite, info=info)
+    with partial_folder(out, overwrite) as tmp:
+        job = partial(_make_written, seed, n_views, size, options, str(tmp))
+        # closing(): on an error or interrupt the workers stop before the folder is removed
+        with closing(_run(job, n, workers, progress)) as written:
+            records = list(written)
+        write_manifest(tmp, records, info)
+    return records
