@@ -88,11 +88,12 @@ def _blas_threads(_: int) -> list[int]:
 
 
 def test_each_worker_uses_one_blas_thread() -> None:
-    """Two workers on two cores: OpenBLAS's own threads (one a core each) only slowed them."""
+    """Two workers on two cores: OpenBLAS's own threads (one a core each) only slowed them. Each
+    BLAS a worker has loaded (NumPy's, and SciPy's that the forkserver preloads) uses one."""
     with gen._mp_context().Pool(2, initializer=gen._worker_init,
                                 initargs=(gen.WORKER_BLAS_THREADS,)) as pool:
         counts = pool.map(_blas_threads, range(2))
-    assert gen.WORKER_BLAS_THREADS == 1 and counts and all(c == [1] for c in counts)
+    assert gen.WORKER_BLAS_THREADS == 1 and counts and all(c and set(c) == {1} for c in counts)
 
 
 def test_scenes_come_in_index_order_with_spec_fields() -> None:

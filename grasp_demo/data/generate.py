@@ -41,6 +41,7 @@ LABEL_STREAM = 1        # the label's random stream is default_rng([seed, index,
 # BLAS threads a worker process uses (None: the library's own count, one per core). The workers
 # already fill the cores; OpenBLAS's threads, which spin while they wait, only slowed them.
 WORKER_BLAS_THREADS: int | None = 1
+CHUNK = 16  # scenes a worker takes at a time
 
 
 def scene_id(index: int) -> str:
@@ -131,9 +132,15 @@ def _worker_init(blas_threads: int | None) -> None:
 
 def _mp_context() -> mp.context.BaseContext:
     """forkserver where there is one: workers start clean (no threads or locks inherited from a
-    parent that imported torch or runs a web server), and only once."""
+    parent that imported torch or runs a web server), and only once. The server imports the
+    generator and Qhull before it forks, so a pool's workers start in about 50 ms instead of
+    370 (each set of scenes, a retraining's among them, starts a pool)."""
     methods = mp.get_all_start_methods()
-    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    if "forkserver" not in methods:
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__, "scipy.spatial"])  # no effect once the server runs
+    return ctx
 
 
 def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
@@ -166,7 +173,7 @@ def _run(job: Callable[[int], T], n: int, workers: int, progress: bool) -> Itera
         else:
             pool = _mp_context().Pool(min(workers, n), initializer=_worker_init,
                                       initargs=(WORKER_BLAS_THREADS,))
-            chunk = max(1, min(16, n // (workers * 8)))
+            chunk = max(1, min(CHUNK, n // (workers * 8)))
             results = pool.imap(job, range(n), chunksize=chunk)
         for item in results:
             yield item
