@@ -133,8 +133,8 @@ def _worker_init(blas_threads: int | None) -> None:
 def _mp_context() -> mp.context.BaseContext:
     """forkserver where there is one: workers start clean (no threads or locks inherited from a
     parent that imported torch or runs a web server), and only once. The server imports the
-    generator and Qhull before it forks, so a pool's workers start in about 50 ms instead of
-    370 (each set of scenes, a retraining's among them, starts a pool)."""
+    generator and Qhull before it forks, so a pool then starts in about 0.1 s instead of 0.7
+    on 2 cores (each set of scenes, a retraining's among them, starts a pool)."""
     methods = mp.get_all_start_methods()
     if "forkserver" not in methods:
         return mp.get_context("spawn")
