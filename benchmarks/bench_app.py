@@ -2,6 +2,7 @@
 
     python benchmarks/bench_app.py [--n 20] [--clients 8] [--threads 2]
                                    [--weights weights/grasp_net.pt]
+    python benchmarks/bench_app.py --beside OTHER_TREE [--rounds 16]   # page loads only
 
 Starts the app as users do (``python app.py``, its own process, ``--threads`` torch threads) on
 a free port with a throw-away data folder; the clients run in this process, on the same machine.
@@ -16,7 +17,9 @@ controls exist, and until a click on Predict is answered (the page's script is l
 queue answers), beside the floor: a Gradio page of two buttons alone (Predict writes a line),
 served and timed the same way.
 Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
-median <= 300 ms (issue 4); page load <= 1.0 s (issue 33).
+median <= 300 ms (issue 4); page load <= 1.0 s (issue 33). ``--beside OTHER_TREE`` times only
+the page load, of this app and of another checkout's (its own ``app.py``, same weights), in
+alternating rounds, so that a drift of the machine hits both alike.
 """
 
 from __future__ import annotations
@@ -166,17 +169,18 @@ def bench_concurrent(url: str, views: list[str], clients: int, per_client: int
                                                                 max(2, per_client // 8))}
 
 
-def start_app(data_dir: Path, weights: Path, threads: int) -> tuple[str, subprocess.Popen]:
-    """``python app.py`` on a free port, as users start it but without the retraining's warm-up
-    (which would share the cores with what is timed); returns (url, process) when the page
-    answers."""
+def start_app(data_dir: Path, weights: Path, threads: int,
+              tree: Path = REPO) -> tuple[str, subprocess.Popen]:
+    """``python app.py`` of checkout ``tree`` on a free port, as users start it but without the
+    retraining's warm-up (which would share the cores with what is timed); returns (url,
+    process) when the page answers."""
     import httpx
     port = _port()
     env = dict(os.environ, OMP_NUM_THREADS=str(threads))
-    proc = subprocess.Popen([sys.executable, str(REPO / "app.py"), "--port", str(port),
+    proc = subprocess.Popen([sys.executable, str(tree / "app.py"), "--port", str(port),
                              "--data-dir", str(data_dir), "--weights", str(weights),
                              "--no-warm-up"],
-                            cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                            cwd=tree, env=env, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE)
     url = f"http://127.0.0.1:{port}/"
     deadline = time.monotonic() + 180
@@ -255,6 +259,12 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
 def bench_page(url: str, n: int = 5) -> tuple[list[float], list[float]] | None:
     """ms until the controls exist, and until a click on Predict is answered (the app's refusal
     for no views: the page is live and its queue answers), for ``n`` loads in new pages."""
+    out = bench_pages([url], n)
+    return None if out is None else out[0]
+
+
+def bench_pages(urls: list[str], n: int) -> list[tuple[list[float], list[float]]] | None:
+    """``bench_page`` of several pages in ``n`` rounds, each round loading each page once."""
     chromium = "/usr/bin/chromium"
     try:
         from playwright.sync_api import TimeoutError as PlaywrightTimeout
@@ -263,27 +273,59 @@ def bench_page(url: str, n: int = 5) -> tuple[list[float], list[float]] | None:
         return None
     if not os.path.exists(chromium):
         return None
-    times, answered = [], []
+    out = [([], []) for _ in urls]
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_FLAGS)
         for _ in range(n):
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            t0 = time.perf_counter()
-            page.goto(url)
-            page.wait_for_selector("#predict-btn")
-            page.wait_for_selector("#save-btn")  # the answer panel
-            times.append((time.perf_counter() - t0) * 1000)
-            while True:  # a click before the page's script is ready does nothing: click again
-                page.locator("#predict-btn").click()
-                try:
-                    page.wait_for_function(ANSWERED, timeout=150)
-                    break
-                except PlaywrightTimeout:
-                    continue
-            answered.append((time.perf_counter() - t0) * 1000)
-            page.close()
+            for url, (times, answered) in zip(urls, out):
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                t0 = time.perf_counter()
+                page.goto(url)
+                page.wait_for_selector("#predict-btn")
+                page.wait_for_selector("#save-btn")  # the answer panel
+                times.append((time.perf_counter() - t0) * 1000)
+                while True:  # a click before the page's script is ready does nothing: again
+                    page.locator("#predict-btn").click()
+                    try:
+                        page.wait_for_function(ANSWERED, timeout=150)
+                        break
+                    except PlaywrightTimeout:
+                        continue
+                answered.append((time.perf_counter() - t0) * 1000)
+                page.close()
         browser.close()
-    return times, answered
+    return out
+
+
+def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> None:
+    """Page loads of this app and of checkout ``other``'s, in alternating rounds."""
+    apps = [start_app(tmp / "data", weights, threads), start_app(tmp / "other", weights, threads,
+                                                                 other)]
+    try:
+        time.sleep(3)
+        pages = bench_pages([url for url, _ in apps], rounds + 1)  # the first round warms up
+    finally:
+        for _, proc in apps:
+            proc.terminate()
+            proc.wait(30)
+    if pages is None:
+        sys.exit("page load needs playwright and /usr/bin/chromium")
+    print(f"page load in chromium, {rounds} alternating rounds (after one), cpus: "
+          f"{os.cpu_count()}")
+    med = {}
+    for label, (t, a) in (("this checkout", pages[0]), (str(other), pages[1])):
+        med[label] = statistics.median(t[1:]), statistics.median(a[1:])
+        print(f"  {label}: until the controls exist {med[label][0]:.0f} ms (quartiles "
+              f"{_quartiles(t[1:])}), until a click on Predict is answered {med[label][1]:.0f} "
+              f"ms ({_quartiles(a[1:])})")
+    (t0, a0), (t1, a1) = med.values()
+    print(f"  this checkout against the other: controls {t0 / t1:.2f}x, answered {a0 / a1:.2f}x "
+          "the time")
+
+
+def _quartiles(t: list[float]) -> str:
+    q = statistics.quantiles(t, n=4)
+    return f"{q[0]:.0f}-{q[2]:.0f}"
 
 
 def main() -> None:
@@ -293,10 +335,16 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=8, help="concurrent clients (default 8)")
     ap.add_argument("--threads", type=int, default=2, help="the server's torch threads")
     ap.add_argument("--weights", default=str(REPO / "weights" / "grasp_net.pt"))
+    ap.add_argument("--beside", metavar="OTHER_TREE", type=Path,
+                    help="time only the page load, beside another checkout's app")
+    ap.add_argument("--rounds", type=int, default=16, help="page load rounds with --beside")
     args = ap.parse_args()
     views = sorted(str(p) for p in (REPO / "examples" / "top" / "s000000").glob("*.png"))
     with tempfile.TemporaryDirectory() as tmp:
         weights, what = _weights(Path(args.weights), Path(tmp))
+        if args.beside:
+            print(f"model: {what}")
+            return beside(args.beside.resolve(), weights, Path(tmp), args.threads, args.rounds)
         url, proc = start_app(Path(tmp) / "data", weights, args.threads)
         try:
             print(f"model: {what}; server: app.py with {args.threads} torch threads; "

@@ -486,8 +486,15 @@ def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path, tiny_d
     sid = A.import_session(demo.grasp_ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     shot = os.environ.get("APP_SCREENSHOT_PHONE") or str(tmp_path / "app_phone.png")
     with browser_page(390, 844) as page:
+        joins = []  # the events the page sends to the queue
+        page.on("request", lambda r: joins.append(r.url) if "/queue/join" in r.url else None)
+        page.goto(url)  # a load without a deep link: its own step, and nothing after it
+        expect(page.locator("#save-btn")).to_be_attached(timeout=30_000)
+        page.wait_for_timeout(2000)
+        assert len(joins) == 1, joins
         page.goto(f"{url}?example=edge")
         expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
+        assert len(joins) > 2, joins  # the load, then the example's answer
         expect(page.locator("#views tr")).to_have_count(6)
         expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)
         answer = page.locator("#headline").bounding_box()

@@ -65,6 +65,7 @@ def _inputs_panel(ctx: AppContext, w: SimpleNamespace) -> None:
                                                   min_width=60)
                                   for name in handlers.examples(ctx)}
             w.example = gr.Textbox(visible=False, elem_id="example-name")  # the API's set name
+            w.deep_link = gr.State(None)  # the example a ?example= link opened: predicted on
             with gr.Accordion("Decoding options", open=False, elem_id="decoding"):
                 with gr.Row():
                     w.beam = gr.Slider(1, 8, value=3, step=1, label="Beam width",

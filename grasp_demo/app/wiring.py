@@ -496,21 +496,22 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
                 gr.update(choices=admin.session_choices(ctx)),
                 *_status(ctx), *(gr.update(visible=show_admin) for _ in _admin_only(w)),
                 gr.Tabs(selected=tab) if tab else gr.skip(),
-                gr.update(visible=tab in (None, *TABS[:2])), files)
+                gr.update(visible=tab in (None, *TABS[:2])), files,
+                example if example in handlers.examples(ctx) else gr.skip())
 
-    loaded = demo.load(on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
-                                       w.retrain_line, w.comparison, w.versions, w.job,
-                                       w.timer, *_admin_only(w), w.tabs, w.workspace, w.views],
-                       api_name="page_load", **UNDOC)
+    demo.load(on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
+                              w.retrain_line, w.comparison, w.versions, w.job, w.timer,
+                              *_admin_only(w), w.tabs, w.workspace, w.views, w.deep_link],
+              api_name="page_load", **UNDOC)
 
-    def linked(request: gr.Request, files, beam, n_best):
-        """A deep link to an example (?example=edge) opens with its answer."""
-        query = dict(getattr(request, "query_params", {}) or {})
-        if query.get("example") not in handlers.examples(ctx) or not files:
+    def linked(files, beam, n_best):
+        """A deep link to an example (?example=edge) opens with its answer. Only such a load
+        sets ``deep_link``: a step after every load kept the page busy for 0.3-0.8 s more."""
+        if not files:
             return tuple(gr.skip() for _ in outs)
         return predict(files, beam, n_best)
 
-    answer_then_pictures(page.on(loaded.success, linked, [w.views, w.beam, w.n_best], outs,
+    answer_then_pictures(page.on(w.deep_link.change, linked, [w.views, w.beam, w.n_best], outs,
                                  event="linked", shown_in=w.headline,
                                  fmt=lambda m: failed("Predict", m), **PRIVATE),
                          w.prediction_id, name="pictures_linked")
