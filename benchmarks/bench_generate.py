@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import io
-import signal
 import sys
 import tempfile
 import time
@@ -23,7 +22,14 @@ from PIL import Image
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from grasp_demo.data import dataset_io  # noqa: E402
-from grasp_demo.data.generate import _mp_context, generate, generate_dataset, make_scene  # noqa: E402
+from grasp_demo.data.generate import (  # noqa: E402
+    CHUNK,
+    _mp_context,
+    _worker_init,
+    generate,
+    generate_dataset,
+    make_scene,
+)
 from grasp_demo.data.png import encode_gray  # noqa: E402
 from grasp_demo.world.sampler import SamplerOptions  # noqa: E402
 
@@ -52,17 +58,13 @@ def _pillow_job(args: tuple) -> tuple:
     return record, pillow_views(views)
 
 
-def _ignore_sigint() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def write_before(out: str, n: int, n_views: int, size: int, opts: SamplerOptions) -> None:
     """To disk as before 2026-12-24: the same pool, chunks and writer, Pillow in the workers,
     and no limit on their BLAS threads."""
-    with _mp_context().Pool(2, initializer=_ignore_sigint) as pool:
+    with _mp_context().Pool(2, initializer=_worker_init, initargs=(None,)) as pool:
         jobs = ((n_views, size, opts, i) for i in range(n))
         dataset_io.write_dataset(out, pool.imap(_pillow_job, jobs,
-                                                chunksize=max(1, min(16, n // 16))))
+                                                chunksize=max(1, min(CHUNK, n // 16))))
 
 
 def encoder_ms(n_views: int, size: int, opts: SamplerOptions, n: int = 60) -> dict[str, float]:

@@ -145,11 +145,9 @@ def _wire_demo(page: Page):
         """Once an answer is in: its headline, Accept and Save armed if it is for the views
         shown (``arm``: unless the event did both), and its pictures (a second event: the answer
         shows first; ``later``: a queue item's, see ``item_pictures``)."""
-        if arm:  # no answer (a page load without a deep link): the headline is left as is,
-            # so a refusal written there meanwhile (Predict pressed during the load) stays
-            event.success(lambda result: gr.skip() if result is None else
-                          headline(result, LOW_CONFIDENCE), w.result, w.headline, queue=False,
-                          **PRIVATE)
+        if arm:
+            event.success(lambda result: headline(result, LOW_CONFIDENCE), w.result,
+                          w.headline, queue=False, **PRIVATE)
             arm_after(event)
         if queue_item is None:
             return page.on(event.success, visualize, [w.views, w.predicted], pictures,
@@ -490,28 +488,23 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
         query = dict(getattr(request, "query_params", {}) or {})
         tab = query.get("tab") if query.get("tab") in TABS else None
         example = query.get("example")
-        files = (handlers.example_files(ctx, example) if example in handlers.examples(ctx)
-                 else gr.skip())
+        linked = example in handlers.examples(ctx)
         return (*who, info, handlers.list_corrections(ctx),
                 gr.update(choices=admin.session_choices(ctx)),
                 *_status(ctx), *(gr.update(visible=show_admin) for _ in _admin_only(w)),
                 gr.Tabs(selected=tab) if tab else gr.skip(),
-                gr.update(visible=tab in (None, *TABS[:2])), files,
-                example if example in handlers.examples(ctx) else gr.skip())
+                gr.update(visible=tab in (None, *TABS[:2])),
+                *((handlers.example_files(ctx, example), example) if linked
+                  else (gr.skip(), gr.skip())))
 
     demo.load(on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
                               w.retrain_line, w.comparison, w.versions, w.job, w.timer,
                               *_admin_only(w), w.tabs, w.workspace, w.views, w.deep_link],
               api_name="page_load", **UNDOC)
 
-    def linked(files, beam, n_best):
-        """A deep link to an example (?example=edge) opens with its answer. Only such a load
-        sets ``deep_link``: a step after every load kept the page busy for 0.3-0.8 s more."""
-        if not files:
-            return tuple(gr.skip() for _ in outs)
-        return predict(files, beam, n_best)
-
-    answer_then_pictures(page.on(w.deep_link.change, linked, [w.views, w.beam, w.n_best], outs,
+    # a deep link to an example (?example=edge) opens with its answer: only such a load sets
+    # deep_link (a step after every load kept the page busy for 0.3-0.8 s more)
+    answer_then_pictures(page.on(w.deep_link.change, predict, [w.views, w.beam, w.n_best], outs,
                                  event="linked", shown_in=w.headline,
                                  fmt=lambda m: failed("Predict", m), **PRIVATE),
                          w.prediction_id, name="pictures_linked")

@@ -106,12 +106,6 @@ def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,
     return record, views
 
 
-def _make_indexed(seed: int, n_views: int, size: int, options: SamplerOptions,
-                  index: int) -> tuple[Record, np.ndarray]:
-    """``make_scene`` with the index last, for ``Pool.imap`` over indices."""
-    return make_scene(seed, index, n_views, size, options)
-
-
 def _make_written(seed: int, n_views: int, size: int, options: SamplerOptions, folder: str,
                   index: int) -> Record:
     """Make scene ``index`` and write its views into the dataset ``folder`` being made: the
@@ -124,10 +118,9 @@ def _worker_init(blas_threads: int | None) -> None:
     """Workers ignore Ctrl-C: the parent gets it, stops the pool and cleans up, so one interrupt
     gives one message instead of a traceback per worker. Each uses ``blas_threads`` BLAS threads
     (the bits are the same: a thread computes each product's element as one thread would)."""
-    global _limits
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if blas_threads is not None:
-        _limits = threadpool_limits(blas_threads, user_api="blas")
+        threadpool_limits(blas_threads, user_api="blas")  # holds until the worker exits
 
 
 def _mp_context() -> mp.context.BaseContext:
@@ -160,7 +153,8 @@ def generate(n: int, seed: int = 0, n_views: int = 6, size: int = 128,
         ValueError: for an argument out of bounds (checked before any work starts).
     """
     check_args(n, seed, n_views, size, options, workers)
-    return _run(partial(_make_indexed, seed, n_views, size, options), n, workers, progress)
+    job = partial(make_scene, seed, n_views=n_views, size=size, options=options)  # job(index)
+    return _run(job, n, workers, progress)
 
 
 def _run(job: Callable[[int], T], n: int, workers: int, progress: bool) -> Iterator[T]:
