@@ -90,6 +90,11 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path, monkeypatch) ->
     monkeypatch.setattr(H, "list_corrections", slow_first_listing)
     with browser_page(1280, 900) as page:
         page.goto(url)
+        # what only views or an answer fill is not drawn empty: not on the page until then
+        expect(page.locator("#save-btn")).to_be_visible(timeout=15_000)  # the workspace is drawn
+        for empty in ("#input-gallery", "#steps", "#alternatives", "#explain-tabs", "#result"):
+            expect(page.locator(empty)).to_have_count(0)
+        expect(page.locator("#item-col")).to_be_visible()  # the views' place, with its line
         # a refused Predict, pressed while the page still loads: the message is written where
         # the answer goes, and stays when the load ends; no "Error" pill covers the controls
         page.locator("#predict-btn").click()

@@ -118,6 +118,9 @@ CSS = """
 /* the views gallery as tall as its rows: no empty block under two views */
 #input-gallery .grid-wrap { height: auto !important; min-height: 0 !important;
   max-height: none !important; }
+/* the views' place before there are any (the gallery joins the page with the first views) */
+#item-col:not(:has(#input-gallery))::before { content: "The views appear here."; opacity: 0.7;
+  padding: 10px 4px; }
 #intro p, .small-note p { margin: 0; }
 .small-note { font-size: 0.92em; opacity: 0.85; }
 /* an error is written inline where the action was; never a pill over the controls */

@@ -173,29 +173,37 @@ def _explanations(w: SimpleNamespace) -> None:
                                 alt_text="Each view as the model's learned colouring sees it")
 
 
+def _details(w: SimpleNamespace) -> None:
+    """The answer's steps, alternatives, baseline, explanations and raw JSON."""
+    w.steps = gr.Dataframe(headers=handlers.STEP_COLUMNS, label="Generated sequence",
+                           elem_id="steps", interactive=False, wrap=True, max_height=900,
+                           column_widths=["9%", "21%", "52%", "18%"])
+    w.alternatives = gr.Dataframe(headers=handlers.ALT_COLUMNS, label="Top alternatives",
+                                  elem_id="alternatives", interactive=False, wrap=True,
+                                  max_height=900, column_widths=["9%", "16%", "57%", "18%"])
+    w.markov = gr.Markdown(elem_id="markov", label="Baseline")
+    _explanations(w)
+    with gr.Accordion("Raw result (JSON)", open=False):
+        w.result = gr.JSON(elem_id="result", label="Result")
+
+
 def _workspace(w: SimpleNamespace) -> None:
     """What Predict and the queue share: the views, the answer, the editor, the explanations."""
     with gr.Row(equal_height=False, elem_id="workspace-row"):
         with gr.Column(scale=2, min_width=260, elem_id="item-col"):
+            # on the page once there are views (``wiring``: the preview shows it)
             w.gallery = gr.Gallery(label="Views (upload order)", elem_id="input-gallery",
                                    columns=3, height="auto", format="png", interactive=False,
-                                   object_fit="contain")
+                                   object_fit="contain", visible=False)
         with gr.Column(scale=3, min_width=320, elem_id="answer-col"):
             w.headline = gr.HTML(headline(None, LOW_CONFIDENCE), elem_id="headline")
             _editor(w)
             w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info",
                                  elem_classes=["small-note"])
-            w.steps = gr.Dataframe(headers=handlers.STEP_COLUMNS, label="Generated sequence",
-                                   elem_id="steps", interactive=False, wrap=True,
-                                   max_height=900, column_widths=["9%", "21%", "52%", "18%"])
-            w.alternatives = gr.Dataframe(headers=handlers.ALT_COLUMNS, label="Top alternatives",
-                                          elem_id="alternatives", interactive=False, wrap=True,
-                                          max_height=900,
-                                          column_widths=["9%", "16%", "57%", "18%"])
-            w.markov = gr.Markdown(elem_id="markov", label="Baseline")
-            _explanations(w)
-            with gr.Accordion("Raw result (JSON)", open=False):
-                w.result = gr.JSON(elem_id="result", label="Result")
+            # what only an answer fills joins the page with the first one: a page that does
+            # not draw them empty loads sooner (docs/app.md, "Where the page load goes")
+            with gr.Column(visible=False, elem_id="details") as w.details:
+                _details(w)
 
 
 def _table_panel(w: SimpleNamespace) -> None:

@@ -97,7 +97,7 @@ def shown(a: Answered) -> tuple:
             handlers.alternative_rows(a.prediction), handlers.baseline_line(a.prediction.markov),
             a.predicted, a.predicted, a.version,
             gr.update(choices=handlers.token_choices(a.best.tokens), value=handlers.WHOLE),
-            a.prediction_id)
+            a.prediction_id, gr.update(visible=True))
 
 
 def _wire_demo(page: Page):
@@ -115,9 +115,10 @@ def _wire_demo(page: Page):
         o = handlers.explain(ctx, files, predicted, choice)
         return o["saliency"], _effects_plot(o)
 
-    # prediction_id last: callers that read the first nine outputs keep working
+    # prediction_id tenth: callers that read the first nine outputs keep working; the details
+    # column, shown with the first answer, is a layout, which the API's outputs leave out
     outs = [w.result, w.info, w.steps, w.alternatives, w.markov, w.predicted, w.corrected,
-            w.version, w.explain_token, w.prediction_id]
+            w.version, w.explain_token, w.prediction_id, w.details]
     pictures = [w.pseudo, w.saliency, w.share]
     to_headline = lambda message: failed("Predict", message)
 
@@ -159,6 +160,9 @@ def _wire_demo(page: Page):
                              api_name=name, concurrency_limit=4, **UNDOC)
 
     # a refused upload (not an image, too many views) says so in the answer's place at once
+    # the gallery is on the page while there are views (in the browser, no round trip)
+    w.views.change(None, w.views, w.gallery, queue=False,
+                   js="(files) => ({__type__: 'update', visible: !!(files && files.length)})")
     page.on(w.views.change, handlers.preview, w.views, w.gallery, event="preview",
             shown_in=w.headline, fmt=lambda message: failed("Reading the views", message),
             api_name="preview")
