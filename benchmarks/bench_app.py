@@ -19,7 +19,8 @@ served and timed the same way.
 Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
 median <= 300 ms (issue 4); page load <= 1.0 s (issue 33). ``--beside OTHER_TREE`` times only
 the page load, of this app and of another checkout's (its own ``app.py``, same weights), in
-alternating rounds, so that a drift of the machine hits both alike.
+alternating rounds, so that a drift of the machine hits both alike, and also until a deep link
+(``?example=edge``) shows its answer's steps.
 """
 
 from __future__ import annotations
@@ -208,6 +209,8 @@ demo.launch(server_name="127.0.0.1", server_port=int(sys.argv[1]))
 """
 ANSWERED = ("() => { const h = document.querySelector('#headline');"
             " return h !== null && h.innerText.includes('no views'); }")
+LINKED_ANSWER = ("() => { const s = document.querySelector('#steps');"
+                 " return s !== null && s.innerText.includes('<eos>'); }")
 
 
 def start_floor_page() -> tuple[str, subprocess.Popen]:
@@ -263,8 +266,11 @@ def bench_page(url: str, n: int = 5) -> tuple[list[float], list[float]] | None:
     return None if out is None else out[0]
 
 
-def bench_pages(urls: list[str], n: int) -> list[tuple[list[float], list[float]]] | None:
-    """``bench_page`` of several pages in ``n`` rounds, each round loading each page once."""
+def bench_pages(urls: list[str], n: int, linked: list[list[float]] | None = None
+                ) -> list[tuple[list[float], list[float]]] | None:
+    """``bench_page`` of several pages in ``n`` rounds, each round loading each page once;
+    ``linked`` (one list per page) also gets the ms until a deep link's answer is drawn
+    (``?example=edge``: its steps table ends with <eos>)."""
     chromium = "/usr/bin/chromium"
     try:
         from playwright.sync_api import TimeoutError as PlaywrightTimeout
@@ -293,6 +299,13 @@ def bench_pages(urls: list[str], n: int) -> list[tuple[list[float], list[float]]
                         continue
                 answered.append((time.perf_counter() - t0) * 1000)
                 page.close()
+            for url, times in zip(urls, linked or []):
+                page = browser.new_page(viewport={"width": 1280, "height": 900})
+                t0 = time.perf_counter()
+                page.goto(url + "?example=edge")
+                page.wait_for_function(LINKED_ANSWER, timeout=60_000)
+                times.append((time.perf_counter() - t0) * 1000)
+                page.close()
         browser.close()
     return out
 
@@ -303,7 +316,8 @@ def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> 
                                                                  other)]
     try:
         time.sleep(3)
-        pages = bench_pages([url for url, _ in apps], rounds + 1)  # the first round warms up
+        linked: list[list[float]] = [[], []]
+        pages = bench_pages([url for url, _ in apps], rounds + 1, linked)  # round 1 warms up
     finally:
         for _, proc in apps:
             proc.terminate()
@@ -313,14 +327,16 @@ def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> 
     print(f"page load in chromium, {rounds} alternating rounds (after one), cpus: "
           f"{os.cpu_count()}")
     med = {}
-    for label, (t, a) in (("this checkout", pages[0]), (str(other), pages[1])):
-        med[label] = statistics.median(t[1:]), statistics.median(a[1:])
+    for label, (t, a), d in (("this checkout", pages[0], linked[0]),
+                             (str(other), pages[1], linked[1])):
+        med[label] = statistics.median(t[1:]), statistics.median(a[1:]), statistics.median(d[1:])
         print(f"  {label}: until the controls exist {med[label][0]:.0f} ms (quartiles "
               f"{_quartiles(t[1:])}), until a click on Predict is answered {med[label][1]:.0f} "
-              f"ms ({_quartiles(a[1:])})")
-    (t0, a0), (t1, a1) = med.values()
-    print(f"  this checkout against the other: controls {t0 / t1:.2f}x, answered {a0 / a1:.2f}x "
-          "the time")
+              f"ms ({_quartiles(a[1:])}), until ?example=edge shows its answer "
+              f"{med[label][2]:.0f} ms ({_quartiles(d[1:])})")
+    (t0, a0, d0), (t1, a1, d1) = med.values()
+    print(f"  this checkout against the other: controls {t0 / t1:.2f}x, answered {a0 / a1:.2f}x, "
+          f"deep link's answer {d0 / d1:.2f}x the time")
 
 
 def _quartiles(t: list[float]) -> str:
