@@ -191,7 +191,7 @@ def _workspace(w: SimpleNamespace) -> None:
     """What Predict and the queue share: the views, the answer, the editor, the explanations."""
     with gr.Row(equal_height=False, elem_id="workspace-row"):
         with gr.Column(scale=2, min_width=260, elem_id="item-col"):
-            # on the page once there are views (``wiring``: the preview shows it)
+            # on the page while there are views (``wiring``: a step in the browser shows it)
             w.gallery = gr.Gallery(label="Views (upload order)", elem_id="input-gallery",
                                    columns=3, height="auto", format="png", interactive=False,
                                    object_fit="contain", visible=False)
