@@ -263,14 +263,14 @@ def bench_page(url: str, n: int = 5) -> tuple[list[float], list[float]] | None:
     """ms until the controls exist, and until a click on Predict is answered (the app's refusal
     for no views: the page is live and its queue answers), for ``n`` loads in new pages."""
     out = bench_pages([url], n)
-    return None if out is None else out[0]
+    return None if out is None else out[0][:2]
 
 
-def bench_pages(urls: list[str], n: int, linked: list[list[float]] | None = None
-                ) -> list[tuple[list[float], list[float]]] | None:
-    """``bench_page`` of several pages in ``n`` rounds, each round loading each page once;
-    ``linked`` (one list per page) also gets the ms until a deep link's answer is drawn
-    (``?example=edge``: its steps table ends with <eos>)."""
+def bench_pages(urls: list[str], n: int, deep_link: bool = False
+                ) -> list[tuple[list[float], list[float], list[float]]] | None:
+    """``bench_page`` of several pages in ``n`` rounds, each round loading each page once; a
+    third list per page holds, with ``deep_link``, the ms until ``?example=edge`` shows its
+    answer (its steps table ends with <eos>), and is empty without."""
     chromium = "/usr/bin/chromium"
     try:
         from playwright.sync_api import TimeoutError as PlaywrightTimeout
@@ -279,11 +279,11 @@ def bench_pages(urls: list[str], n: int, linked: list[list[float]] | None = None
         return None
     if not os.path.exists(chromium):
         return None
-    out = [([], []) for _ in urls]
+    out = [([], [], []) for _ in urls]
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_FLAGS)
         for _ in range(n):
-            for url, (times, answered) in zip(urls, out):
+            for url, (times, answered, linked) in zip(urls, out):
                 page = browser.new_page(viewport={"width": 1280, "height": 900})
                 t0 = time.perf_counter()
                 page.goto(url)
@@ -299,13 +299,13 @@ def bench_pages(urls: list[str], n: int, linked: list[list[float]] | None = None
                         continue
                 answered.append((time.perf_counter() - t0) * 1000)
                 page.close()
-            for url, times in zip(urls, linked or []):
-                page = browser.new_page(viewport={"width": 1280, "height": 900})
-                t0 = time.perf_counter()
-                page.goto(url + "?example=edge")
-                page.wait_for_function(LINKED_ANSWER, timeout=60_000)
-                times.append((time.perf_counter() - t0) * 1000)
-                page.close()
+                if deep_link:
+                    page = browser.new_page(viewport={"width": 1280, "height": 900})
+                    t0 = time.perf_counter()
+                    page.goto(url + "?example=edge")
+                    page.wait_for_function(LINKED_ANSWER, timeout=60_000)
+                    linked.append((time.perf_counter() - t0) * 1000)
+                    page.close()
         browser.close()
     return out
 
@@ -316,8 +316,7 @@ def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> 
                                                                  other)]
     try:
         time.sleep(3)
-        linked: list[list[float]] = [[], []]
-        pages = bench_pages([url for url, _ in apps], rounds + 1, linked)  # round 1 warms up
+        pages = bench_pages([url for url, _ in apps], rounds + 1, deep_link=True)  # 1: warm-up
     finally:
         for _, proc in apps:
             proc.terminate()
@@ -327,8 +326,7 @@ def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> 
     print(f"page load in chromium, {rounds} alternating rounds (after one), cpus: "
           f"{os.cpu_count()}")
     med = {}
-    for label, (t, a), d in (("this checkout", pages[0], linked[0]),
-                             (str(other), pages[1], linked[1])):
+    for label, (t, a, d) in (("this checkout", pages[0]), (str(other), pages[1])):
         med[label] = statistics.median(t[1:]), statistics.median(a[1:]), statistics.median(d[1:])
         print(f"  {label}: until the controls exist {med[label][0]:.0f} ms (quartiles "
               f"{_quartiles(t[1:])}), until a click on Predict is answered {med[label][1]:.0f} "

@@ -159,10 +159,10 @@ def _wire_demo(page: Page):
                              [w.views, w.predicted, queue_item], pictures,
                              api_name=name, concurrency_limit=4, **UNDOC)
 
-    # a refused upload (not an image, too many views) says so in the answer's place at once
     # the gallery is on the page while there are views (in the browser, no round trip)
     w.views.change(None, w.views, w.gallery, queue=False,
                    js="(files) => ({__type__: 'update', visible: !!(files && files.length)})")
+    # a refused upload (not an image, too many views) says so in the answer's place at once
     page.on(w.views.change, handlers.preview, w.views, w.gallery, event="preview",
             shown_in=w.headline, fmt=lambda message: failed("Reading the views", message),
             api_name="preview")
