@@ -14,7 +14,8 @@ API batches concurrent requests into one forward pass); the CPU an idle server u
 Gradio page of two buttons with Gradio's own queue settings; and page load in Debian's Chromium when
 Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads): until the
 controls exist, and until a click on Predict is answered (the page's script is live and the
-queue answers), beside the floor: a Gradio page of two buttons alone (Predict writes a line),
+queue answers), each in a new browser context, and on a return visit (the same context again,
+its cache warm), beside the floor: a Gradio page of two buttons alone (Predict writes a line),
 served and timed the same way.
 Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
 median <= 300 ms (issue 4); page load <= 1.0 s (issue 33). ``--beside OTHER_TREE`` times only
@@ -33,6 +34,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 os.environ["GRADIO_ANALYTICS_ENABLED"] = "False"
@@ -259,18 +261,41 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic
                   "--disable-sync"]
 
 
-def bench_page(url: str, n: int = 5) -> tuple[list[float], list[float]] | None:
-    """ms until the controls exist, and until a click on Predict is answered (the app's refusal
-    for no views: the page is live and its queue answers), for ``n`` loads in new pages."""
+@dataclass
+class PageTimes:
+    """ms of each load of one page: until the controls exist and until a click on Predict is
+    answered (a new browser context: nothing cached), until the controls exist on a return
+    visit (the same context again: its cache holds what the first load fetched), and, where
+    asked, until a deep link (``?example=edge``) shows its answer's steps; with the server's
+    pid, the CPU ms it spent on each first load until the click was answered."""
+
+    controls: list[float] = field(default_factory=list)
+    answered: list[float] = field(default_factory=list)
+    returned: list[float] = field(default_factory=list)
+    linked: list[float] = field(default_factory=list)
+    server_cpu: list[float] = field(default_factory=list)  # ms, a first load until answered
+
+
+def bench_page(url: str, n: int = 5) -> PageTimes | None:
+    """``bench_pages`` of one page (None without Playwright or Chromium)."""
     out = bench_pages([url], n)
-    return None if out is None else out[0][:2]
+    return None if out is None else out[0]
 
 
-def bench_pages(urls: list[str], n: int, deep_link: bool = False
-                ) -> list[tuple[list[float], list[float], list[float]]] | None:
-    """``bench_page`` of several pages in ``n`` rounds, each round loading each page once; a
-    third list per page holds, with ``deep_link``, the ms until ``?example=edge`` shows its
-    answer (its steps table ends with <eos>), and is empty without."""
+def _until_controls(context, url: str) -> tuple[object, float]:
+    page = context.new_page()
+    t0 = time.perf_counter()
+    page.goto(url)
+    page.wait_for_selector("#predict-btn")
+    page.wait_for_selector("#save-btn")  # the answer panel
+    return page, t0
+
+
+def bench_pages(urls: list[str], n: int, deep_link: bool = False,
+                pids: list[int] | None = None) -> list[PageTimes] | None:
+    """``PageTimes`` of several pages in ``n`` rounds, each round loading each page once in a
+    new browser context, then again in that context; the deep link (with ``deep_link``) in
+    another new context. ``pids``: the servers' processes, one a page."""
     chromium = "/usr/bin/chromium"
     try:
         from playwright.sync_api import TimeoutError as PlaywrightTimeout
@@ -279,17 +304,16 @@ def bench_pages(urls: list[str], n: int, deep_link: bool = False
         return None
     if not os.path.exists(chromium):
         return None
-    out = [([], [], []) for _ in urls]
+    out = [PageTimes() for _ in urls]
+    viewport = {"width": 1280, "height": 900}
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_FLAGS)
         for _ in range(n):
-            for url, (times, answered, linked) in zip(urls, out):
-                page = browser.new_page(viewport={"width": 1280, "height": 900})
-                t0 = time.perf_counter()
-                page.goto(url)
-                page.wait_for_selector("#predict-btn")
-                page.wait_for_selector("#save-btn")  # the answer panel
-                times.append((time.perf_counter() - t0) * 1000)
+            for k, (url, times) in enumerate(zip(urls, out)):
+                ticks = cpu_ticks(pids[k]) if pids else 0
+                context = browser.new_context(viewport=viewport)
+                page, t0 = _until_controls(context, url)
+                times.controls.append((time.perf_counter() - t0) * 1000)
                 while True:  # a click before the page's script is ready does nothing: again
                     page.locator("#predict-btn").click()
                     try:
@@ -297,14 +321,21 @@ def bench_pages(urls: list[str], n: int, deep_link: bool = False
                         break
                     except PlaywrightTimeout:
                         continue
-                answered.append((time.perf_counter() - t0) * 1000)
+                times.answered.append((time.perf_counter() - t0) * 1000)
+                if pids:
+                    times.server_cpu.append(
+                        (cpu_ticks(pids[k]) - ticks) * 1000 / os.sysconf("SC_CLK_TCK"))
                 page.close()
+                page, t0 = _until_controls(context, url)
+                times.returned.append((time.perf_counter() - t0) * 1000)
+                page.close()
+                context.close()
                 if deep_link:
-                    page = browser.new_page(viewport={"width": 1280, "height": 900})
+                    page = browser.new_page(viewport=viewport)
                     t0 = time.perf_counter()
                     page.goto(url + "?example=edge")
                     page.wait_for_function(LINKED_ANSWER, timeout=60_000)
-                    linked.append((time.perf_counter() - t0) * 1000)
+                    times.linked.append((time.perf_counter() - t0) * 1000)
                     page.close()
         browser.close()
     return out
@@ -316,7 +347,8 @@ def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> 
                                                                  other)]
     try:
         time.sleep(3)
-        pages = bench_pages([url for url, _ in apps], rounds + 1, deep_link=True)  # 1: warm-up
+        pages = bench_pages([url for url, _ in apps], rounds + 1, deep_link=True,  # 1: warm-up
+                            pids=[proc.pid for _, proc in apps])
     finally:
         for _, proc in apps:
             proc.terminate()
@@ -325,16 +357,19 @@ def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> 
         sys.exit("page load needs playwright and /usr/bin/chromium")
     print(f"page load in chromium, {rounds} alternating rounds (after one), cpus: "
           f"{os.cpu_count()}")
-    med = {}
-    for label, (t, a, d) in (("this checkout", pages[0]), (str(other), pages[1])):
-        med[label] = statistics.median(t[1:]), statistics.median(a[1:]), statistics.median(d[1:])
-        print(f"  {label}: until the controls exist {med[label][0]:.0f} ms (quartiles "
-              f"{_quartiles(t[1:])}), until a click on Predict is answered {med[label][1]:.0f} "
-              f"ms ({_quartiles(a[1:])}), until ?example=edge shows its answer "
-              f"{med[label][2]:.0f} ms ({_quartiles(d[1:])})")
-    (t0, a0, d0), (t1, a1, d1) = med.values()
-    print(f"  this checkout against the other: controls {t0 / t1:.2f}x, answered {a0 / a1:.2f}x, "
-          f"deep link's answer {d0 / d1:.2f}x the time")
+    kinds = (("controls", "until the controls exist"),
+             ("answered", "until a click on Predict is answered"),
+             ("returned", "on a return visit until the controls exist"),
+             ("linked", "until ?example=edge shows its answer"),
+             ("server_cpu", "the server's CPU a first load until answered"))
+    med = []
+    for label, times in (("this checkout", pages[0]), (str(other), pages[1])):
+        med.append({k: statistics.median(getattr(times, k)[1:]) for k, _ in kinds})
+        print(f"  {label}: " + ", ".join(
+            f"{what} {med[-1][k]:.0f} ms ({_quartiles(getattr(times, k)[1:])})"
+            for k, what in kinds))
+    print("  this checkout against the other: " + ", ".join(
+        f"{k} {med[0][k] / med[1][k]:.2f}x" for k, _ in kinds) + " the time")
 
 
 def _quartiles(t: list[float]) -> str:
@@ -402,12 +437,13 @@ def main() -> None:
                 finally:
                     floor.terminate()
                     floor.wait(30)
-                for label, (t, a) in (("the app", pages),
-                                      ("a page of two Gradio buttons", least)):
+                for label, t in (("the app", pages), ("a page of two Gradio buttons", least)):
                     print(f"page load in chromium until the controls exist, {label}: first "
-                          f"{t[0]:.0f} ms, median of the rest {statistics.median(t[1:]):.0f} ms; "
-                          f"until a click on Predict is answered: first {a[0]:.0f} ms, median "
-                          f"of the rest {statistics.median(a[1:]):.0f} ms")
+                          f"{t.controls[0]:.0f} ms, median of the rest "
+                          f"{statistics.median(t.controls[1:]):.0f} ms; until a click on Predict "
+                          f"is answered: first {t.answered[0]:.0f} ms, median of the rest "
+                          f"{statistics.median(t.answered[1:]):.0f} ms; on a return visit "
+                          f"(the browser's cache warm) {statistics.median(t.returned):.0f} ms")
             print(f"load average after: {os.getloadavg()[0]:.2f}")
         finally:
             proc.terminate()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import base64
 import io
+import re
 import threading
 import time
 from pathlib import Path
@@ -134,6 +135,19 @@ def test_docs_and_schema_are_served_offline(client) -> None:
     r = client.post("/api/v1/token")  # this server runs without --auth: as the schema says
     assert r.status_code == 404 and "without --auth" in r.json()["detail"]
     assert "404" in schema["paths"]["/token"]["post"]["responses"]
+
+
+def test_the_pages_build_files_are_compressed_once_and_immutable(client) -> None:
+    """The app's server keeps Gradio's build files compressed (``static_cache``); the page
+    itself, which holds the user's config, is never marked cacheable."""
+    page = client.get("/")
+    assert page.status_code == 200 and "cache-control" not in page.headers
+    script = re.search(r'src="\./(assets/index-[^"]+\.js)"', page.text).group(1)
+    first, second = (client.get(script, headers={"Accept-Encoding": "br"}) for _ in range(2))
+    for r in (first, second):
+        assert r.status_code == 200 and r.headers["content-encoding"] == "br"
+        assert r.headers["cache-control"] == "public, max-age=31536000, immutable"
+    assert first.content == second.content and b"import" in first.content
 
 
 def _views_of(name: str, n: int) -> list[str]:

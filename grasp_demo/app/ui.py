@@ -340,12 +340,16 @@ def launch_kwargs(demo: gr.Blocks) -> dict:
     script, CSS, and the HTTP API at /api/v1 (``api.py``). Gradio's file route serves the
     examples and its own upload cache only, never the data folder or the weights (``files``:
     stored files are handed out as checked copies)."""
+    from starlette.middleware import Middleware
+
     from .api import mount
+    from .static_cache import StaticCache
     ctx: AppContext = demo.grasp_ctx
     kw = dict(max_file_size=MAX_FILE_BYTES, head=SHORTCUTS, css=CSS, footer_links=["api"],
               allowed_paths=[str(ctx.examples_dir)],
               blocked_paths=[str(ctx.store.data_dir), str(ctx.registry.shipped)],
-              enable_monitoring=False, app_kwargs={"routes": [mount(ctx)]})
+              enable_monitoring=False,
+              app_kwargs={"routes": [mount(ctx)], "middleware": [Middleware(StaticCache)]})
     if ctx.auth_on:
         kw["auth"] = ctx.check_login
         kw["auth_message"] = "Log in with the account your admin gave you."
