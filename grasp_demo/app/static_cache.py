@@ -61,8 +61,8 @@ class StaticCache:
         out["cache-control"] = IMMUTABLE
         out["vary"] = "Accept-Encoding"
         hit = (out.raw, packed)
-        if self.size + len(packed) <= self.max_bytes:
-            self.kept[path] = hit
+        if path not in self.kept and self.size + len(packed) <= self.max_bytes:
+            self.kept[path] = hit  # (two first requests at once compress it twice, keep one)
             self.size += len(packed)
         return hit
 
