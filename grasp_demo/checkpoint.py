@@ -1,7 +1,9 @@
 """The one place checkpoints are written and read (the CLIs, the app and retraining share it).
 
 A checkpoint is a dict of plain data: the model's state dict (saved from the unwrapped module),
-its config, vocabulary, preprocessing, metrics, the data recipe, the git commit, and optionally the
+its config, vocabulary, preprocessing, metrics, the data recipe, the git commit, the CPU's
+instruction set it was computed with (``cpu``: another set rounds differently, so a run there
+ends with other weights; README, "Train and evaluate"), and optionally the
 optimizer/schedule state for resuming, the Markov baseline and the OOD statistics
 (``grasp_demo.ood``, under "ood"). It is written atomically (temp file
 in the same folder, then ``os.replace``) and read with ``torch.load(weights_only=True)``.
@@ -22,6 +24,8 @@ FORMAT = "grasp_demo.checkpoint/1"
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_WEIGHTS = REPO_ROOT / "weights" / "grasp_net.pt"
 DEFAULT_MARKOV = REPO_ROOT / "weights" / "markov.json"
+# Caps on the instruction sets PyTorch's kernels use (oneDNN, MKL, ATen), read at start-up
+ISA_CAPS = ("ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY")
 
 
 class CheckpointError(Exception):
@@ -87,8 +91,14 @@ def save_checkpoint(path: str | os.PathLike, model: torch.nn.Module, *,
             "config": cfg.to_dict(), "vocab": list(cfg.vocab),
             "preprocessing": cfg.preprocessing(), "metrics": dict(metrics or {}),
             "data_recipe": dict(data_recipe or {}), "git_commit": git_commit(),
-            "torch_version": str(torch.__version__), **(extra or {})}
+            "torch_version": str(torch.__version__), "cpu": cpu_isa(), **(extra or {})}
     return _write_atomic(path, ckpt)
+
+
+def cpu_isa() -> dict:
+    """The instruction set ATen's CPU kernels use here, and the caps set in the environment."""
+    return {"capability": torch.backends.cpu.get_cpu_capability(),
+            **{k: os.environ[k] for k in ISA_CAPS if k in os.environ}}
 
 
 def save_ood(path: str | os.PathLike, stats: Any, out: str | os.PathLike | None = None) -> Path:

@@ -6,7 +6,12 @@ import pytest
 import torch
 from model_support import tiny_net
 
-from grasp_demo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from grasp_demo.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 
 
 @pytest.mark.parametrize("kw", [dict(pool="mean", seed_mode="state"),
@@ -23,6 +28,16 @@ def test_round_trip(tmp_path, kw):
     with torch.no_grad():
         assert torch.equal(net.encode(x, m), ck.model.encode(x, m))
     assert [p.name for p in path.parent.iterdir()] == ["w.pt"]
+
+
+def test_the_cpus_instruction_set_is_recorded(tmp_path, monkeypatch):
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    for cap in ("MKL_ENABLE_INSTRUCTIONS", "ATEN_CPU_CAPABILITY"):
+        monkeypatch.delenv(cap, raising=False)
+    cpu = read_checkpoint(save_checkpoint(tmp_path / "w.pt", tiny_net(1)))["cpu"]
+    assert cpu == {"capability": torch.backends.cpu.get_cpu_capability(),
+                   "ONEDNN_MAX_CPU_ISA": "AVX2"}
+    assert cpu["capability"] in ("DEFAULT", "AVX2", "AVX512", "ZVECTOR", "VSX", "SVE256")
 
 
 def test_failed_write_keeps_the_old_file(tmp_path, monkeypatch):
