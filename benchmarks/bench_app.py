@@ -259,6 +259,7 @@ def _line(label: str, t: list[float], target: float | None = None) -> str:
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                   "--disable-background-networking", "--disable-component-update",
                   "--disable-sync"]
+VIEWPORT = {"width": 1280, "height": 900}
 
 
 @dataclass
@@ -282,7 +283,9 @@ def bench_page(url: str, n: int = 5) -> PageTimes | None:
     return None if out is None else out[0]
 
 
-def _until_controls(context, url: str) -> tuple[object, float]:
+def until_controls(context, url: str) -> tuple[object, float]:
+    """A new page of browser ``context`` loaded from ``url`` until its controls exist; returns
+    the page and when its load began (``time.perf_counter``)."""
     page = context.new_page()
     t0 = time.perf_counter()
     page.goto(url)
@@ -305,14 +308,13 @@ def bench_pages(urls: list[str], n: int, deep_link: bool = False,
     if not os.path.exists(chromium):
         return None
     out = [PageTimes() for _ in urls]
-    viewport = {"width": 1280, "height": 900}
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_FLAGS)
         for _ in range(n):
             for k, (url, times) in enumerate(zip(urls, out)):
                 ticks = cpu_ticks(pids[k]) if pids else 0
-                context = browser.new_context(viewport=viewport)
-                page, t0 = _until_controls(context, url)
+                context = browser.new_context(viewport=VIEWPORT)
+                page, t0 = until_controls(context, url)
                 times.controls.append((time.perf_counter() - t0) * 1000)
                 while True:  # a click before the page's script is ready does nothing: again
                     page.locator("#predict-btn").click()
@@ -326,12 +328,12 @@ def bench_pages(urls: list[str], n: int, deep_link: bool = False,
                     times.server_cpu.append(
                         (cpu_ticks(pids[k]) - ticks) * 1000 / os.sysconf("SC_CLK_TCK"))
                 page.close()
-                page, t0 = _until_controls(context, url)
+                page, t0 = until_controls(context, url)
                 times.returned.append((time.perf_counter() - t0) * 1000)
                 page.close()
                 context.close()
                 if deep_link:
-                    page = browser.new_page(viewport=viewport)
+                    page = browser.new_page(viewport=VIEWPORT)
                     t0 = time.perf_counter()
                     page.goto(url + "?example=edge")
                     page.wait_for_function(LINKED_ANSWER, timeout=60_000)

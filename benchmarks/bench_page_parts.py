@@ -27,7 +27,7 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from bench_app import CHROMIUM_FLAGS, _port, cpu_ticks  # noqa: E402
+from bench_app import CHROMIUM_FLAGS, VIEWPORT, _port, cpu_ticks, until_controls  # noqa: E402
 
 PARTS = ("floor", "header", "inputs", "editor", "tables", "explanations", "gallery", "home",
          "full")
@@ -121,15 +121,13 @@ def main() -> None:
             for r in range(args.rounds + 1):
                 for part in parts:
                     url, proc = servers[part]
-                    page = browser.new_page(viewport={"width": 1280, "height": 900})
-                    before, t0 = cpu_ticks(proc.pid), time.perf_counter()
-                    page.goto(url)
-                    page.wait_for_selector("#predict-btn")
-                    page.wait_for_selector("#save-btn")
+                    before = cpu_ticks(proc.pid)
+                    context = browser.new_context(viewport=VIEWPORT)
+                    page, t0 = until_controls(context, url)
                     if r:  # the first round warms the servers up
                         times[part].append((time.perf_counter() - t0) * 1000)
                         ticks[part] += cpu_ticks(proc.pid) - before
-                    page.close()
+                    context.close()
             browser.close()
     finally:
         for _, proc in servers.values():
