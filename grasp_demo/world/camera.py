@@ -31,22 +31,13 @@ class Camera:
         return (self.size / 2) / np.tan(np.deg2rad(self.vfov_deg) / 2)
 
     def rays(self) -> np.ndarray:
-        """Unit directions (S*S, 3) float32 through pixel centres, row-major from the top-left."""
+        """Unit directions (S*S, 3) float64 through pixel centres, row-major from the top-left."""
         a, u, v = _pixel_grid(self.size, self.vfov_deg)
-        basis = np.stack([self.forward, self.right, -self.up]).astype(np.float32)  # (3, 3)
-        return np.stack([a, u, v], axis=1) @ basis
-
-    def rays_soa(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The same directions as three contiguous float32 arrays (x, y, z components)."""
-        a, u, v = _pixel_grid(self.size, self.vfov_deg)
-        f, r, dn = self.forward, self.right, -self.up
-        out, term = [], np.empty_like(a)
-        for k in range(3):  # f a + r u + dn v, summed left to right, in place
-            comp = float(f[k]) * a
-            comp += np.multiply(u, float(r[k]), out=term)
-            comp += np.multiply(v, float(dn[k]), out=term)
-            out.append(comp)
-        return tuple(out)
+        out = np.empty((len(a), 3))
+        for k, (f, r, dn) in enumerate(zip(self.forward, self.right, -self.up)):
+            # f a + r u + dn v, elementwise and left to right (a BLAS product's bits vary by CPU)
+            out[:, k] = float(f) * a + float(r) * u + float(dn) * v
+        return out
 
     def project(self, pts: np.ndarray) -> np.ndarray:
         """Pixel coordinates (N, 2) as (column, row) of world points (N, 3), continuous, with
@@ -64,7 +55,7 @@ def _pixel_grid(size: int, vfov_deg: float) -> tuple[np.ndarray, np.ndarray, np.
     coords = (np.arange(size) + 0.5 - size / 2) / ((size / 2) / np.tan(np.deg2rad(vfov_deg) / 2))
     u, v = np.meshgrid(coords, coords)  # u: columns, v: rows (downwards)
     inv = 1 / np.sqrt(1 + u * u + v * v)
-    return tuple(x.reshape(-1).astype(np.float32) for x in (inv, u * inv, v * inv))
+    return tuple(x.reshape(-1) for x in (inv, u * inv, v * inv))
 
 
 def nominal_azimuths(n_views: int) -> list[float]:

@@ -1,0 +1,312 @@
+"""The compiled ray caster (Numba): each pixel's ray, its nearest surface, the cosine there to
+the light and the shadow ray, one ray at a time in float64.
+
+Only IEEE arithmetic and square roots are used, compiled without fast-math (no reassociation,
+no fused multiply-adds), so a ray's result is the same bits on every x86-64 CPU, whatever the
+vector width; the texture's sines stay in numpy (``render``).
+
+A scene's object is packed once (``pack``) into flat arrays: per primitive its kind, bounding
+sphere and parameters, and the polytopes' faces.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+
+from .geometry import EPS, Ellipsoid, Frustum, Polytope, Primitive
+
+FLOOR_Z = -0.75
+WALL_HEIGHT, WALL_THICKNESS = 0.15, 0.02
+SHADOW_BIAS = 1e-4
+ENV_EPS = 1e-7      # the nearest distance a plane is met at
+SPHERE_SLACK = 1.0001  # bounding spheres are widened by this factor on r^2 (rounding)
+
+POLYTOPE, ELLIPSOID, FRUSTUM = 0, 1, 2
+# Surfaces a ray can meet: the environment's faces, then the object.
+TABLE_TOP, TABLE_FRONT, FLOOR, WALL_FRONT, WALL_BACK, WALL_TOP, OBJECT_FACE = range(7)
+FACE_NORMALS = np.array([(0, 0, 1), (0, -1, 0), (0, 0, 1), (0, -1, 0), (0, 1, 0), (0, 0, 1),
+                         (0, 0, 0)], dtype=np.float64)
+JIT = dict(cache=True, nogil=True, error_model="numpy", fastmath=False)
+
+
+@dataclass(frozen=True)
+class PackedObject:
+    """An object's primitives as flat arrays for the compiled caster."""
+
+    kinds: np.ndarray    # (P,) int64: POLYTOPE, ELLIPSOID or FRUSTUM
+    spheres: np.ndarray  # (P, 4): bounding sphere centre and radius
+    params: np.ndarray   # (P, 15): centre, rotation (row-major), then radii or (r0, r1, hz)
+    faces: np.ndarray    # (F, 4): the polytopes' outward unit normals and offsets
+    spans: np.ndarray    # (P, 2) int64: each polytope's rows of ``faces``
+    bound: np.ndarray    # (4,): a sphere around all primitives
+
+
+def pack(prims: list[Primitive], bound_centre: np.ndarray, bound_radius: float) -> PackedObject:
+    kinds, spheres, params, faces, spans = [], [], [], [], []
+    for prim in prims:
+        row = np.zeros(15)
+        if isinstance(prim, Polytope):
+            kind = POLYTOPE
+            spans.append((len(faces), len(faces) + len(prim.offsets)))
+            faces.extend(np.c_[prim.normals, prim.offsets])
+        elif isinstance(prim, Ellipsoid):
+            kind = ELLIPSOID
+            row[:3], row[3:12], row[12:15] = prim.c, np.ravel(prim.rot), prim.radii
+            spans.append((0, 0))
+        elif isinstance(prim, Frustum):
+            kind = FRUSTUM
+            row[:3], row[3:12], row[12:15] = prim.c, np.ravel(prim.rot), (prim.r0, prim.r1,
+                                                                          prim.hz)
+            spans.append((0, 0))
+        else:
+            raise TypeError(f"no compiled ray test for {type(prim).__name__}")
+        kinds.append(kind)
+        spheres.append((*prim.center, prim.radius))
+        params.append(row)
+    return PackedObject(np.array(kinds, dtype=np.int64), np.array(spheres, dtype=np.float64),
+                        np.array(params, dtype=np.float64).reshape(-1, 15),
+                        np.array(faces, dtype=np.float64).reshape(-1, 4),
+                        np.array(spans, dtype=np.int64).reshape(-1, 2),
+                        np.array([*bound_centre, bound_radius], dtype=np.float64))
+
+
+@nb.njit(**JIT)
+def _env_hit(ox, oy, oz, dx, dy, dz, y_edge, thickness, y_wall, want_floor):
+    """Nearest environment face along o + t d: (t, face), (inf, -1) for none. The table top and
+    the wall are unbounded in x (the table backwards in y too); the floor lies under all."""
+    best, face = np.inf, -1
+    t = -oz / dz
+    if t > ENV_EPS and oy + t * dy >= y_edge:
+        best, face = t, TABLE_TOP
+    elif dy > 0:
+        t = (y_edge - oy) / dy
+        z = oz + t * dz
+        if t > ENV_EPS and -thickness <= z <= 0:
+            best, face = t, TABLE_FRONT
+    if want_floor and face < 0:
+        t = (FLOOR_Z - oz) / dz
+        if t > ENV_EPS:
+            best, face = t, FLOOR
+    if not np.isnan(y_wall):
+        y_back = y_wall + WALL_THICKNESS
+        if dy != 0:
+            side, plane = (WALL_FRONT, y_wall) if dy > 0 else (WALL_BACK, y_back)
+            t = (plane - oy) / dy
+            z = oz + t * dz
+            if t > ENV_EPS and 0 <= z <= WALL_HEIGHT and t < best:
+                best, face = t, side
+        t = (WALL_HEIGHT - oz) / dz
+        y = oy + t * dy
+        if t > ENV_EPS and y_wall <= y <= y_back and t < best:
+            best, face = t, WALL_TOP
+    return best, face
+
+
+@nb.njit(**JIT)
+def _near(ox, oy, oz, dx, dy, dz, sphere):
+    """Whether the ray passes within the sphere (cx, cy, cz, r) and not wholly behind it."""
+    rx, ry, rz, r = sphere[0] - ox, sphere[1] - oy, sphere[2] - oz, sphere[3]
+    along = rx * dx + ry * dy + rz * dz
+    return along > -r and rx * rx + ry * ry + rz * rz - along * along <= r * r * SPHERE_SLACK
+
+
+@nb.njit(**JIT)
+def _polytope(ox, oy, oz, dx, dy, dz, faces, lo, hi):
+    """Slab test: (t, the entering face's row), (inf, -1) for a miss."""
+    t_in, t_out, k_in = -np.inf, np.inf, -1
+    for k in range(lo, hi):
+        nx, ny, nz, off = faces[k, 0], faces[k, 1], faces[k, 2], faces[k, 3]
+        den = dx * nx + dy * ny + dz * nz
+        num = off - (ox * nx + oy * ny + oz * nz)
+        if den < 0:
+            t = num / den
+            if t > t_in:
+                t_in, k_in = t, k
+        elif den > 0:
+            t = num / den
+            if t < t_out:
+                t_out = t
+        elif num < 0:       # parallel to a face and outside it
+            return np.inf, -1
+        if t_in > t_out:
+            return np.inf, -1
+    if k_in >= 0 and t_in > EPS:
+        return t_in, k_in
+    return np.inf, -1
+
+
+@nb.njit(**JIT)
+def _local(ox, oy, oz, dx, dy, dz, p):
+    """Origin (relative to the centre) and direction in the primitive's frame: v @ rot."""
+    rx, ry, rz = ox - p[0], oy - p[1], oz - p[2]
+    lo = (rx * p[3] + ry * p[6] + rz * p[9], rx * p[4] + ry * p[7] + rz * p[10],
+          rx * p[5] + ry * p[8] + rz * p[11])
+    ld = (dx * p[3] + dy * p[6] + dz * p[9], dx * p[4] + dy * p[7] + dz * p[10],
+          dx * p[5] + dy * p[8] + dz * p[11])
+    return lo, ld
+
+
+@nb.njit(**JIT)
+def _to_world(nx, ny, nz, p):
+    """A local normal turned into the world frame (rot @ n) and made unit."""
+    wx = p[3] * nx + p[4] * ny + p[5] * nz
+    wy = p[6] * nx + p[7] * ny + p[8] * nz
+    wz = p[9] * nx + p[10] * ny + p[11] * nz
+    norm = np.sqrt(wx * wx + wy * wy + wz * wz) + 1e-12
+    return wx / norm, wy / norm, wz / norm
+
+
+@nb.njit(**JIT)
+def _ellipsoid(ox, oy, oz, dx, dy, dz, p, normals):
+    (ax, ay, az), (bx, by, bz) = _local(ox, oy, oz, dx, dy, dz, p)
+    ax, ay, az = ax / p[12], ay / p[13], az / p[14]
+    bx, by, bz = bx / p[12], by / p[13], bz / p[14]
+    a = bx * bx + by * by + bz * bz
+    b = 2 * (ax * bx + ay * by + az * bz)
+    c = ax * ax + ay * ay + az * az - 1
+    disc = b * b - 4 * a * c
+    if disc < 0:
+        return np.inf, 0.0, 0.0, 0.0
+    sq = np.sqrt(disc)
+    t = (-b - sq) / (2 * a)
+    if not t > EPS:
+        t = (-b + sq) / (2 * a)
+        if not t > EPS:
+            return np.inf, 0.0, 0.0, 0.0
+    if not normals:
+        return t, 0.0, 0.0, 0.0
+    nx, ny, nz = _to_world((ax + t * bx) / p[12], (ay + t * by) / p[13], (az + t * bz) / p[14],
+                           p)
+    return t, nx, ny, nz
+
+
+@nb.njit(**JIT)
+def _frustum(ox, oy, oz, dx, dy, dz, p, normals):
+    """A closed truncated cone along local z, radius r0 at -hz and r1 at +hz."""
+    (ax, ay, az), (bx, by, bz) = _local(ox, oy, oz, dx, dy, dz, p)
+    r0, r1, hz = p[12], p[13], p[14]
+    rm, k = (r0 + r1) / 2, (r1 - r0) / (2 * hz)
+    q = rm + k * az
+    a = bx * bx + by * by - (k * bz) * (k * bz)
+    if abs(a) < 1e-12:
+        a = 1e-12
+    b = 2 * (ax * bx + ay * by - q * k * bz)
+    c = ax * ax + ay * ay - q * q
+    disc = b * b - 4 * a * c
+    best, side = np.inf, False
+    if disc >= 0:
+        sq = np.sqrt(disc)
+        for root in ((-b - sq) / (2 * a), (-b + sq) / (2 * a)):
+            z = az + root * bz
+            if root > EPS and abs(z) <= hz and rm + k * z >= 0 and root < best:
+                best, side = root, True
+    for zc, rc in ((-hz, r0), (hz, r1)):
+        tc = (zc - az) / bz
+        px, py = ax + tc * bx, ay + tc * by
+        if tc > EPS and px * px + py * py <= rc * rc and tc < best:
+            best, side = tc, False
+    if not normals or best == np.inf:
+        return best, 0.0, 0.0, 0.0
+    px, py, pz = ax + best * bx, ay + best * by, az + best * bz
+    if side:
+        rho = np.sqrt(px * px + py * py) + 1e-12
+        nx, ny, nz = _to_world(px / rho, py / rho, -k, p)
+    else:
+        nx, ny, nz = _to_world(0.0, 0.0, np.sign(pz), p)
+    return best, nx, ny, nz
+
+
+@nb.njit(**JIT)
+def _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces, spans, any_hit):
+    """Nearest hit of the object (t, normal); ``any_hit`` returns at the first hit found."""
+    best, bx, by, bz = np.inf, 0.0, 0.0, 0.0
+    normals = not any_hit
+    for i in range(len(kinds)):
+        if not _near(ox, oy, oz, dx, dy, dz, spheres[i]):
+            continue
+        kind = kinds[i]
+        if kind == POLYTOPE:
+            t, row = _polytope(ox, oy, oz, dx, dy, dz, faces, spans[i, 0], spans[i, 1])
+            if t < best:
+                best, bx, by, bz = t, faces[row, 0], faces[row, 1], faces[row, 2]
+        else:
+            if kind == ELLIPSOID:
+                t, nx, ny, nz = _ellipsoid(ox, oy, oz, dx, dy, dz, params[i], normals)
+            else:
+                t, nx, ny, nz = _frustum(ox, oy, oz, dx, dy, dz, params[i], normals)
+            if t < best:
+                best, bx, by, bz = t, nx, ny, nz
+        if any_hit and best < np.inf:
+            break
+    return best, bx, by, bz
+
+
+@nb.njit(**JIT)
+def cast(origin, dirs, env, light, shadows, kinds, spheres, params, faces, spans, bound,
+         face_out, ndotl_out, point_out):
+    """Cast rays from ``origin`` (3,) along ``dirs`` (N, 3); write each one's surface
+    (``face_out``, -1 for none), max(0, n . light), 0 in shadow (``ndotl_out``), and the point
+    met (``point_out`` (3, N); the origin for none). ``env`` is (y_edge, thickness, y_wall, nan
+    for no wall)."""
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    lx, ly, lz = light[0], light[1], light[2]
+    y_edge, thickness, y_wall = env[0], env[1], env[2]
+    for j in range(dirs.shape[0]):
+        dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+        t, face = _env_hit(ox, oy, oz, dx, dy, dz, y_edge, thickness, y_wall, True)
+        ndotl = 0.0
+        if _near(ox, oy, oz, dx, dy, dz, bound):
+            t_obj, nx, ny, nz = _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params,
+                                            faces, spans, False)
+            if t_obj < t:
+                t, face = t_obj, OBJECT_FACE
+                ndotl = max(0.0, nx * lx + ny * ly + nz * lz)
+        if face < 0:
+            face_out[j], ndotl_out[j] = -1, 0.0
+            point_out[0, j], point_out[1, j], point_out[2, j] = ox, oy, oz
+            continue
+        if face != OBJECT_FACE:
+            n = FACE_NORMALS[face]
+            ndotl = max(0.0, n[0] * lx + n[1] * ly + n[2] * lz)
+        px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
+        if shadows and ndotl > 0:
+            # step off the surface towards the light, so that it does not shadow itself
+            sx, sy, sz = px + SHADOW_BIAS * lx, py + SHADOW_BIAS * ly, pz + SHADOW_BIAS * lz
+            t_env, _ = _env_hit(sx, sy, sz, lx, ly, lz, y_edge, thickness, y_wall, False)
+            if t_env < np.inf:
+                ndotl = 0.0
+            elif _near(sx, sy, sz, lx, ly, lz, bound):
+                t_obj, _, _, _ = _object_hit(sx, sy, sz, lx, ly, lz, kinds, spheres, params,
+                                             faces, spans, True)
+                if t_obj < np.inf:
+                    ndotl = 0.0
+        face_out[j], ndotl_out[j] = face, ndotl
+        point_out[0, j], point_out[1, j], point_out[2, j] = px, py, pz
+
+
+@nb.njit(**JIT)
+def nearest_object(origins, dirs, kinds, spheres, params, faces, spans, bound, t_out,
+                   normal_out):
+    """The object's nearest hit of rays (origins and directions (N, 3)): t (inf: none) and the
+    unit outward normal there."""
+    for j in range(dirs.shape[0]):
+        ox, oy, oz = origins[j, 0], origins[j, 1], origins[j, 2]
+        dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+        t, nx, ny, nz = np.inf, 0.0, 0.0, 0.0
+        if _near(ox, oy, oz, dx, dy, dz, bound):
+            t, nx, ny, nz = _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces,
+                                        spans, False)
+        t_out[j] = t
+        normal_out[j, 0], normal_out[j, 1], normal_out[j, 2] = nx, ny, nz
+
+
+@nb.njit(**JIT)
+def nearest_env(origin, dirs, env, want_floor, t_out, face_out):
+    """The environment's nearest face along rays from ``origin`` (3,): t and face (-1: none)."""
+    for j in range(dirs.shape[0]):
+        t_out[j], face_out[j] = _env_hit(origin[0], origin[1], origin[2], dirs[j, 0],
+                                         dirs[j, 1], dirs[j, 2], env[0], env[1], env[2],
+                                         want_floor)
