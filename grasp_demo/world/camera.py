@@ -30,12 +30,18 @@ class Camera:
     def focal_px(self) -> float:
         return (self.size / 2) / np.tan(np.deg2rad(self.vfov_deg) / 2)
 
+    @property
+    def basis(self) -> np.ndarray:
+        """(3, 3): rows forward, right and down (-up), the axes of ``pixel_grid``."""
+        return np.stack([self.forward, self.right, -self.up])
+
     def rays(self) -> np.ndarray:
         """Unit directions (S*S, 3) float64 through pixel centres, row-major from the top-left."""
-        a, u, v = _pixel_grid(self.size, self.vfov_deg)
+        a, u, v = pixel_grid(self.size, self.vfov_deg)
         out = np.empty((len(a), 3))
-        for k, (f, r, dn) in enumerate(zip(self.forward, self.right, -self.up)):
-            # f a + r u + dn v, elementwise and left to right (a BLAS product's bits vary by CPU)
+        for k, (f, r, dn) in enumerate(self.basis.T):
+            # f a + r u + dn v, elementwise and left to right (a BLAS product's bits vary by
+            # CPU), as the compiled caster computes them
             out[:, k] = float(f) * a + float(r) * u + float(dn) * v
         return out
 
@@ -50,12 +56,13 @@ class Camera:
 
 
 @lru_cache(maxsize=16)
-def _pixel_grid(size: int, vfov_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per pixel, the unit ray's components along (forward, right, -up) in camera axes."""
+def pixel_grid(size: int, vfov_deg: float) -> np.ndarray:
+    """(3, S*S): per pixel, row-major, the unit ray's components along forward, right and
+    down (-up) in camera axes. Cached: not to be modified."""
     coords = (np.arange(size) + 0.5 - size / 2) / ((size / 2) / np.tan(np.deg2rad(vfov_deg) / 2))
     u, v = np.meshgrid(coords, coords)  # u: columns, v: rows (downwards)
     inv = 1 / np.sqrt(1 + u * u + v * v)
-    return tuple(x.reshape(-1) for x in (inv, u * inv, v * inv))
+    return np.stack([x.reshape(-1) for x in (inv, u * inv, v * inv)])
 
 
 def nominal_azimuths(n_views: int) -> list[float]:

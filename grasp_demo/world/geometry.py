@@ -1,8 +1,10 @@
 """Ray-casting primitives (convex polytopes, ellipsoids, frusta) and footprint geometry.
 
 All primitives work in the world frame on batches of rays: ``hit(o, d)`` takes origins and unit
-directions of shape (N, 3) and returns the nearest positive distance ``t`` (N,) (``inf`` where the
-ray misses) and the unit outward normal (N, 3) there.
+directions of shape (N, 3) (or one of them (3,), shared) and returns the nearest positive
+distance ``t`` (N,) (``inf`` where the ray misses) and the unit outward normal (N, 3) there. The
+renderer casts its rays with the compiled caster (``raycast``); these numpy versions are the
+reference it is tested against.
 """
 
 from __future__ import annotations
@@ -98,11 +100,9 @@ class Polytope(Primitive):
         return self.verts
 
     def hit(self, o, d, normals=True):
-        o, d = _one_shared(o, d)
-        denom = _once(d, lambda v: v @ self.normals.T)                       # (N, K)
-        num = self.offsets[None, :] - _once(o, lambda v: v @ self.normals.T)  # > 0: inside
-        if len(denom) == 1 < len(o):
-            return self._hit_one_direction(num, denom[0], normals)
+        o, d = np.broadcast_arrays(o, d)
+        denom = d @ self.normals.T                         # (N, K)
+        num = self.offsets[None, :] - o @ self.normals.T  # > 0: inside
         with np.errstate(divide="ignore", invalid="ignore"):
             t = num / denom
         entering = denom < 0
@@ -110,60 +110,11 @@ class Polytope(Primitive):
         t_out = np.where(denom > 0, t, np.inf)
         # A ray parallel to a face and outside it misses.
         outside_parallel = ((denom == 0) & (num < 0)).any(axis=1)
-        if normals:
-            k_in = t_in.argmax(axis=1)
-            t_enter = t_in[np.arange(len(t_in)), k_in]
-        else:
-            t_enter = t_in.max(axis=1)  # the same value as at the argmax
+        k_in = t_in.argmax(axis=1)
+        t_enter = t_in[np.arange(len(t_in)), k_in]
         t_exit = t_out.min(axis=1)
         ok = (t_enter <= t_exit) & (t_enter > EPS) & ~outside_parallel
         return np.where(ok, t_enter, np.inf), self.normals[k_in] if normals else None
-
-    def _hit_one_direction(self, num, denom, normals):
-        """``hit`` for rays that share one direction: each face is entered, left or parallel
-        for all of them, so each test runs on its own faces' columns only (the same values)."""
-        n = len(num)
-        k_in, k_out = np.nonzero(denom < 0)[0], np.nonzero(denom > 0)[0]
-        outside_parallel = (num[:, denom == 0] < 0).any(axis=1)
-        t_enter, t_exit = np.full(n, -np.inf), np.full(n, np.inf)
-        face = np.zeros(n, dtype=np.intp)  # argmax of an all -inf row
-        if len(k_in):
-            t_in = num[:, k_in] / denom[k_in]
-            if normals:
-                j = t_in.argmax(axis=1)
-                t_enter, face = t_in[np.arange(n), j], k_in[j]
-            else:
-                t_enter = t_in.max(axis=1)
-        if len(k_out):
-            t_exit = (num[:, k_out] / denom[k_out]).min(axis=1)
-        ok = (t_enter <= t_exit) & (t_enter > EPS) & ~outside_parallel
-        return np.where(ok, t_enter, np.inf), self.normals[face] if normals else None
-
-
-def _one_shared(o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rays' (N, 3) origins and directions, with at most one of them marked as shared (a
-    stride-0 broadcast of one vector, which ``_once`` computes with once): if both are, the
-    directions are copied (a product of rays that are all the same is then one of N rows)."""
-    if _shared(o) and _shared(d):
-        d = np.ascontiguousarray(d)
-    return o, d
-
-
-def _shared(x: np.ndarray) -> bool:
-    """Whether (N, 3) ``x`` is one vector broadcast to N >= 2 rows (stride 0)."""
-    return x.ndim == 2 and len(x) > 1 and x.strides[0] == 0
-
-
-def _once(x: np.ndarray, f):
-    """``f(x)`` for rays' (N, 3) origins or directions ``x`` (f made of matrix products with
-    (3, K) matrices and elementwise operations). Where ``x`` is one vector broadcast to all rows
-    (``_shared``), f runs on a copy of its first two rows and the first row of the result comes
-    back, (1, ...), broadcasting like the full result, to the bit: a BLAS product of two or more
-    rows computes each row on its own, the same for every such row (one row alone goes another
-    way, which is why two are kept). Else f runs on ``x`` (made contiguous, as a copy would)."""
-    if _shared(x):
-        return f(np.ascontiguousarray(x[:2]))[:1]
-    return f(np.ascontiguousarray(x))
 
 
 @dataclass
@@ -189,9 +140,9 @@ class Ellipsoid(Primitive):
         return local @ self.rot.T + self.c
 
     def hit(self, o, d, normals=True):
-        o, d = _one_shared(o, d)
-        ol = _once(o, lambda v: ((v - self.c) @ self.rot) / self.radii)
-        dl = _once(d, lambda v: (v @ self.rot) / self.radii)
+        o, d = np.broadcast_arrays(o, d)
+        ol = ((o - self.c) @ self.rot) / self.radii
+        dl = (d @ self.rot) / self.radii
         a = (dl * dl).sum(1)
         b = 2 * (ol * dl).sum(1)
         c = (ol * ol).sum(1) - 1
@@ -235,8 +186,8 @@ class Frustum(Primitive):
         return np.concatenate(rims) @ self.rot.T + self.c
 
     def hit(self, o, d, normals=True):
-        o, d = _one_shared(o, d)
-        ol, dl = _once(o, lambda v: (v - self.c) @ self.rot), _once(d, lambda v: v @ self.rot)
+        o, d = np.broadcast_arrays(o, d)
+        ol, dl = (o - self.c) @ self.rot, d @ self.rot
         rm, k = (self.r0 + self.r1) / 2, (self.r1 - self.r0) / (2 * self.hz)
         q = rm + k * ol[:, 2]
         a = dl[:, 0] ** 2 + dl[:, 1] ** 2 - (k * dl[:, 2]) ** 2

@@ -30,6 +30,13 @@ TABLE_TOP, TABLE_FRONT, FLOOR, WALL_FRONT, WALL_BACK, WALL_TOP, OBJECT_FACE = ra
 FACE_NORMALS = np.array([(0, 0, 1), (0, -1, 0), (0, 0, 1), (0, -1, 0), (0, 1, 0), (0, 0, 1),
                          (0, 0, 0)], dtype=np.float64)
 JIT = dict(cache=True, nogil=True, error_model="numpy", fastmath=False)
+# The entry points are compiled when this module is imported (from the cache after the first
+# time), so that the generator's worker processes fork with them ready.
+_V, _M = nb.float64[::1], nb.float64[:, ::1]
+CAST_SIG = nb.void(_V, _M, _M, _V, _V, nb.boolean, nb.int64[::1], _M, _M, _M, nb.int64[:, ::1],
+                   _V, nb.int8[::1], nb.float32[::1], nb.float32[:, ::1])
+OBJECT_SIG = nb.void(_M, _M, nb.int64[::1], _M, _M, _M, nb.int64[:, ::1], _V, _V, _M)
+ENV_SIG = nb.void(_V, _M, _V, nb.boolean, _V, nb.int8[::1])
 
 
 @dataclass(frozen=True)
@@ -114,13 +121,69 @@ def _near(ox, oy, oz, dx, dy, dz, sphere):
 
 
 @nb.njit(**JIT)
-def _polytope(ox, oy, oz, dx, dy, dz, faces, lo, hi):
+def _local(x, y, z, p):
+    """A vector in the primitive's frame: v @ rot (``p[3:12]``, row-major)."""
+    return (x * p[3] + y * p[6] + z * p[9], x * p[4] + y * p[7] + z * p[10],
+            x * p[5] + y * p[8] + z * p[11])
+
+
+# Rays that share an origin (a camera's) or a direction (towards the light) have the terms of
+# each primitive's test that depend on that alone computed once (``_fix_origin``,
+# ``_fix_direction``), by the same expressions, so every ray gets the same bits either way:
+# per primitive ``fixed`` (P, 5) holds its local origin or direction and the terms made of it,
+# and ``fixed_faces`` (F,) each polytope face's n . o term or n . d.
+
+@nb.njit(**JIT)
+def _fix_origin(ox, oy, oz, kinds, params, faces, spans, fixed, fixed_faces):
+    for i in range(len(kinds)):
+        p = params[i]
+        if kinds[i] == POLYTOPE:
+            for k in range(spans[i, 0], spans[i, 1]):
+                fixed_faces[k] = faces[k, 3] - (ox * faces[k, 0] + oy * faces[k, 1]
+                                                + oz * faces[k, 2])
+            continue
+        ax, ay, az = _local(ox - p[0], oy - p[1], oz - p[2], p)
+        if kinds[i] == ELLIPSOID:
+            ax, ay, az = ax / p[12], ay / p[13], az / p[14]
+            fixed[i, 3] = ax * ax + ay * ay + az * az - 1
+        else:
+            rm, k = (p[12] + p[13]) / 2, (p[13] - p[12]) / (2 * p[14])
+            q = rm + k * az
+            fixed[i, 3] = q
+            fixed[i, 4] = ax * ax + ay * ay - q * q
+        fixed[i, 0], fixed[i, 1], fixed[i, 2] = ax, ay, az
+
+
+@nb.njit(**JIT)
+def _fix_direction(dx, dy, dz, kinds, params, faces, spans, fixed, fixed_faces):
+    for i in range(len(kinds)):
+        p = params[i]
+        if kinds[i] == POLYTOPE:
+            for k in range(spans[i, 0], spans[i, 1]):
+                fixed_faces[k] = dx * faces[k, 0] + dy * faces[k, 1] + dz * faces[k, 2]
+            continue
+        bx, by, bz = _local(dx, dy, dz, p)
+        if kinds[i] == ELLIPSOID:
+            bx, by, bz = bx / p[12], by / p[13], bz / p[14]
+            fixed[i, 3] = bx * bx + by * by + bz * bz
+        else:
+            k = (p[13] - p[12]) / (2 * p[14])
+            a = bx * bx + by * by - (k * bz) * (k * bz)
+            fixed[i, 3] = 1e-12 if abs(a) < 1e-12 else a
+        fixed[i, 0], fixed[i, 1], fixed[i, 2] = bx, by, bz
+
+
+@nb.njit(**JIT)
+def _polytope(ox, oy, oz, dx, dy, dz, faces, lo, hi, fixed_faces, origin_fixed):
     """Slab test: (t, the entering face's row), (inf, -1) for a miss."""
     t_in, t_out, k_in = -np.inf, np.inf, -1
     for k in range(lo, hi):
-        nx, ny, nz, off = faces[k, 0], faces[k, 1], faces[k, 2], faces[k, 3]
-        den = dx * nx + dy * ny + dz * nz
-        num = off - (ox * nx + oy * ny + oz * nz)
+        if origin_fixed:
+            num = fixed_faces[k]
+            den = dx * faces[k, 0] + dy * faces[k, 1] + dz * faces[k, 2]
+        else:
+            num = faces[k, 3] - (ox * faces[k, 0] + oy * faces[k, 1] + oz * faces[k, 2])
+            den = fixed_faces[k]
         if den < 0:
             t = num / den
             if t > t_in:
@@ -139,17 +202,6 @@ def _polytope(ox, oy, oz, dx, dy, dz, faces, lo, hi):
 
 
 @nb.njit(**JIT)
-def _local(ox, oy, oz, dx, dy, dz, p):
-    """Origin (relative to the centre) and direction in the primitive's frame: v @ rot."""
-    rx, ry, rz = ox - p[0], oy - p[1], oz - p[2]
-    lo = (rx * p[3] + ry * p[6] + rz * p[9], rx * p[4] + ry * p[7] + rz * p[10],
-          rx * p[5] + ry * p[8] + rz * p[11])
-    ld = (dx * p[3] + dy * p[6] + dz * p[9], dx * p[4] + dy * p[7] + dz * p[10],
-          dx * p[5] + dy * p[8] + dz * p[11])
-    return lo, ld
-
-
-@nb.njit(**JIT)
 def _to_world(nx, ny, nz, p):
     """A local normal turned into the world frame (rot @ n) and made unit."""
     wx = p[3] * nx + p[4] * ny + p[5] * nz
@@ -160,13 +212,19 @@ def _to_world(nx, ny, nz, p):
 
 
 @nb.njit(**JIT)
-def _ellipsoid(ox, oy, oz, dx, dy, dz, p, normals):
-    (ax, ay, az), (bx, by, bz) = _local(ox, oy, oz, dx, dy, dz, p)
-    ax, ay, az = ax / p[12], ay / p[13], az / p[14]
-    bx, by, bz = bx / p[12], by / p[13], bz / p[14]
-    a = bx * bx + by * by + bz * bz
+def _ellipsoid(ox, oy, oz, dx, dy, dz, p, f, origin_fixed, normals):
+    """The ellipsoid's semi-axes are ``p[12:15]`` along the columns of its rotation."""
+    if origin_fixed:
+        ax, ay, az, c = f[0], f[1], f[2], f[3]
+        bx, by, bz = _local(dx, dy, dz, p)
+        bx, by, bz = bx / p[12], by / p[13], bz / p[14]
+        a = bx * bx + by * by + bz * bz
+    else:
+        bx, by, bz, a = f[0], f[1], f[2], f[3]
+        ax, ay, az = _local(ox - p[0], oy - p[1], oz - p[2], p)
+        ax, ay, az = ax / p[12], ay / p[13], az / p[14]
+        c = ax * ax + ay * ay + az * az - 1
     b = 2 * (ax * bx + ay * by + az * bz)
-    c = ax * ax + ay * ay + az * az - 1
     disc = b * b - 4 * a * c
     if disc < 0:
         return np.inf, 0.0, 0.0, 0.0
@@ -184,18 +242,23 @@ def _ellipsoid(ox, oy, oz, dx, dy, dz, p, normals):
 
 
 @nb.njit(**JIT)
-def _frustum(ox, oy, oz, dx, dy, dz, p, normals):
-    """A closed truncated cone along local z, radius r0 at -hz and r1 at +hz."""
-    (ax, ay, az), (bx, by, bz) = _local(ox, oy, oz, dx, dy, dz, p)
+def _frustum(ox, oy, oz, dx, dy, dz, p, f, origin_fixed, normals):
+    """A closed truncated cone along local z, radius r0 at -hz and r1 at +hz (``p[12:15]``)."""
     r0, r1, hz = p[12], p[13], p[14]
     rm, k = (r0 + r1) / 2, (r1 - r0) / (2 * hz)
-    q = rm + k * az
-    a = bx * bx + by * by - (k * bz) * (k * bz)
-    if abs(a) < 1e-12:
-        a = 1e-12
+    if origin_fixed:
+        ax, ay, az, q, cc = f[0], f[1], f[2], f[3], f[4]
+        bx, by, bz = _local(dx, dy, dz, p)
+        a = bx * bx + by * by - (k * bz) * (k * bz)
+        if abs(a) < 1e-12:
+            a = 1e-12
+    else:
+        bx, by, bz, a = f[0], f[1], f[2], f[3]
+        ax, ay, az = _local(ox - p[0], oy - p[1], oz - p[2], p)
+        q = rm + k * az
+        cc = ax * ax + ay * ay - q * q
     b = 2 * (ax * bx + ay * by - q * k * bz)
-    c = ax * ax + ay * ay - q * q
-    disc = b * b - 4 * a * c
+    disc = b * b - 4 * a * cc
     best, side = np.inf, False
     if disc >= 0:
         sq = np.sqrt(disc)
@@ -220,8 +283,11 @@ def _frustum(ox, oy, oz, dx, dy, dz, p, normals):
 
 
 @nb.njit(**JIT)
-def _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces, spans, any_hit):
-    """Nearest hit of the object (t, normal); ``any_hit`` returns at the first hit found."""
+def _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces, spans, fixed,
+                fixed_faces, origin_fixed, any_hit):
+    """Nearest hit of the object (t, normal); ``any_hit`` returns at the first hit found.
+    ``fixed`` and ``fixed_faces`` are ``_fix_origin``'s (``origin_fixed``) or
+    ``_fix_direction``'s for this ray."""
     best, bx, by, bz = np.inf, 0.0, 0.0, 0.0
     normals = not any_hit
     for i in range(len(kinds)):
@@ -229,14 +295,17 @@ def _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces, spans, an
             continue
         kind = kinds[i]
         if kind == POLYTOPE:
-            t, row = _polytope(ox, oy, oz, dx, dy, dz, faces, spans[i, 0], spans[i, 1])
+            t, row = _polytope(ox, oy, oz, dx, dy, dz, faces, spans[i, 0], spans[i, 1],
+                               fixed_faces, origin_fixed)
             if t < best:
                 best, bx, by, bz = t, faces[row, 0], faces[row, 1], faces[row, 2]
         else:
             if kind == ELLIPSOID:
-                t, nx, ny, nz = _ellipsoid(ox, oy, oz, dx, dy, dz, params[i], normals)
+                t, nx, ny, nz = _ellipsoid(ox, oy, oz, dx, dy, dz, params[i], fixed[i],
+                                           origin_fixed, normals)
             else:
-                t, nx, ny, nz = _frustum(ox, oy, oz, dx, dy, dz, params[i], normals)
+                t, nx, ny, nz = _frustum(ox, oy, oz, dx, dy, dz, params[i], fixed[i],
+                                         origin_fixed, normals)
             if t < best:
                 best, bx, by, bz = t, nx, ny, nz
         if any_hit and best < np.inf:
@@ -244,23 +313,33 @@ def _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces, spans, an
     return best, bx, by, bz
 
 
-@nb.njit(**JIT)
-def cast(origin, dirs, env, light, shadows, kinds, spheres, params, faces, spans, bound,
+@nb.njit(CAST_SIG, **JIT)
+def cast(origin, basis, grid, env, light, shadows, kinds, spheres, params, faces, spans, bound,
          face_out, ndotl_out, point_out):
-    """Cast rays from ``origin`` (3,) along ``dirs`` (N, 3); write each one's surface
-    (``face_out``, -1 for none), max(0, n . light), 0 in shadow (``ndotl_out``), and the point
-    met (``point_out`` (3, N); the origin for none). ``env`` is (y_edge, thickness, y_wall, nan
-    for no wall)."""
+    """Cast a camera's rays from ``origin`` (3,): pixel j's direction is ``grid[:, j]`` (its
+    components along forward, right and down) in the camera's axes ``basis`` (3, 3), rows
+    forward, right, down. Writes each ray's surface (``face_out``, -1 for none),
+    max(0, n . light), 0 in shadow (``ndotl_out``), and the point met (``point_out`` (3, N);
+    the origin for none). ``env`` is (y_edge, thickness, y_wall, nan for no wall)."""
     ox, oy, oz = origin[0], origin[1], origin[2]
     lx, ly, lz = light[0], light[1], light[2]
     y_edge, thickness, y_wall = env[0], env[1], env[2]
-    for j in range(dirs.shape[0]):
-        dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+    n_prims = len(kinds)
+    cam_fixed, cam_faces = np.zeros((n_prims, 5)), np.zeros(len(faces))
+    sun_fixed, sun_faces = np.zeros((n_prims, 5)), np.zeros(len(faces))
+    _fix_origin(ox, oy, oz, kinds, params, faces, spans, cam_fixed, cam_faces)
+    _fix_direction(lx, ly, lz, kinds, params, faces, spans, sun_fixed, sun_faces)
+    for j in range(grid.shape[1]):
+        a, u, v = grid[0, j], grid[1, j], grid[2, j]
+        # f a + r u + dn v, left to right
+        dx = basis[0, 0] * a + basis[1, 0] * u + basis[2, 0] * v
+        dy = basis[0, 1] * a + basis[1, 1] * u + basis[2, 1] * v
+        dz = basis[0, 2] * a + basis[1, 2] * u + basis[2, 2] * v
         t, face = _env_hit(ox, oy, oz, dx, dy, dz, y_edge, thickness, y_wall, True)
         ndotl = 0.0
         if _near(ox, oy, oz, dx, dy, dz, bound):
             t_obj, nx, ny, nz = _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params,
-                                            faces, spans, False)
+                                            faces, spans, cam_fixed, cam_faces, True, False)
             if t_obj < t:
                 t, face = t_obj, OBJECT_FACE
                 ndotl = max(0.0, nx * lx + ny * ly + nz * lz)
@@ -280,30 +359,32 @@ def cast(origin, dirs, env, light, shadows, kinds, spheres, params, faces, spans
                 ndotl = 0.0
             elif _near(sx, sy, sz, lx, ly, lz, bound):
                 t_obj, _, _, _ = _object_hit(sx, sy, sz, lx, ly, lz, kinds, spheres, params,
-                                             faces, spans, True)
+                                             faces, spans, sun_fixed, sun_faces, False, True)
                 if t_obj < np.inf:
                     ndotl = 0.0
         face_out[j], ndotl_out[j] = face, ndotl
         point_out[0, j], point_out[1, j], point_out[2, j] = px, py, pz
 
 
-@nb.njit(**JIT)
+@nb.njit(OBJECT_SIG, **JIT)
 def nearest_object(origins, dirs, kinds, spheres, params, faces, spans, bound, t_out,
                    normal_out):
     """The object's nearest hit of rays (origins and directions (N, 3)): t (inf: none) and the
     unit outward normal there."""
+    fixed, fixed_faces = np.zeros((len(kinds), 5)), np.zeros(len(faces))
     for j in range(dirs.shape[0]):
         ox, oy, oz = origins[j, 0], origins[j, 1], origins[j, 2]
         dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
         t, nx, ny, nz = np.inf, 0.0, 0.0, 0.0
         if _near(ox, oy, oz, dx, dy, dz, bound):
+            _fix_origin(ox, oy, oz, kinds, params, faces, spans, fixed, fixed_faces)
             t, nx, ny, nz = _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces,
-                                        spans, False)
+                                        spans, fixed, fixed_faces, True, False)
         t_out[j] = t
         normal_out[j, 0], normal_out[j, 1], normal_out[j, 2] = nx, ny, nz
 
 
-@nb.njit(**JIT)
+@nb.njit(ENV_SIG, **JIT)
 def nearest_env(origin, dirs, env, want_floor, t_out, face_out):
     """The environment's nearest face along rays from ``origin`` (3,): t and face (-1: none)."""
     for j in range(dirs.shape[0]):

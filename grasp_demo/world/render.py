@@ -13,7 +13,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 
 from . import raycast
-from .camera import Camera, ring
+from .camera import Camera, pixel_grid, ring
 from .geometry import Primitive, faceted, yaw_matrix
 from .raycast import OBJECT_FACE, PackedObject
 from .scene import Appearance, Scene
@@ -87,10 +87,9 @@ def env_hit(origin: np.ndarray, dirs: np.ndarray, lay: Layout, want_floor: bool 
             ) -> tuple[np.ndarray, np.ndarray]:
     """Nearest environment face along rays from ``origin`` (3,) with directions ``dirs``
     (N, 3): distance (N,) and face (N,) int8, ``inf`` and -1 for none."""
-    dirs = np.ascontiguousarray(dirs, dtype=np.float64)
+    dirs = np.array(dirs, dtype=np.float64, order="C")  # a writable copy, as the caster takes
     t, face = np.empty(len(dirs)), np.empty(len(dirs), dtype=np.int8)
-    raycast.nearest_env(np.asarray(origin, dtype=np.float64), dirs, lay.env, want_floor, t,
-                        face)
+    raycast.nearest_env(np.array(origin, dtype=np.float64), dirs, lay.env, want_floor, t, face)
     return t, face
 
 
@@ -100,7 +99,7 @@ def object_hit(o: np.ndarray, d: np.ndarray, prims: list[Primitive]
     and ``d`` are (N, 3) arrays, or one of them a (3,) vector shared by all rays."""
     o, d = (np.asarray(x, dtype=np.float64) for x in (o, d))
     n = max(len(x) if x.ndim == 2 else 1 for x in (o, d))
-    o, d = (np.ascontiguousarray(np.broadcast_to(x, (n, 3))) for x in (o, d))
+    o, d = (np.broadcast_to(x, (n, 3)).copy() for x in (o, d))
     bound = lay_bound(prims)
     packed = raycast.pack(prims, bound.center, bound.radius)
     t, normal = np.empty(n), np.empty((n, 3))
@@ -155,9 +154,10 @@ def shade_views(cams: list[Camera], lay: Layout, app: Appearance,
         n = cam.size * cam.size
         face, ndotl = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.float32)
         point = np.empty((3, n), dtype=np.float32)
-        raycast.cast(np.asarray(cam.centre, dtype=np.float64), cam.rays(), lay.env, light,
-                     bool(app.shadows), obj.kinds, obj.spheres, obj.params, obj.faces,
-                     obj.spans, obj.bound, face, ndotl, point)
+        raycast.cast(np.asarray(cam.centre, dtype=np.float64), cam.basis,
+                     pixel_grid(cam.size, cam.vfov_deg), lay.env, light, bool(app.shadows),
+                     obj.kinds, obj.spheres, obj.params, obj.faces, obj.spans, obj.bound, face,
+                     ndotl, point)
         hit = face >= 0
         roles = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
                           app.albedo_floor], dtype=np.float32)[FACE_ROLE]
