@@ -17,6 +17,7 @@ from .camera import Camera, pixel_grid, ring
 from .geometry import Primitive, faceted, yaw_matrix
 from .raycast import OBJECT_FACE, PackedObject
 from .scene import Appearance, Scene
+from .sensor import expose
 from .shapes import build_object
 
 # The albedo of each surface the caster reports (its faces, then the object).
@@ -174,34 +175,6 @@ def shade_views(cams: list[Camera], lay: Layout, app: Appearance,
     return out
 
 
-def gaussian_blur(img: np.ndarray, sigma: float) -> np.ndarray:
-    """Separable Gaussian blur of (..., H, W) with edge padding (a new array; ``img`` is kept).
-
-    Each pass adds the weighted taps in order, the sum of ``weight * shifted image`` from the
-    first tap to the last, accumulated in place."""
-    if sigma <= 0:
-        return img
-    rad = max(1, int(np.ceil(3 * sigma)))
-    x = np.arange(-rad, rad + 1)
-    k = np.exp(-0.5 * (x / sigma) ** 2)
-    k /= k.sum()
-    weights = [float(wt) for wt in k]
-    lead = [(0, 0)] * (img.ndim - 2)
-    img = _taps(np.pad(img, lead + [(0, 0), (rad, rad)], mode="edge"), weights, axis=-1)
-    return _taps(np.pad(img, lead + [(rad, rad), (0, 0)], mode="edge"), weights, axis=-2)
-
-
-def _taps(padded: np.ndarray, weights: list[float], axis: int) -> np.ndarray:
-    n = padded.shape[axis] - len(weights) + 1
-    window = (lambda i: padded[..., i:i + n]) if axis == -1 else (lambda i: padded[..., i:i + n, :])
-    acc = weights[0] * window(0)
-    term = np.empty_like(acc)
-    for i, wt in enumerate(weights[1:], start=1):
-        np.multiply(window(i), wt, out=term)
-        acc += term
-    return acc
-
-
 def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool = False,
                  cameras: list[Camera] | None = None, supersample: int = 1,
                  object_texture: bool = False, facets: int = 0) -> np.ndarray:
@@ -230,12 +203,7 @@ def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool =
     if supersample > 1:
         V, k = img.shape[0], supersample
         img = img.reshape(V, size, k, size, k).mean(axis=(2, 4))
-    img = gaussian_blur(img, app.blur_sigma)  # a new array from here on: updated in place
+    noise = None
     if app.noise_sigma > 0:
         noise = rng.standard_normal(size=img.shape, dtype=np.float32)
-        noise *= app.noise_sigma
-        img += noise
-    img *= 255
-    np.round(img, out=img)
-    np.clip(img, 0, 255, out=img)
-    return img.astype(np.uint8)
+    return expose(img, app.blur_sigma, noise, app.noise_sigma)
