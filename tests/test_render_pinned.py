@@ -1,8 +1,8 @@
 """The renderer's bytes are pinned exactly: the shipped weights were trained on its output, and
 the command that trained them must keep making the same data. Any change to a pixel (or to a
 manifest) of these scenes fails here; a speed-up must leave them all as they are. The compiled
-caster uses IEEE arithmetic and square roots only, so the digest is the same on every x86-64
-CPU."""
+caster uses IEEE arithmetic and square roots only: compiled for an AVX2 CPU instead of an
+AVX-512 one (``NUMBA_CPU_NAME=haswell``) it gives this digest too."""
 
 from __future__ import annotations
 

@@ -2,8 +2,8 @@
 the light and the shadow ray, one ray at a time in float64.
 
 Only IEEE arithmetic and square roots are used, compiled without fast-math (no reassociation,
-no fused multiply-adds), so a ray's result is the same bits on every x86-64 CPU, whatever the
-vector width; the texture's sines stay in numpy (``render``).
+no fused multiply-adds), so a ray's result does not depend on the CPU's vector width (compiled
+for AVX2 or AVX-512, the same bits); the texture's sines stay in numpy (``render``).
 
 A scene's object is packed once (``pack``) into flat arrays: per primitive its kind, bounding
 sphere and parameters, and the polytopes' faces.

@@ -41,25 +41,33 @@ def expose(img: np.ndarray, sigma_blur: float, noise: np.ndarray | None, sigma_n
 
 @nb.njit(SIG, **JIT)
 def _expose(img, weights, noise, sigma_noise, out):
+    # Each pixel's taps are added in order (acc = w0 x0, then acc += wi xi), as numpy's passes
+    # over shifted images did; the loops run over a row's pixels innermost, so they vectorise.
     n_views, h, w = img.shape
-    rad = (len(weights) - 1) // 2
-    rows, cols = np.empty((h, w), dtype=np.float32), np.empty((h, w), dtype=np.float32)
+    taps = len(weights)
+    rad = (taps - 1) // 2
+    line = np.empty(w + 2 * rad, dtype=np.float32)  # one row, edge-padded
+    rows = np.empty((h, w), dtype=np.float32)
+    acc = np.empty(w, dtype=np.float32)
     for v in range(n_views):
-        for y in range(h):            # along each row: the taps added in order
+        for y in range(h):            # along each row
+            for x in range(w + 2 * rad):
+                line[x] = img[v, y, min(max(x - rad, 0), w - 1)]
             for x in range(w):
-                acc = weights[0] * img[v, y, min(max(x - rad, 0), w - 1)]
-                for i in range(1, len(weights)):
-                    acc += weights[i] * img[v, y, min(max(x - rad + i, 0), w - 1)]
-                rows[y, x] = acc
-        for y in range(h):            # then along each column
+                rows[y, x] = weights[0] * line[x]
+            for i in range(1, taps):
+                for x in range(w):
+                    rows[y, x] += weights[i] * line[x + i]
+        for y in range(h):            # then along each column, and the rest of the sensor
+            src = rows[min(max(y - rad, 0), h - 1)]
             for x in range(w):
-                acc = weights[0] * rows[min(max(y - rad, 0), h - 1), x]
-                for i in range(1, len(weights)):
-                    acc += weights[i] * rows[min(max(y - rad + i, 0), h - 1), x]
-                cols[y, x] = acc
-        for y in range(h):
+                acc[x] = weights[0] * src[x]
+            for i in range(1, taps):
+                src = rows[min(max(y - rad + i, 0), h - 1)]
+                for x in range(w):
+                    acc[x] += weights[i] * src[x]
             for x in range(w):
-                val = cols[y, x]
+                val = acc[x]
                 if noise.shape[0]:
                     val += noise[v, y, x] * sigma_noise
                 val = np.rint(val * np.float32(255))
