@@ -114,7 +114,7 @@ def table_masks(scene, n_views: int, size: int, jitter: bool) -> np.ndarray:
     obj = render_views(other, n_views, size, jitter=jitter) != views  # blur widens it: safe
     masks = []
     for k, cam in enumerate(cams):
-        _, face = env_hit(tuple(map(float, cam.centre)), cam.rays_soa(), lay, want_floor=False)
+        _, face = env_hit(cam.centre, cam.rays(), lay, want_floor=False)
         masks.append((face.reshape(size, size) == 0) & ~obj[k])
     return np.stack(masks)
 

@@ -1,8 +1,10 @@
 """The renderer of §2–3: table with its front edge, floor, optional wall, the object, one
 directional light with ambient term and cast shadows, faint texture, noise and blur.
 
-Rays are cast by the compiled caster (``raycast``), shading and the image steps in numpy.
-``render_views(scene)`` is a pure function of the scene: the same scene gives the same bytes.
+The compiled caster (``raycast``) finds what each pixel's ray meets, its cosine to the light and
+its shadow; the albedos and the texture are laid on here in numpy, and the compiled sensor
+(``sensor``) blurs, adds the noise and quantises. ``render_views(scene)`` is a pure function of
+the scene: the same scene gives the same bytes.
 """
 
 from __future__ import annotations
