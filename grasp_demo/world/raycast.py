@@ -83,32 +83,32 @@ def pack(prims: list[Primitive], bound_centre: np.ndarray, bound_radius: float) 
 @nb.njit(**JIT)
 def _env_hit(ox, oy, oz, dx, dy, dz, y_edge, thickness, y_wall, want_floor):
     """Nearest environment face along o + t d: (t, face), (inf, -1) for none. The table top and
-    the wall are unbounded in x (the table backwards in y too); the floor lies under all."""
-    best, face = np.inf, -1
-    t = -oz / dz
-    if t > ENV_EPS and oy + t * dy >= y_edge:
-        best, face = t, TABLE_TOP
-    elif dy > 0:
-        t = (y_edge - oy) / dy
-        z = oz + t * dz
-        if t > ENV_EPS and -thickness <= z <= 0:
-            best, face = t, TABLE_FRONT
-    if want_floor and face < 0:
-        t = (FLOOR_Z - oz) / dz
-        if t > ENV_EPS:
-            best, face = t, FLOOR
+    the wall are unbounded in x (the table backwards in y too); the floor lies under all.
+    Written as selects, not branches, so that loops over rays vectorise."""
+    t_top = -oz / dz
+    top = (t_top > ENV_EPS) & (oy + t_top * dy >= y_edge)
+    t_front = (y_edge - oy) / dy
+    z = oz + t_front * dz
+    front = (dy > 0) & (t_front > ENV_EPS) & (-thickness <= z) & (z <= 0)
+    best = t_top if top else (t_front if front else np.inf)
+    face = TABLE_TOP if top else (TABLE_FRONT if front else -1)
+    if want_floor:
+        t_floor = (FLOOR_Z - oz) / dz
+        floor = (face < 0) & (t_floor > ENV_EPS)
+        best = t_floor if floor else best
+        face = FLOOR if floor else face
     if not np.isnan(y_wall):
         y_back = y_wall + WALL_THICKNESS
-        if dy != 0:
-            side, plane = (WALL_FRONT, y_wall) if dy > 0 else (WALL_BACK, y_back)
-            t = (plane - oy) / dy
-            z = oz + t * dz
-            if t > ENV_EPS and 0 <= z <= WALL_HEIGHT and t < best:
-                best, face = t, side
-        t = (WALL_HEIGHT - oz) / dz
-        y = oy + t * dy
-        if t > ENV_EPS and y_wall <= y <= y_back and t < best:
-            best, face = t, WALL_TOP
+        t_side = ((y_wall if dy > 0 else y_back) - oy) / dy
+        z = oz + t_side * dz
+        side = (dy != 0) & (t_side > ENV_EPS) & (0 <= z) & (z <= WALL_HEIGHT) & (t_side < best)
+        best = t_side if side else best
+        face = (WALL_FRONT if dy > 0 else WALL_BACK) if side else face
+        t_top = (WALL_HEIGHT - oz) / dz
+        y = oy + t_top * dy
+        on_top = (t_top > ENV_EPS) & (y_wall <= y) & (y <= y_back) & (t_top < best)
+        best = t_top if on_top else best
+        face = WALL_TOP if on_top else face
     return best, face
 
 
@@ -329,27 +329,33 @@ def cast(origin, basis, grid, env, light, shadows, kinds, spheres, params, faces
     sun_fixed, sun_faces = np.zeros((n_prims, 5)), np.zeros(len(faces))
     _fix_origin(ox, oy, oz, kinds, params, faces, spans, cam_fixed, cam_faces)
     _fix_direction(lx, ly, lz, kinds, params, faces, spans, sun_fixed, sun_faces)
-    for j in range(grid.shape[1]):
+    n = grid.shape[1]
+    dirs, t_at = np.empty((3, n)), np.empty(n)
+    for j in range(n):  # the directions and the planes, vectorised
         a, u, v = grid[0, j], grid[1, j], grid[2, j]
-        # f a + r u + dn v, left to right
-        dx = basis[0, 0] * a + basis[1, 0] * u + basis[2, 0] * v
+        dx = basis[0, 0] * a + basis[1, 0] * u + basis[2, 0] * v  # f a + r u + dn v
         dy = basis[0, 1] * a + basis[1, 1] * u + basis[2, 1] * v
         dz = basis[0, 2] * a + basis[1, 2] * u + basis[2, 2] * v
-        t, face = _env_hit(ox, oy, oz, dx, dy, dz, y_edge, thickness, y_wall, True)
+        dirs[0, j], dirs[1, j], dirs[2, j] = dx, dy, dz
+        t_at[j], face_out[j] = _env_hit(ox, oy, oz, dx, dy, dz, y_edge, thickness, y_wall, True)
+    for j in range(n):  # the object, shading and shadows, ray by ray
+        dx, dy, dz = dirs[0, j], dirs[1, j], dirs[2, j]
+        t, face = t_at[j], face_out[j]
         ndotl = 0.0
         if _near(ox, oy, oz, dx, dy, dz, bound):
             t_obj, nx, ny, nz = _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params,
                                             faces, spans, cam_fixed, cam_faces, True, False)
             if t_obj < t:
                 t, face = t_obj, OBJECT_FACE
+                face_out[j] = face
                 ndotl = max(0.0, nx * lx + ny * ly + nz * lz)
         if face < 0:
-            face_out[j], ndotl_out[j] = -1, 0.0
+            ndotl_out[j] = 0.0
             point_out[0, j], point_out[1, j], point_out[2, j] = ox, oy, oz
             continue
         if face != OBJECT_FACE:
-            n = FACE_NORMALS[face]
-            ndotl = max(0.0, n[0] * lx + n[1] * ly + n[2] * lz)
+            normal = FACE_NORMALS[face]
+            ndotl = max(0.0, normal[0] * lx + normal[1] * ly + normal[2] * lz)
         px, py, pz = ox + t * dx, oy + t * dy, oz + t * dz
         if shadows and ndotl > 0:
             # step off the surface towards the light, so that it does not shadow itself
@@ -362,7 +368,7 @@ def cast(origin, basis, grid, env, light, shadows, kinds, spheres, params, faces
                                              faces, spans, sun_fixed, sun_faces, False, True)
                 if t_obj < np.inf:
                     ndotl = 0.0
-        face_out[j], ndotl_out[j] = face, ndotl
+        ndotl_out[j] = ndotl
         point_out[0, j], point_out[1, j], point_out[2, j] = px, py, pz
 
 
