@@ -37,6 +37,8 @@ CAST_SIG = nb.void(_V, _M, _M, _V, _V, nb.boolean, nb.int64[::1], _M, _M, _M, nb
                    _V, nb.int8[::1], nb.float32[::1], nb.float32[:, ::1])
 OBJECT_SIG = nb.void(_M, _M, nb.int64[::1], _M, _M, _M, nb.int64[:, ::1], _V, _V, _M)
 ENV_SIG = nb.void(_V, _M, _V, nb.boolean, _V, nb.int8[::1])
+SHADE_SIG = nb.void(nb.int8[::1], nb.float32[::1], nb.float32[::1], nb.boolean, nb.float32[::1],
+                    nb.float32, nb.float32, nb.float32, nb.float32[::1])
 
 
 @dataclass(frozen=True)
@@ -397,3 +399,23 @@ def nearest_env(origin, dirs, env, want_floor, t_out, face_out):
         t_out[j], face_out[j] = _env_hit(origin[0], origin[1], origin[2], dirs[j, 0],
                                          dirs[j, 1], dirs[j, 2], env[0], env[1], env[2],
                                          want_floor)
+
+
+@nb.njit(SHADE_SIG, **JIT)
+def shade(face, ndotl, texture, object_texture, albedo, one_minus_ambient, ambient, background,
+          out):
+    """§3's Lambertian brightness of each pixel, in float32 as numpy's steps computed it:
+    albedo[face] (times ``texture`` where it lies: on the planes, and on the object too with
+    ``object_texture``; an empty ``texture`` for none), times (ambient + (1 - ambient) ndotl);
+    ``background`` where the ray met nothing. ``albedo`` has one entry a face, the object's
+    last."""
+    textured = len(texture) > 0
+    for j in range(len(face)):
+        f = face[j]
+        if f < 0:
+            out[j] = background
+            continue
+        a = albedo[f]
+        if textured and (object_texture or f != OBJECT_FACE):
+            a = a * texture[j]
+        out[j] = (ndotl[j] * one_minus_ambient + ambient) * a

@@ -17,7 +17,7 @@ import numpy as np
 from . import raycast
 from .camera import Camera, pixel_grid, ring
 from .geometry import Primitive, faceted, yaw_matrix
-from .raycast import OBJECT_FACE, PackedObject
+from .raycast import PackedObject
 from .scene import Appearance, Scene
 from .sensor import expose
 from .shapes import build_object
@@ -161,19 +161,14 @@ def shade_views(cams: list[Camera], lay: Layout, app: Appearance,
                      pixel_grid(cam.size, cam.vfov_deg), lay.env, light, bool(app.shadows),
                      obj.kinds, obj.spheres, obj.params, obj.faces, obj.spans, obj.bound, face,
                      ndotl, point)
-        hit = face >= 0
         roles = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
                           app.albedo_floor], dtype=np.float32)[FACE_ROLE]
-        albedo = roles[np.where(hit, face, OBJECT_FACE)]
-        if app.texture > 0:
-            textured = hit if object_texture else hit & (face != OBJECT_FACE)
-            np.multiply(albedo, _texture(point[0], point[1] + point[2], app),
-                        out=albedo, where=textured)
-        ndotl *= 1 - app.ambient
-        ndotl += app.ambient
-        ndotl *= albedo
-        np.copyto(ndotl, app.albedo_background, where=~hit)
-        out.append(ndotl.reshape(cam.size, cam.size))
+        texture = (_texture(point[0], point[1] + point[2], app) if app.texture > 0
+                   else np.empty(0, dtype=np.float32))
+        bright = np.empty(n, dtype=np.float32)
+        raycast.shade(face, ndotl, texture, object_texture, roles, np.float32(1 - app.ambient),
+                      np.float32(app.ambient), np.float32(app.albedo_background), bright)
+        out.append(bright.reshape(cam.size, cam.size))
     return out
 
 
