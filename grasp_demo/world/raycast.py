@@ -130,49 +130,62 @@ def _local(x, y, z, p):
 
 
 # Rays that share an origin (a camera's) or a direction (towards the light) have the terms of
-# each primitive's test that depend on that alone computed once (``_fix_origin``,
-# ``_fix_direction``), by the same expressions, so every ray gets the same bits either way:
-# per primitive ``fixed`` (P, 5) holds its local origin or direction and the terms made of it,
-# and ``fixed_faces`` (F,) each polytope face's n . o term or n . d.
+# each primitive's test that depend on that alone computed once (``_fix``), by the functions a
+# lone ray uses, so every ray gets the same bits either
+# way: per primitive ``fixed`` (P, 5) holds those terms, and ``fixed_faces`` (F,) each polytope
+# face's.
 
 @nb.njit(**JIT)
-def _fix_origin(ox, oy, oz, kinds, params, faces, spans, fixed, fixed_faces):
-    for i in range(len(kinds)):
-        p = params[i]
-        if kinds[i] == POLYTOPE:
-            for k in range(spans[i, 0], spans[i, 1]):
-                fixed_faces[k] = faces[k, 3] - (ox * faces[k, 0] + oy * faces[k, 1]
-                                                + oz * faces[k, 2])
-            continue
-        ax, ay, az = _local(ox - p[0], oy - p[1], oz - p[2], p)
-        if kinds[i] == ELLIPSOID:
-            ax, ay, az = ax / p[12], ay / p[13], az / p[14]
-            fixed[i, 3] = ax * ax + ay * ay + az * az - 1
-        else:
-            rm, k = (p[12] + p[13]) / 2, (p[13] - p[12]) / (2 * p[14])
-            q = rm + k * az
-            fixed[i, 3] = q
-            fixed[i, 4] = ax * ax + ay * ay - q * q
-        fixed[i, 0], fixed[i, 1], fixed[i, 2] = ax, ay, az
+def _origin_terms(kind, p, ox, oy, oz):
+    """An ellipsoid's or a frustum's terms of the ray's origin alone: the local origin (over the
+    semi-axes for an ellipsoid), then c (ellipsoid) or q and the constant term (frustum)."""
+    ax, ay, az = _local(ox - p[0], oy - p[1], oz - p[2], p)
+    if kind == ELLIPSOID:
+        ax, ay, az = ax / p[12], ay / p[13], az / p[14]
+        return ax, ay, az, ax * ax + ay * ay + az * az - 1, 0.0
+    rm, k = (p[12] + p[13]) / 2, (p[13] - p[12]) / (2 * p[14])
+    q = rm + k * az
+    return ax, ay, az, q, ax * ax + ay * ay - q * q
 
 
 @nb.njit(**JIT)
-def _fix_direction(dx, dy, dz, kinds, params, faces, spans, fixed, fixed_faces):
+def _direction_terms(kind, p, dx, dy, dz):
+    """Its terms of the ray's direction alone: the local direction (over the semi-axes for an
+    ellipsoid), then the quadratic's leading coefficient."""
+    bx, by, bz = _local(dx, dy, dz, p)
+    if kind == ELLIPSOID:
+        bx, by, bz = bx / p[12], by / p[13], bz / p[14]
+        return bx, by, bz, bx * bx + by * by + bz * bz
+    k = (p[13] - p[12]) / (2 * p[14])
+    a = bx * bx + by * by - (k * bz) * (k * bz)
+    return bx, by, bz, 1e-12 if abs(a) < 1e-12 else a
+
+
+@nb.njit(**JIT)
+def _face_origin_term(face, ox, oy, oz):
+    """A polytope face's offset less n . o: > 0 inside."""
+    return face[3] - (ox * face[0] + oy * face[1] + oz * face[2])
+
+
+@nb.njit(**JIT)
+def _face_direction_term(face, dx, dy, dz):
+    return dx * face[0] + dy * face[1] + dz * face[2]
+
+
+@nb.njit(**JIT)
+def _fix(x, y, z, is_origin, kinds, params, faces, spans, fixed, fixed_faces):
+    """The terms of the shared origin (``is_origin``) or direction (x, y, z), per primitive."""
     for i in range(len(kinds)):
-        p = params[i]
         if kinds[i] == POLYTOPE:
             for k in range(spans[i, 0], spans[i, 1]):
-                fixed_faces[k] = dx * faces[k, 0] + dy * faces[k, 1] + dz * faces[k, 2]
-            continue
-        bx, by, bz = _local(dx, dy, dz, p)
-        if kinds[i] == ELLIPSOID:
-            bx, by, bz = bx / p[12], by / p[13], bz / p[14]
-            fixed[i, 3] = bx * bx + by * by + bz * bz
+                fixed_faces[k] = (_face_origin_term(faces[k], x, y, z) if is_origin
+                                  else _face_direction_term(faces[k], x, y, z))
+        elif is_origin:
+            fixed[i, 0], fixed[i, 1], fixed[i, 2], fixed[i, 3], fixed[i, 4] = _origin_terms(
+                kinds[i], params[i], x, y, z)
         else:
-            k = (p[13] - p[12]) / (2 * p[14])
-            a = bx * bx + by * by - (k * bz) * (k * bz)
-            fixed[i, 3] = 1e-12 if abs(a) < 1e-12 else a
-        fixed[i, 0], fixed[i, 1], fixed[i, 2] = bx, by, bz
+            fixed[i, 0], fixed[i, 1], fixed[i, 2], fixed[i, 3] = _direction_terms(
+                kinds[i], params[i], x, y, z)
 
 
 @nb.njit(**JIT)
@@ -181,11 +194,9 @@ def _polytope(ox, oy, oz, dx, dy, dz, faces, lo, hi, fixed_faces, origin_fixed):
     t_in, t_out, k_in = -np.inf, np.inf, -1
     for k in range(lo, hi):
         if origin_fixed:
-            num = fixed_faces[k]
-            den = dx * faces[k, 0] + dy * faces[k, 1] + dz * faces[k, 2]
+            num, den = fixed_faces[k], _face_direction_term(faces[k], dx, dy, dz)
         else:
-            num = faces[k, 3] - (ox * faces[k, 0] + oy * faces[k, 1] + oz * faces[k, 2])
-            den = fixed_faces[k]
+            num, den = _face_origin_term(faces[k], ox, oy, oz), fixed_faces[k]
         if den < 0:
             t = num / den
             if t > t_in:
@@ -218,14 +229,10 @@ def _ellipsoid(ox, oy, oz, dx, dy, dz, p, f, origin_fixed, normals):
     """The ellipsoid's semi-axes are ``p[12:15]`` along the columns of its rotation."""
     if origin_fixed:
         ax, ay, az, c = f[0], f[1], f[2], f[3]
-        bx, by, bz = _local(dx, dy, dz, p)
-        bx, by, bz = bx / p[12], by / p[13], bz / p[14]
-        a = bx * bx + by * by + bz * bz
+        bx, by, bz, a = _direction_terms(ELLIPSOID, p, dx, dy, dz)
     else:
         bx, by, bz, a = f[0], f[1], f[2], f[3]
-        ax, ay, az = _local(ox - p[0], oy - p[1], oz - p[2], p)
-        ax, ay, az = ax / p[12], ay / p[13], az / p[14]
-        c = ax * ax + ay * ay + az * az - 1
+        ax, ay, az, c, _ = _origin_terms(ELLIPSOID, p, ox, oy, oz)
     b = 2 * (ax * bx + ay * by + az * bz)
     disc = b * b - 4 * a * c
     if disc < 0:
@@ -250,15 +257,10 @@ def _frustum(ox, oy, oz, dx, dy, dz, p, f, origin_fixed, normals):
     rm, k = (r0 + r1) / 2, (r1 - r0) / (2 * hz)
     if origin_fixed:
         ax, ay, az, q, cc = f[0], f[1], f[2], f[3], f[4]
-        bx, by, bz = _local(dx, dy, dz, p)
-        a = bx * bx + by * by - (k * bz) * (k * bz)
-        if abs(a) < 1e-12:
-            a = 1e-12
+        bx, by, bz, a = _direction_terms(FRUSTUM, p, dx, dy, dz)
     else:
         bx, by, bz, a = f[0], f[1], f[2], f[3]
-        ax, ay, az = _local(ox - p[0], oy - p[1], oz - p[2], p)
-        q = rm + k * az
-        cc = ax * ax + ay * ay - q * q
+        ax, ay, az, q, cc = _origin_terms(FRUSTUM, p, ox, oy, oz)
     b = 2 * (ax * bx + ay * by - q * k * bz)
     disc = b * b - 4 * a * cc
     best, side = np.inf, False
@@ -288,8 +290,8 @@ def _frustum(ox, oy, oz, dx, dy, dz, p, f, origin_fixed, normals):
 def _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces, spans, fixed,
                 fixed_faces, origin_fixed, any_hit):
     """Nearest hit of the object (t, normal); ``any_hit`` returns at the first hit found.
-    ``fixed`` and ``fixed_faces`` are ``_fix_origin``'s (``origin_fixed``) or
-    ``_fix_direction``'s for this ray."""
+    ``fixed`` and ``fixed_faces`` are ``_fix``'s of this ray's origin (``origin_fixed``) or
+    direction."""
     best, bx, by, bz = np.inf, 0.0, 0.0, 0.0
     normals = not any_hit
     for i in range(len(kinds)):
@@ -329,8 +331,8 @@ def cast(origin, basis, grid, env, light, shadows, kinds, spheres, params, faces
     n_prims = len(kinds)
     cam_fixed, cam_faces = np.zeros((n_prims, 5)), np.zeros(len(faces))
     sun_fixed, sun_faces = np.zeros((n_prims, 5)), np.zeros(len(faces))
-    _fix_origin(ox, oy, oz, kinds, params, faces, spans, cam_fixed, cam_faces)
-    _fix_direction(lx, ly, lz, kinds, params, faces, spans, sun_fixed, sun_faces)
+    _fix(ox, oy, oz, True, kinds, params, faces, spans, cam_fixed, cam_faces)
+    _fix(lx, ly, lz, False, kinds, params, faces, spans, sun_fixed, sun_faces)
     n = grid.shape[1]
     dirs, t_at = np.empty((3, n)), np.empty(n)
     for j in range(n):  # the directions and the planes, vectorised
@@ -385,7 +387,7 @@ def nearest_object(origins, dirs, kinds, spheres, params, faces, spans, bound, t
         dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
         t, nx, ny, nz = np.inf, 0.0, 0.0, 0.0
         if _near(ox, oy, oz, dx, dy, dz, bound):
-            _fix_origin(ox, oy, oz, kinds, params, faces, spans, fixed, fixed_faces)
+            _fix(ox, oy, oz, True, kinds, params, faces, spans, fixed, fixed_faces)
             t, nx, ny, nz = _object_hit(ox, oy, oz, dx, dy, dz, kinds, spheres, params, faces,
                                         spans, fixed, fixed_faces, True, False)
         t_out[j] = t
