@@ -1,5 +1,7 @@
-"""The compiled ray caster (Numba): each pixel's ray, its nearest surface, the cosine there to
-the light and the shadow ray, one ray at a time in float64.
+"""The compiled ray caster (Numba): for each pixel, the nearest surface its ray meets, the
+cosine there to the light, the shadow ray towards it (``cast``), and the pixel's brightness
+(``shade``). In float64: the planes in one vectorised pass over a view's rays, the object and the
+shadows ray by ray.
 
 Only IEEE arithmetic and square roots are used, compiled without fast-math (no reassociation,
 no fused multiply-adds), so a ray's result does not depend on the CPU's vector width (compiled
