@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from grasp_demo.world import raycast
-from grasp_demo.world.camera import look_at_camera, pixel_grid
+from grasp_demo.world.camera import look_at_camera
 from grasp_demo.world.geometry import Ellipsoid, Frustum, Polytope, lying_matrix, yaw_matrix
-from grasp_demo.world.render import env_hit, layout, light_direction, object_hit
+from grasp_demo.world.render import cast_view, env_hit, layout, light_direction, object_hit
 from grasp_demo.world.sampler import SamplerOptions, family_names, sample_scene
 
 ROT = yaw_matrix(30) @ lying_matrix()
@@ -48,19 +48,15 @@ def test_compiled_hits_agree_with_the_numpy_primitives(name):
 
 
 def test_a_shared_origin_or_direction_gives_the_same_bits_as_each_ray_alone():
-    """``cast`` computes a camera's terms once and the light's once; the points, faces and
-    cosines it writes are those of the plain per-ray tests (``object_hit``, ``env_hit``)."""
+    """``cast`` (through ``cast_view``) computes a camera's terms once and the light's once;
+    the points, faces and cosines it writes are those of the plain per-ray tests
+    (``object_hit``, ``env_hit``)."""
     names = family_names()
     for index, family in enumerate(names):
         scene = sample_scene(9, index, SamplerOptions(families=(family,)))
         lay, light = layout(scene), light_direction(scene.appearance)
         cam = look_at_camera(35.0 * index, 40)
-        n = 40 * 40
-        face, ndotl = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.float32)
-        point = np.empty((3, n), dtype=np.float32)
-        o = lay.packed
-        raycast.cast(cam.centre, cam.basis, pixel_grid(40, cam.vfov_deg), lay.env, light, False,
-                     o.kinds, o.spheres, o.params, o.faces, o.spans, o.bound, face, ndotl, point)
+        face, ndotl, point = cast_view(cam, lay, light, shadows=False)
         d = cam.rays()
         t_env, f_env = env_hit(cam.centre, d, lay)
         t_obj, n_obj = object_hit(cam.centre, d, lay.object_prims)
@@ -84,16 +80,9 @@ def test_shadow_rays_share_the_lights_direction_to_the_bit():
     lay, light = layout(scene), light_direction(scene.appearance)
     # seen from the side the shadow falls on
     cam = look_at_camera(scene.appearance.light_azimuth_deg + 180, 48)
-    n, o = 48 * 48, lay.packed
-    args = (cam.centre, cam.basis, pixel_grid(48, cam.vfov_deg), lay.env, light)
-    outs = []
-    for shadows in (False, True):
-        face, ndotl = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.float32)
-        point = np.empty((3, n), dtype=np.float32)
-        raycast.cast(*args, shadows, o.kinds, o.spheres, o.params, o.faces, o.spans, o.bound,
-                     face, ndotl, point)
-        outs.append((face, ndotl))
-    (face, lit), (_, shaded) = outs
+    n = 48 * 48
+    face, lit, _ = cast_view(cam, lay, light, shadows=False)
+    _, shaded, _ = cast_view(cam, lay, light, shadows=True)
     d = cam.rays()
     t_env, _ = env_hit(cam.centre, d, lay)
     t_obj, _ = object_hit(cam.centre, d, lay.object_prims)

@@ -24,7 +24,6 @@ from .. import __version__
 from ..spec import MAX_VIEWS
 from ..world.camera import nominal_azimuths
 from ..world.labeler import valid_sequences
-from ..world.render import render_views
 from ..world.sampler import SamplerOptions, family_names, sample_scene
 from .dataset_io import PngViews, Record, partial_folder, write_manifest, write_scene
 
@@ -42,6 +41,7 @@ LABEL_STREAM = 1        # the label's random stream is default_rng([seed, index,
 # already fill the cores; OpenBLAS's threads, which spin while they wait, only slowed them.
 WORKER_BLAS_THREADS: int | None = 1
 CHUNK = 16  # scenes a worker takes at a time
+RENDERER = "grasp_demo.world.render"  # imported by make_scene, preloaded by the forkserver
 
 
 def scene_id(index: int) -> str:
@@ -94,6 +94,9 @@ def check_facets(k: int) -> None:
 def make_scene(seed: int, index: int, n_views: int = 6, size: int = 128,
                options: SamplerOptions = SamplerOptions()) -> tuple[Record, np.ndarray]:
     """Scene ``index`` of the set made with ``seed``: its record and its (V, S, S) uint8 views."""
+    # imported here: loading the compiled renderer takes about 0.5 s, which the commands that
+    # only read this module's bounds (the CLI's parser) need not pay; the forkserver preloads it
+    from ..world.render import render_views
     scene = sample_scene(seed, index, options)
     views = render_views(scene, n_views=n_views, size=size, jitter=options.jitter,
                          supersample=options.supersample, object_texture=options.object_texture,
@@ -126,13 +129,15 @@ def _worker_init(blas_threads: int | None) -> None:
 def _mp_context() -> mp.context.BaseContext:
     """forkserver where there is one: workers start clean (no threads or locks inherited from a
     parent that imported torch or runs a web server), and only once. The server imports the
-    generator and Qhull before it forks, so a pool then starts in about 0.1 s instead of 0.7
-    on 2 cores (each set of scenes, a retraining's among them, starts a pool)."""
+    generator, its compiled renderer and Qhull before it forks, so a pool then starts in about
+    0.1 s instead of 0.7 on 2 cores (each set of scenes, a retraining's among them, starts a
+    pool)."""
     methods = mp.get_all_start_methods()
     if "forkserver" not in methods:
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload([__name__, "scipy.spatial"])  # no effect once the server runs
+    # no effect once the server runs
+    ctx.set_forkserver_preload([__name__, RENDERER, "scipy.spatial"])
     return ctx
 
 

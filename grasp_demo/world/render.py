@@ -143,32 +143,41 @@ def light_direction(app: Appearance) -> np.ndarray:
     return np.array([np.cos(el) * np.sin(az), -np.cos(el) * np.cos(az), np.sin(el)])
 
 
+def cast_view(cam: Camera, lay: Layout, light: np.ndarray, shadows: bool
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One camera's rays through the compiled caster: per pixel (row-major) the surface met
+    (int8, ``raycast``'s faces, -1 for none), max(0, n . light) with 0 in shadow (float32), and
+    the point met (3, S*S) float32 (the camera's centre for none)."""
+    n, obj = cam.size * cam.size, lay.packed
+    face, ndotl = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.float32)
+    point = np.empty((3, n), dtype=np.float32)
+    raycast.cast(np.asarray(cam.centre, dtype=np.float64), cam.basis,
+                 pixel_grid(cam.size, cam.vfov_deg), lay.env, light, shadows, obj.kinds,
+                 obj.spheres, obj.params, obj.faces, obj.spans, obj.bound, face, ndotl, point)
+    return face, ndotl, point
+
+
 def shade_views(cams: list[Camera], lay: Layout, app: Appearance,
-                object_texture: bool = False) -> list[np.ndarray]:
-    """Brightness in [0, 1] of every pixel of each view of one scene (§3 Lambertian model,
-    shadows).
+                object_texture: bool = False) -> np.ndarray:
+    """Brightness in [0, 1] of every pixel of each view of one scene, (V, S, S) float32 (§3
+    Lambertian model, shadows).
 
     The faint texture lies on the table, the wall and the floor; ``object_texture`` lays it on
     the object too (a renderer variant: §3 does not say which surfaces may be textured)."""
     light = light_direction(app)
-    obj = lay.packed
-    out = []
-    for cam in cams:
-        n = cam.size * cam.size
-        face, ndotl = np.empty(n, dtype=np.int8), np.empty(n, dtype=np.float32)
-        point = np.empty((3, n), dtype=np.float32)
-        raycast.cast(np.asarray(cam.centre, dtype=np.float64), cam.basis,
-                     pixel_grid(cam.size, cam.vfov_deg), lay.env, light, bool(app.shadows),
-                     obj.kinds, obj.spheres, obj.params, obj.faces, obj.spans, obj.bound, face,
-                     ndotl, point)
-        roles = np.array([app.albedo_object, app.albedo_table, app.albedo_wall,
-                          app.albedo_floor], dtype=np.float32)[FACE_ROLE]
+    size = cams[0].size
+    if any(cam.size != size for cam in cams):
+        raise ValueError(f"the views of one scene share a size, got {[c.size for c in cams]}")
+    roles = np.array([app.albedo_object, app.albedo_table, app.albedo_wall, app.albedo_floor],
+                     dtype=np.float32)[FACE_ROLE]
+    out = np.empty((len(cams), size, size), dtype=np.float32)
+    for k, cam in enumerate(cams):
+        face, ndotl, point = cast_view(cam, lay, light, bool(app.shadows))
         texture = (_texture(point[0], point[1] + point[2], app) if app.texture > 0
                    else np.empty(0, dtype=np.float32))
-        bright = np.empty(n, dtype=np.float32)
         raycast.shade(face, ndotl, texture, object_texture, roles, np.float32(1 - app.ambient),
-                      np.float32(app.ambient), np.float32(app.albedo_background), bright)
-        out.append(bright.reshape(cam.size, cam.size))
+                      np.float32(app.ambient), np.float32(app.albedo_background),
+                      out[k].reshape(-1))
     return out
 
 
@@ -196,7 +205,7 @@ def render_views(scene: Scene, n_views: int = 6, size: int = 128, jitter: bool =
         cameras = ring(n_views, size * supersample, rng if jitter else None)
     lay = layout(scene, facets)
     app = scene.appearance
-    img = np.stack(shade_views(cameras, lay, app, object_texture))
+    img = shade_views(cameras, lay, app, object_texture)
     if supersample > 1:
         V, k = img.shape[0], supersample
         img = img.reshape(V, size, k, size, k).mean(axis=(2, 4))
