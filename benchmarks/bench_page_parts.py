@@ -58,7 +58,7 @@ with gr.Blocks() as demo:
                     records_ui.panel()
                 with gr.Tab("Retraining and versions", id=TABS[3]):
                     ui._retrain_panel(w)
-        ui._workspace(w)
+        ui._workspace(ctx, w)
     elif part == "header":
         ui._header(w)
     elif part == "inputs":

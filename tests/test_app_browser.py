@@ -89,7 +89,7 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path, monkeypatch) ->
 
     monkeypatch.setattr(H, "list_corrections", slow_first_listing)
     with browser_page(1280, 900) as page:
-        page.goto(url)
+        page.goto(f"{url}?tab=queue")  # a load with work for the server: a tab to open
         # what only views or an answer fill is not drawn empty: not on the page until then
         expect(page.locator("#save-btn")).to_be_visible(timeout=15_000)  # the workspace is drawn
         for empty in ("#input-gallery", "#steps", "#alternatives", "#explain-tabs", "#result"):
@@ -107,6 +107,8 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path, monkeypatch) ->
         assert not page.locator("[data-testid=status-tracker] .error").first.is_visible()
         expect(page.locator(".toast-body")).to_have_count(0)  # no toast over the corner
         expect(page.locator("#headline")).to_contain_text("Predict failed")
+        expect(page.locator("#next-btn")).to_be_visible()  # the load opened the queue's tab
+        page.get_by_role("tab", name="Predict").click()
 
         # a refused upload says so in the answer's place at once, in no toast
         fake = tmp_path / "fake.png"
@@ -493,13 +495,13 @@ def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path, tiny_d
     with browser_page(390, 844) as page:
         joins = []  # the events the page sends to the queue
         page.on("request", lambda r: joins.append(r.url) if "/queue/join" in r.url else None)
-        page.goto(url)  # a load without a deep link: its own step, and nothing after it
+        page.goto(url)  # a plain load: nothing for the server to do, so no queue call
         expect(page.locator("#save-btn")).to_be_attached(timeout=30_000)
         page.wait_for_timeout(2000)
-        assert len(joins) == 1, joins
+        assert joins == [], joins
         page.goto(f"{url}?example=edge")
         expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
-        assert len(joins) > 2, joins  # the load, then the example's answer
+        assert len(joins) > 1, joins  # the load, then the example's answer
         expect(page.locator("#views tr")).to_have_count(6)
         expect(page.locator("#save-btn")).to_be_enabled(timeout=10_000)
         answer = page.locator("#headline").bounding_box()

@@ -59,6 +59,14 @@ def engine_of(ctx: AppContext) -> Engine:
     return engine
 
 
+def model_missing(ctx: AppContext) -> str | None:
+    """The page's note when no model is loaded (what to do), else None."""
+    if ctx.registry.load_error is None:
+        return None
+    return (f"**No model is loaded**: {ctx.registry.load_error}. Install the weights (see the "
+            "README) or ask an admin to roll back.")
+
+
 def identify(ctx: AppContext, request, typed: str | None, admin: bool = False) -> str:
     try:
         name, is_admin = ctx.identify(request, typed)

@@ -187,7 +187,7 @@ def _details(w: SimpleNamespace) -> None:
         w.result = gr.JSON(elem_id="result", label="Result")
 
 
-def _workspace(w: SimpleNamespace) -> None:
+def _workspace(ctx: AppContext, w: SimpleNamespace) -> None:
     """What Predict and the queue share: the views, the answer, the editor, the explanations."""
     with gr.Row(equal_height=False, elem_id="workspace-row"):
         with gr.Column(scale=2, min_width=260, elem_id="item-col"):
@@ -198,7 +198,8 @@ def _workspace(w: SimpleNamespace) -> None:
         with gr.Column(scale=3, min_width=320, elem_id="answer-col"):
             w.headline = gr.HTML(headline(None, LOW_CONFIDENCE), elem_id="headline")
             _editor(w)
-            w.info = gr.Markdown("Upload views and press **Predict**.", elem_id="info",
+            w.info = gr.Markdown(handlers.model_missing(ctx) or
+                                 "Upload views and press **Predict**.", elem_id="info",
                                  elem_classes=["small-note"])
             # what only an answer fills joins the page with the first one: a page that does
             # not draw them empty loads sooner (docs/app.md, "Where the page load goes")
@@ -302,11 +303,11 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
         with gr.Column(elem_id="page"):
             _header(w)
             with gr.Tabs(elem_id="tabs", selected=TABS[0]) as w.tabs:
-                # the first two keep their contents in the page while hidden: the views and
-                # the session travel with the work in the workspace below
+                # Predict keeps its contents in the page while hidden: the views travel with
+                # the work in the workspace below. The other tabs are drawn when first opened
                 with gr.Tab("Predict", id=TABS[0], render_children=True) as w.tab_predict:
                     _inputs_panel(ctx, w)
-                with gr.Tab("Work queue", id=TABS[1], render_children=True) as w.tab_queue:
+                with gr.Tab("Work queue", id=TABS[1]) as w.tab_queue:
                     _queue_panel(ctx, w)
                 with gr.Tab("Corrections", id=TABS[2]) as w.tab_table:
                     _table_panel(w)
@@ -314,7 +315,7 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
                 with gr.Tab("Retraining and versions", id=TABS[3]) as w.tab_retrain:
                     _retrain_panel(w)
             with gr.Column(elem_id="workspace") as w.workspace:
-                _workspace(w)
+                _workspace(ctx, w)
         page = wire(ctx, demo, w)
         records_ui.wire(ctx, SimpleNamespace(**vars(w), **vars(rec)), page.on)
     guard.install(demo)  # after every event exists

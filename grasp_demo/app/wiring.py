@@ -16,7 +16,7 @@ from . import admin, handlers, records, sessions
 from .answer import LOW_CONFIDENCE, Answered, failed, headline, sequence_hint, waiting
 from .context import AppContext
 from .inline import Errors, catching, clears, says
-from .texts import TABS, VIEWS_CHANGED, clear_answer_js
+from .texts import TABS, VIEWS_CHANGED, clear_answer_js, load_gate_js
 
 PRIVATE = dict(api_visibility="private")
 UNDOC = dict(api_visibility="undocumented")
@@ -456,13 +456,22 @@ def _wire_retrain(page: Page) -> None:
                          api_name="list_versions")
 
 
-def _wire_tabs(w: SimpleNamespace) -> None:
+def _wire_tabs(page: Page) -> None:
     """The workspace (views, answer, editor) belongs to Predict and the queue; it steps aside
-    for the corrections table and retraining."""
+    for the corrections table and retraining. The queue's sessions and the retraining tab's
+    status are listed again each time their tab is opened (the table's own: ``_wire_correct``)."""
+    ctx, w = page.ctx, page.w
     for tab, show in ((w.tab_predict, True), (w.tab_queue, True), (w.tab_table, False),
                       (w.tab_retrain, False)):
         js = f"() => ({{__type__: 'update', visible: {'true' if show else 'false'}}})"
         tab.select(None, None, w.workspace, js=js, queue=False)
+    w.tab_queue.select(lambda: gr.update(choices=admin.session_choices(ctx)), None, w.session,
+                       show_progress="hidden", **PRIVATE)
+    w.tab_retrain.select(lambda: _status(ctx), None,
+                         [w.retrain_line, w.comparison, w.versions, w.job, w.timer],
+                         show_progress="hidden", **PRIVATE).then(
+        lambda: _progress(ctx), None, [w.retrain_bar, w.loss_plot], show_progress="hidden",
+        **PRIVATE)
 
 
 def _admin_only(w: SimpleNamespace) -> list:
@@ -486,9 +495,7 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
             who = (gr.update(), gr.update(), gr.update())
         show_admin = not ctx.auth_on or (account is not None and account.admin)
         ctx.registry.refresh()
-        info = (f"**No model is loaded**: {ctx.registry.load_error}. Install the weights (see "
-                "the README) or ask an admin to roll back." if ctx.registry.load_error else
-                gr.update())
+        info = handlers.model_missing(ctx) or gr.update()
         query = dict(getattr(request, "query_params", {}) or {})
         tab = query.get("tab") if query.get("tab") in TABS else None
         example = query.get("example")
@@ -501,10 +508,14 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
                 *((handlers.example_files(ctx, example), example) if linked
                   else (gr.skip(), gr.skip())))
 
-    demo.load(on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
-                              w.retrain_line, w.comparison, w.versions, w.job, w.timer,
-                              *_admin_only(w), w.tabs, w.workspace, w.views, w.deep_link],
-              api_name="page_load", **UNDOC)
+    # a plain load (no logins, no ?tab= or ?example=) has nothing for the server to do: the
+    # browser's step stops it there, so the page makes no queue call while it is drawn. Each
+    # tab lists what it shows when it is opened (``_wire_tabs``)
+    demo.load(None, None, None, js=load_gate_js(ctx.auth_on), queue=False).success(
+        on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
+                        w.retrain_line, w.comparison, w.versions, w.job, w.timer,
+                        *_admin_only(w), w.tabs, w.workspace, w.views, w.deep_link],
+        api_name="page_load", **UNDOC)
 
     # a deep link to an example (?example=edge) opens with its answer: only such a load sets
     # deep_link (a step after every load kept the page busy for 0.3-0.8 s more)
@@ -523,6 +534,6 @@ def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> Page:
     _wire_table(page)
     _wire_queue(page, predict, outs, answer_then_pictures)
     _wire_retrain(page)
-    _wire_tabs(w)
+    _wire_tabs(page)
     _wire_load(page, demo, predict, outs, answer_then_pictures)
     return page
