@@ -499,6 +499,13 @@ def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path, tiny_d
         expect(page.locator("#save-btn")).to_be_attached(timeout=30_000)
         page.wait_for_timeout(2000)
         assert joins == [], joins
+        # what the server knows now, not what it knew when it built the page (the session was
+        # imported after the server started): listed when its tab is opened
+        page.get_by_role("tab", name="Work queue").click()
+        page.locator("#session input").first.click()
+        expect(page.get_by_role("option", name=f"{sid}: tiny (0 of 8 done)",
+                                exact=True)).to_be_visible(timeout=20_000)
+        page.keyboard.press("Escape")
         page.goto(f"{url}?example=edge")
         expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
         assert len(joins) > 1, joins  # the load, then the example's answer
@@ -590,7 +597,8 @@ def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_
         H.save_correction(ctx, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
     line = "#retrain-status textarea, #retrain-status input"
     with browser_page(1280, 900) as page:
-        page.goto(f"{url}?tab=retrain")
+        page.goto(url)  # a plain load: the tab lists the versions when it is opened
+        page.get_by_role("tab", name="Retraining and versions").click()
         _field(page, "annotator").fill("admin")
         expect(page.locator("#versions")).to_contain_text("(the reference)",
                                                           timeout=20_000)
