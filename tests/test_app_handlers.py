@@ -289,6 +289,13 @@ def test_missing_weights_give_a_clear_message(tmp_path) -> None:
     assert "version 1 cannot be loaded" in ctx.registry.load_error
     with pytest.raises(gr.Error, match="no model is loaded"):
         H.predict(ctx, EXAMPLE_VIEWS[:1])
+    note = H.model_missing(ctx)  # the page's note, drawn with the page: says what to do
+    assert note.startswith("**No model is loaded**") and "Install the weights" in note
+    assert ctx.registry.load_error in note
+
+
+def test_a_loaded_model_gives_no_missing_model_note(ctx) -> None:
+    assert H.model_missing(ctx) is None
 
 
 # --------------------------------------------------------------------------- binding
