@@ -367,6 +367,9 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
         o = admin.import_session(ctx, request, annotator, folder, name, progress)
         return gr.update(choices=o["choices"], value=o["id"]), o["message"]
 
+    # the sessions as they are when the tab is opened (imported, or worked on, since the page)
+    w.tab_queue.select(lambda: gr.update(choices=admin.session_choices(ctx)), None, w.session,
+                       show_progress="hidden", **PRIVATE)
     # views uploaded by hand are not the queue item any more: saving must not mark it done
     w.views.upload(lambda: None, None, w.item, api_name="leave_item", **UNDOC)
     moved = [w.views, w.item, w.progress, w.trail, w.session]
@@ -383,6 +386,11 @@ def _wire_queue(page: Page, predict, outs: list, answer_then_pictures) -> None:
     page.on(w.import_btn.click, import_session, [w.annotator, w.folder, w.session_name],
             [w.session, w.progress], event="import", shown_in=w.progress,
             fmt=says("Not imported"), api_name="import_session", show_progress="minimal")
+
+
+def _status_outputs(w: SimpleNamespace) -> list:
+    """What ``_status`` fills, in its order."""
+    return [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
 
 
 def _status(ctx: AppContext):
@@ -432,17 +440,22 @@ def _wire_retrain(page: Page) -> None:
     def cancel(annotator, request: gr.Request):
         return admin.cancel_retrain(ctx, request, annotator)
 
-    status_outs = [w.retrain_line, w.comparison, w.versions, w.job, w.timer]
+    status_outs = _status_outputs(w)
     bars = [w.retrain_bar, w.loss_plot]
+
+    def refresh_on(listener, **kw):
+        """The status, then the progress bar and the loss plot, on ``listener``."""
+        listener(lambda: _status(ctx), None, status_outs, show_progress="hidden", **kw).then(
+            lambda: _progress(ctx), None, bars, show_progress="hidden", **PRIVATE)
+
     # in the order of ``retrain``'s parameters (and of the API's /retrain)
     form = [w.annotator, w.epochs, w.n_generated, w.accepted_only, w.lr, w.again]
     started = page.on(w.retrain_btn.click, retrain, form, status_outs, event="retrain",
                       shown_in=w.retrain_msg, fmt=says("Not started"), api_name="retrain")
     started.success(lambda: _progress(ctx), None, bars, **PRIVATE)
     started.success(lambda: "", None, w.retrain_msg, queue=False, **PRIVATE)
-    w.timer.tick(lambda: _status(ctx), None, status_outs, api_name="retrain_status",
-                 show_progress="hidden").then(lambda: _progress(ctx), None, bars,
-                                              show_progress="hidden", **PRIVATE)
+    refresh_on(w.timer.tick, api_name="retrain_status")
+    refresh_on(w.tab_retrain.select, **PRIVATE)  # a page left open shows the status as it is
     page.on(w.cancel_btn.click, cancel, w.annotator, w.retrain_msg, event="cancel",
             shown_in=w.retrain_msg, fmt=says("Not cancelled"), api_name="cancel_retrain")
     for btn, fn, inputs, api in ((w.promote_btn, promote, [w.annotator, w.version_no,
@@ -456,22 +469,14 @@ def _wire_retrain(page: Page) -> None:
                          api_name="list_versions")
 
 
-def _wire_tabs(page: Page) -> None:
+def _wire_tabs(w: SimpleNamespace) -> None:
     """The workspace (views, answer, editor) belongs to Predict and the queue; it steps aside
-    for the corrections table and retraining. The queue's sessions and the retraining tab's
-    status are listed again each time their tab is opened (the table's own: ``_wire_correct``)."""
-    ctx, w = page.ctx, page.w
+    for the corrections table and retraining. (Each tab lists what it shows when it is opened,
+    with its other events.)"""
     for tab, show in ((w.tab_predict, True), (w.tab_queue, True), (w.tab_table, False),
                       (w.tab_retrain, False)):
         js = f"() => ({{__type__: 'update', visible: {'true' if show else 'false'}}})"
         tab.select(None, None, w.workspace, js=js, queue=False)
-    w.tab_queue.select(lambda: gr.update(choices=admin.session_choices(ctx)), None, w.session,
-                       show_progress="hidden", **PRIVATE)
-    w.tab_retrain.select(lambda: _status(ctx), None,
-                         [w.retrain_line, w.comparison, w.versions, w.job, w.timer],
-                         show_progress="hidden", **PRIVATE).then(
-        lambda: _progress(ctx), None, [w.retrain_bar, w.loss_plot], show_progress="hidden",
-        **PRIVATE)
 
 
 def _admin_only(w: SimpleNamespace) -> list:
@@ -513,8 +518,8 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
     # tab lists what it shows when it is opened (``_wire_tabs``)
     demo.load(None, None, None, js=load_gate_js(ctx.auth_on), queue=False).success(
         on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
-                        w.retrain_line, w.comparison, w.versions, w.job, w.timer,
-                        *_admin_only(w), w.tabs, w.workspace, w.views, w.deep_link],
+                        *_status_outputs(w), *_admin_only(w), w.tabs, w.workspace, w.views,
+                        w.deep_link],
         api_name="page_load", **UNDOC)
 
     # a deep link to an example (?example=edge) opens with its answer: only such a load sets
@@ -534,6 +539,6 @@ def wire(ctx: AppContext, demo: gr.Blocks, w: SimpleNamespace) -> Page:
     _wire_table(page)
     _wire_queue(page, predict, outs, answer_then_pictures)
     _wire_retrain(page)
-    _wire_tabs(page)
+    _wire_tabs(w)
     _wire_load(page, demo, predict, outs, answer_then_pictures)
     return page
