@@ -23,7 +23,7 @@ from PIL import Image  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE_VIEWS = sorted(str(p) for p in (REPO / "examples" / "top" / "s000000").glob("*.png"))
-_SERVERS: dict[str, tuple] = {}
+_SERVERS: dict[str, tuple[Path, tuple]] = {}  # key: (data folder, (url, demo))
 
 
 def make_checkpoint(path: Path, seed: int = 0) -> Path:
@@ -78,9 +78,15 @@ def free_port() -> int:
 
 
 def launch(key: str, data_dir: Path, weights: Path, users=None) -> tuple[str, object]:
-    """Start (once per key) an in-process server; returns (url, demo)."""
+    """Start (once per key and data folder) an in-process server; returns (url, demo).
+
+    A module fixture made again in the same worker (xdist's worksteal can split a module)
+    brings a new data folder: it gets a new server, not the one serving the old folder."""
     if key in _SERVERS:
-        return _SERVERS[key]
+        folder, served = _SERVERS[key]
+        if folder == Path(data_dir):
+            return served
+        served[1].close()
     from grasp_demo.app import build_demo, launch_kwargs, queued
 
     demo = build_demo(data_dir, weights=weights, users=users)
@@ -88,7 +94,7 @@ def launch(key: str, data_dir: Path, weights: Path, users=None) -> tuple[str, ob
     _, url, _ = queued(demo).launch(
         server_name="127.0.0.1", server_port=free_port(), prevent_thread_lock=True, quiet=True,
         **launch_kwargs(demo))
-    _SERVERS[key] = (url, demo)
+    _SERVERS[key] = (Path(data_dir), (url, demo))
     atexit.register(demo.close)
     return url, demo
 
