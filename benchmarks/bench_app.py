@@ -45,6 +45,7 @@ sys.path.insert(0, str(REPO))
 TARGET_MS = 300.0      # gradio_client round trip (issue 4)
 API_TARGET_MS = 50.0   # httpx round trip of POST /api/v1/predict (issue 33)
 API_TARGET_RATE = 30.0  # predictions/s under 8 concurrent API clients (issue 33)
+PAGE_TARGET_MS = 1000.0  # the front page's load until its controls exist (issue 33)
 
 
 def _weights(path: Path, tmp: Path) -> tuple[Path, str]:
@@ -277,28 +278,50 @@ class PageTimes:
     server_cpu: list[float] = field(default_factory=list)  # ms, a first load until answered
 
 
-def bench_page(url: str, n: int = 5) -> PageTimes | None:
+@dataclass(frozen=True)
+class Kind:
+    """A kind of page: where it is on its server, the selectors that must exist before its
+    controls count as there, what is clicked then, and the script that says the click's answer
+    shows; ``again``: click again until it does (a Gradio page's click does nothing until its
+    script is ready)."""
+
+    path: str
+    controls: tuple[str, ...]
+    click: str
+    answered: str
+    again: bool = True
+
+
+FLOOR = Kind("", ("#predict-btn", "#save-btn"), "#predict-btn", ANSWERED)
+WORKBENCH = Kind("app", ("#predict-btn", "#save-btn"), "#predict-btn", ANSWERED)
+# the front page (not Gradio's): its controls, then a click on an example until its answer shows
+FRONT = Kind("", ("#predict", "#example-top"), "#example-top",
+             "() => !document.querySelector('#result').hidden", again=False)
+
+
+def bench_page(url: str, kind: Kind, n: int = 5) -> PageTimes | None:
     """``bench_pages`` of one page (None without Playwright or Chromium)."""
-    out = bench_pages([url], n)
+    out = bench_pages([(url, kind)], n)
     return None if out is None else out[0]
 
 
-def until_controls(context, url: str) -> tuple[object, float]:
+def until_controls(context, url: str, kind: Kind) -> tuple[object, float]:
     """A new page of browser ``context`` loaded from ``url`` until its controls exist; returns
     the page and when its load began (``time.perf_counter``)."""
     page = context.new_page()
     t0 = time.perf_counter()
-    page.goto(url)
-    page.wait_for_selector("#predict-btn")
-    page.wait_for_selector("#save-btn")  # the answer panel
+    page.goto(url + kind.path)
+    for selector in kind.controls:
+        page.wait_for_selector(selector)
     return page, t0
 
 
-def bench_pages(urls: list[str], n: int, deep_link: bool = False,
+def bench_pages(pages: list[tuple[str, Kind]], n: int, deep_link: bool = False,
                 pids: list[int] | None = None) -> list[PageTimes] | None:
-    """``PageTimes`` of several pages in ``n`` rounds, each round loading each page once in a
-    new browser context, then again in that context; the deep link (with ``deep_link``) in
-    another new context. ``pids``: the servers' processes, one a page."""
+    """``PageTimes`` of several pages (a server's URL and the kind of page) in ``n`` rounds,
+    each round loading each page once in a new browser context, then again in that context;
+    the deep link (with ``deep_link``) in another new context. ``pids``: the servers'
+    processes, one a page."""
     chromium = "/usr/bin/chromium"
     try:
         from playwright.sync_api import TimeoutError as PlaywrightTimeout
@@ -307,19 +330,20 @@ def bench_pages(urls: list[str], n: int, deep_link: bool = False,
         return None
     if not os.path.exists(chromium):
         return None
-    out = [PageTimes() for _ in urls]
+    out = [PageTimes() for _ in pages]
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_FLAGS)
         for _ in range(n):
-            for k, (url, times) in enumerate(zip(urls, out)):
+            for k, ((url, kind), times) in enumerate(zip(pages, out)):
                 ticks = cpu_ticks(pids[k]) if pids else 0
                 context = browser.new_context(viewport=VIEWPORT)
-                page, t0 = until_controls(context, url)
+                page, t0 = until_controls(context, url, kind)
                 times.controls.append((time.perf_counter() - t0) * 1000)
-                while True:  # a click before the page's script is ready does nothing: again
-                    page.locator("#predict-btn").click()
+                while True:
+                    page.locator(kind.click).click()
                     try:
-                        page.wait_for_function(ANSWERED, timeout=150)
+                        page.wait_for_function(kind.answered,
+                                               timeout=150 if kind.again else 60_000)
                         break
                     except PlaywrightTimeout:
                         continue
@@ -328,19 +352,26 @@ def bench_pages(urls: list[str], n: int, deep_link: bool = False,
                     times.server_cpu.append(
                         (cpu_ticks(pids[k]) - ticks) * 1000 / os.sysconf("SC_CLK_TCK"))
                 page.close()
-                page, t0 = until_controls(context, url)
+                page, t0 = until_controls(context, url, kind)
                 times.returned.append((time.perf_counter() - t0) * 1000)
                 page.close()
                 context.close()
                 if deep_link:
                     page = browser.new_page(viewport=VIEWPORT)
                     t0 = time.perf_counter()
-                    page.goto(url + "?example=edge")
+                    page.goto(url + kind.path + "?example=edge")
                     page.wait_for_function(LINKED_ANSWER, timeout=60_000)
                     times.linked.append((time.perf_counter() - t0) * 1000)
                     page.close()
         browser.close()
     return out
+
+
+def workbench_of(url: str) -> Kind:
+    """The workbench of a server: at ``/app`` since the front page took ``/``, else at ``/``
+    (a checkout from before)."""
+    import httpx
+    return WORKBENCH if httpx.get(url + WORKBENCH.path, timeout=10).status_code == 200 else FLOOR
 
 
 def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> None:
@@ -349,15 +380,15 @@ def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> 
                                                                  other)]
     try:
         time.sleep(3)
-        pages = bench_pages([url for url, _ in apps], rounds + 1, deep_link=True,  # 1: warm-up
-                            pids=[proc.pid for _, proc in apps])
+        pages = bench_pages([(url, workbench_of(url)) for url, _ in apps], rounds + 1,
+                            deep_link=True, pids=[proc.pid for _, proc in apps])  # 1: warm-up
     finally:
         for _, proc in apps:
             proc.terminate()
             proc.wait(30)
     if pages is None:
         sys.exit("page load needs playwright and /usr/bin/chromium")
-    print(f"page load in chromium, {rounds} alternating rounds (after one), cpus: "
+    print(f"workbench page load in chromium, {rounds} alternating rounds (after one), cpus: "
           f"{os.cpu_count()}")
     kinds = (("controls", "until the controls exist"),
              ("answered", "until a click on Predict is answered"),
@@ -429,23 +460,31 @@ def main() -> None:
                       f"{verdict}")
             ratio = rates["httpx API"] / rates["gradio_client (ssl_verify=False)"]
             print(f"  the API serves {ratio:.1f} x as many predictions/s")
-            pages = bench_page(url)
+            pages = bench_page(url, FRONT)
             if pages is None:
                 print("page load: skipped (playwright or /usr/bin/chromium missing)")
             else:
+                workbench = bench_page(url, WORKBENCH)
                 floor_url, floor = start_floor_page()
                 try:
-                    least = bench_page(floor_url)
+                    least = bench_page(floor_url, FLOOR)
                 finally:
                     floor.terminate()
                     floor.wait(30)
-                for label, t in (("the app", pages), ("a page of two Gradio buttons", least)):
+                for label, t, click in (
+                        ("the front page (/)", pages, "an example's answer shows"),
+                        ("the workbench (/app)", workbench, "a click on Predict is answered"),
+                        ("a page of two Gradio buttons", least, "a click is answered")):
+                    controls = statistics.median(t.controls[1:])
+                    verdict = "" if t is not pages else \
+                        f" (target <= {PAGE_TARGET_MS:.0f} ms: " \
+                        f"{'met' if controls <= PAGE_TARGET_MS else 'NOT met'})"
                     print(f"page load in chromium until the controls exist, {label}: first "
-                          f"{t.controls[0]:.0f} ms, median of the rest "
-                          f"{statistics.median(t.controls[1:]):.0f} ms; until a click on Predict "
-                          f"is answered: first {t.answered[0]:.0f} ms, median of the rest "
-                          f"{statistics.median(t.answered[1:]):.0f} ms; on a return visit "
-                          f"(the browser's cache warm) {statistics.median(t.returned):.0f} ms")
+                          f"{t.controls[0]:.0f} ms, median of the rest {controls:.0f} ms"
+                          f"{verdict}; until {click}: first {t.answered[0]:.0f} ms, median of "
+                          f"the rest {statistics.median(t.answered[1:]):.0f} ms; on a return "
+                          f"visit (the browser's cache warm) "
+                          f"{statistics.median(t.returned):.0f} ms")
             print(f"load average after: {os.getloadavg()[0]:.2f}")
         finally:
             proc.terminate()

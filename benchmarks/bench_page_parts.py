@@ -27,7 +27,7 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from bench_app import CHROMIUM_FLAGS, VIEWPORT, _port, cpu_ticks, until_controls  # noqa: E402
+from bench_app import CHROMIUM_FLAGS, FLOOR, VIEWPORT, _port, cpu_ticks, until_controls  # noqa: E402
 
 PARTS = ("floor", "header", "inputs", "editor", "tables", "explanations", "gallery", "home",
          "full")
@@ -123,7 +123,7 @@ def main() -> None:
                     url, proc = servers[part]
                     before = cpu_ticks(proc.pid)
                     context = browser.new_context(viewport=VIEWPORT)
-                    page, t0 = until_controls(context, url)
+                    page, t0 = until_controls(context, url, FLOOR)
                     if r:  # the first round warms the servers up
                         times[part].append((time.perf_counter() - t0) * 1000)
                         ticks[part] += cpu_ticks(proc.pid) - before

@@ -140,7 +140,7 @@ def test_docs_and_schema_are_served_offline(client) -> None:
 def test_the_pages_build_files_are_compressed_once_and_immutable(client) -> None:
     """The app's server keeps Gradio's build files compressed (``static_cache``); the page
     itself, which holds the user's config, is never marked cacheable."""
-    page = client.get("/")
+    page = client.get("/app")  # the workbench
     assert page.status_code == 200 and "cache-control" not in page.headers
     script = re.search(r'src="\./(assets/index-[^"]+\.js)"', page.text).group(1)
     first, second = (client.get(script, headers={"Accept-Encoding": "br"}) for _ in range(2))

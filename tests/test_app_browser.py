@@ -13,51 +13,17 @@ import itertools
 import json
 import os
 import re
-import shutil
 import time
-from contextlib import contextmanager
 
 import pytest
 from app_support import EXAMPLE_VIEWS, REPO, launch, make_checkpoint
+from browser_support import browser_page, needs_chromium, one_chromium
 
+from grasp_demo.app.front import WORKBENCH
 from grasp_demo.app.promotion import LIKELIER_ROW
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-
-pytestmark = pytest.mark.skipif(not os.path.exists(CHROMIUM),
-                                reason="Debian's chromium is not installed (.ci/run installs it)")
-
-
-_CHROMIUM: list = []  # (playwright, browser), started by the first test of this module
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_chromium():
-    """One Chromium for the module's tests (each gets its own context: no cookies, storage or
-    cache shared), stopped after the last."""
-    yield
-    if _CHROMIUM:
-        playwright, browser = _CHROMIUM.pop()
-        browser.close()
-        playwright.stop()
-
-
-@contextmanager
-def browser_page(width: int, height: int):
-    """A fresh page of that size, in a fresh context of the module's Chromium, closed
-    afterwards."""
-    if not _CHROMIUM:
-        from playwright.sync_api import sync_playwright
-        playwright = sync_playwright().start()
-        _CHROMIUM.append((playwright, playwright.chromium.launch(executable_path=CHROMIUM,
-                                                                 args=ARGS)))
-    context = _CHROMIUM[0][1].new_context(viewport={"width": width, "height": height})
-    try:
-        yield context.new_page()
-    finally:
-        context.close()
+pytestmark = needs_chromium
+_one_chromium = one_chromium  # the module's Chromium, stopped after its last test
 
 
 def _value(page, elem_id: str) -> str:
@@ -89,7 +55,7 @@ def test_upload_predict_correct_save_in_a_real_browser(tmp_path, monkeypatch) ->
 
     monkeypatch.setattr(H, "list_corrections", slow_first_listing)
     with browser_page(1280, 900) as page:
-        page.goto(f"{url}?tab=queue")  # a load with work for the server: a tab to open
+        page.goto(f"{url}{WORKBENCH}?tab=queue")  # a load with work for the server: a tab to open
         # what only views or an answer fill is not drawn empty: not on the page until then
         expect(page.locator("#save-btn")).to_be_visible(timeout=15_000)  # the workspace is drawn
         for empty in ("#input-gallery", "#steps", "#alternatives", "#explain-tabs", "#result"):
@@ -224,7 +190,7 @@ def test_work_queue_without_the_mouse(tmp_path, tiny_dataset) -> None:
     progress = "#progress textarea, #progress input"
     claimed = "SELECT claimed_by FROM session_items WHERE id = ?"
     with browser_page(1024, 768) as page:  # a laptop
-        page.goto(url)
+        page.goto(url + WORKBENCH)
         page.locator("#annotator textarea, #annotator input").first.fill("quinn")
         page.get_by_role("tab", name="Work queue").click()
         # a failed import: its message stays in Progress; no pill covers the session list
@@ -347,7 +313,7 @@ def test_race_example_edge_then_side_then_save(tmp_path) -> None:
     assert answer["edge"] != answer["side"]
     count = "SELECT COUNT(*) FROM corrections"
     with browser_page(1280, 900) as page:
-        page.goto(url)
+        page.goto(url + WORKBENCH)
         _field(page, "annotator").fill("rita")
         save, accept = page.locator("#save-btn"), page.locator("#accept-btn")
         expect(save).to_be_disabled(timeout=15_000)  # no answer yet
@@ -411,7 +377,7 @@ def test_race_queue_next_accept_save_in_quick_succession(tmp_path, tiny_dataset)
     engine = ctx.registry.engine
     answer_now = engine.predict
     with browser_page(1024, 768) as page:
-        page.goto(url)
+        page.goto(url + WORKBENCH)
         _field(page, "annotator").fill("quinn")
         page.get_by_role("tab", name="Work queue").click()
         _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
@@ -443,7 +409,7 @@ def test_race_queue_next_accept_save_in_quick_succession(tmp_path, tiny_dataset)
 
 
 def _login(page, url: str, name: str, password: str) -> None:
-    page.goto(url)
+    page.goto(url + WORKBENCH)
     page.get_by_label("username").fill(name)
     page.get_by_label("password").fill(password)
     page.get_by_role("button", name="Login").click()
@@ -495,7 +461,7 @@ def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path, tiny_d
     with browser_page(390, 844) as page:
         joins = []  # the events the page sends to the queue
         page.on("request", lambda r: joins.append(r.url) if "/queue/join" in r.url else None)
-        page.goto(url)  # a plain load: nothing for the server to do, so no queue call
+        page.goto(url + WORKBENCH)  # a plain load: nothing for the server to do, so no queue call
         expect(page.locator("#save-btn")).to_be_attached(timeout=30_000)
         page.wait_for_timeout(2000)
         assert joins == [], joins
@@ -506,7 +472,7 @@ def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path, tiny_d
         expect(page.get_by_role("option", name=f"{sid}: tiny (0 of 8 done)",
                                 exact=True)).to_be_visible(timeout=20_000)
         page.keyboard.press("Escape")
-        page.goto(f"{url}?example=edge")
+        page.goto(f"{url}{WORKBENCH}?example=edge")
         expect(page.locator("#headline .has-answer")).to_be_visible(timeout=30_000)
         assert len(joins) > 1, joins  # the load, then the example's answer
         expect(page.locator("#views tr")).to_have_count(6)
@@ -520,12 +486,12 @@ def test_phone_deep_link_opens_an_example_with_its_answer_first(tmp_path, tiny_d
         expect(page.locator("#saliency img")).to_be_visible(timeout=30_000)
         _scroll_through(page)
         page.screenshot(path=shot, full_page=True)
-        page.goto(f"{url}?tab=corrections")
+        page.goto(f"{url}{WORKBENCH}?tab=corrections")
         expect(page.locator("#corrections")).to_be_visible(timeout=20_000)
         expect(page.locator("#workspace")).to_be_hidden()
         expect(page.locator("#next-btn")).to_be_hidden()  # the queue's bar is the queue's
 
-        page.goto(f"{url}?tab=queue")
+        page.goto(f"{url}{WORKBENCH}?tab=queue")
         _field(page, "annotator").fill("pat")
         _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
         page.locator("#next-btn").click()
@@ -571,7 +537,7 @@ def test_a_keyboard_annotator_corrects_every_item_without_a_mismatch(tmp_path,
     ctx = demo.grasp_ctx
     sid = A.import_session(ctx, None, "admin", str(tiny_dataset), "tiny")["id"]
     with browser_page(1280, 800) as page:
-        page.goto(f"{url}?tab=queue")
+        page.goto(f"{url}{WORKBENCH}?tab=queue")
         _field(page, "annotator").fill("kim")
         _pick(page, "session", f"{sid}: tiny (0 of 8 done)")
         for btn in ("#next-btn", "#save-btn", "#accept-btn", "#strategy-FAIL"):
@@ -597,7 +563,7 @@ def test_retraining_from_the_page_shows_a_bar_a_loss_plot_and_the_promotion(tmp_
         H.save_correction(ctx, None, EXAMPLE_VIEWS[k:k + 3], "reach:top fail", seq, "ann", "", 1)
     line = "#retrain-status textarea, #retrain-status input"
     with browser_page(1280, 900) as page:
-        page.goto(url)  # a plain load: the tab lists the versions when it is opened
+        page.goto(url + WORKBENCH)  # a plain load: the tab lists the versions when it is opened
         page.get_by_role("tab", name="Retraining and versions").click()
         _field(page, "annotator").fill("admin")
         expect(page.locator("#versions")).to_contain_text("(the reference)",

@@ -6,10 +6,12 @@ import json
 
 from ..spec import MEANINGS, STRATEGIES
 
-INTRO = """
-# GraspWorld: which grasp would a soft hand use?
+TITLE = "GraspWorld: which grasp would a soft hand use?"
+INTRO = f"""
+# {TITLE}
 Views of **one object on a table** in, a grasp strategy out, with why. Annotators correct the
-answers, and the corrections retrain the model here.
+answers, and the corrections retrain the model here. [The quick page](./) answers without the
+workbench.
 """
 
 TABS = ("predict", "queue", "corrections", "retrain")  # tab ids, as ?tab= in the address
@@ -124,6 +126,9 @@ def load_gate_js(always: bool) -> str:
 
 CSS = """
 .gradio-container { max-width: 1400px !important; }
+/* Gradio draws a bar of its pages even with gr.Navbar(visible=False); the workbench is the only
+   one (the front page is not Gradio's), and its header links back */
+.nav-holder { display: none !important; }
 #steps, #alternatives { font-size: 0.95em; }
 #saliency img, #pseudo img, #input-gallery img, #record-views img { image-rendering: pixelated; }
 #intro h1 { margin-bottom: 0.2em; }

@@ -19,7 +19,7 @@ import gradio as gr
 
 from ..checkpoint import DEFAULT_WEIGHTS
 from ..spec import PRIMITIVES, STRATEGIES
-from . import admin, corrections, guard, handlers, records_ui, texts
+from . import admin, corrections, front, guard, handlers, records_ui, texts
 from .answer import LOW_CONFIDENCE, headline
 from .context import EXAMPLES_DIR, AppContext, User
 from .images import MAX_FILE_BYTES
@@ -300,6 +300,9 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
     ctx = AppContext.create(data_dir, weights, users, examples_dir)
     w = SimpleNamespace()
     with gr.Blocks(title="GraspWorld: grasp strategies") as demo:
+        gr.Navbar(visible=False)  # Gradio's own "/" is the front page's (front.py)
+    with demo.route("Workbench", front.WORKBENCH, show_in_navbar=False):
+        gr.Navbar(visible=False)
         with gr.Column(elem_id="page"):
             _header(w)
             with gr.Tabs(elem_id="tabs", selected=TABS[0]) as w.tabs:
@@ -350,7 +353,8 @@ def launch_kwargs(demo: gr.Blocks) -> dict:
               allowed_paths=[str(ctx.examples_dir)],
               blocked_paths=[str(ctx.store.data_dir), str(ctx.registry.shipped)],
               enable_monitoring=False,
-              app_kwargs={"routes": [mount(ctx)], "middleware": [Middleware(StaticCache)]})
+              app_kwargs={"routes": [*front.routes(ctx), mount(ctx)],
+                          "middleware": [Middleware(StaticCache)]})
     if ctx.auth_on:
         kw["auth"] = ctx.check_login
         kw["auth_message"] = "Log in with the account your admin gave you."

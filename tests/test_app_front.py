@@ -1,0 +1,178 @@
+"""The front page at ``/`` (``grasp_demo/app/front.py``): over HTTP, and in a real browser.
+
+It answers through ``POST /api/v1/predict``, so its answers are checked against the API's for the
+same files; the workbench (the Gradio page) has moved to ``/app``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from pathlib import Path
+
+import httpx
+import pytest
+from app_support import EXAMPLE_VIEWS, REPO, launch, make_checkpoint
+from browser_support import CHROMIUM, browser_page, one_chromium
+
+from grasp_demo.app import front
+from grasp_demo.app.context import User
+
+SHIPPED = REPO / "weights" / "grasp_net.pt"
+_one_chromium = one_chromium  # the module's Chromium, stopped after its last test
+browser = pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                             reason="Debian's chromium is not installed (.ci/run installs it)")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    return launch("front", tmp_path_factory.mktemp("front") / "data", SHIPPED)
+
+
+@pytest.fixture(scope="module")
+def client(server):
+    with httpx.Client(base_url=server[0], timeout=60) as c:
+        yield c
+
+
+def _settings(page: str) -> dict:
+    return json.loads(re.search(r'<script type="application/json" id="settings">(.*?)</script>',
+                                page, re.S).group(1).replace("<\\/", "</"))
+
+
+def _answer(client, paths) -> dict:
+    files = [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in paths]
+    r = client.post("/api/v1/predict", files=files, data={"beam": "3", "n_best": "3"})
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_the_front_page_is_one_small_request_holding_the_examples(client, server) -> None:
+    r = client.get("/")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert len(r.content) < 40_000  # script and styles inside: no second request to show it
+    assert "<script src" not in r.text and "<link" not in r.text
+    s = _settings(r.text)
+    ctx = server[1].grasp_ctx
+    assert sorted(s["examples"]) == ["edge", "fail", "flip", "pinch", "side", "top", "wall"]
+    assert len(s["examples"]["edge"]) == 6
+    assert s["api"] == "./api/v1/predict" and s["workbench"] == "./app"
+    assert 'href="./app"' in r.text and 'href="./api/v1/docs"' in r.text
+    assert ctx.examples_dir.name == "examples"
+    assert client.head("/").status_code == 200
+
+
+def test_the_example_views_are_served_and_nothing_else(client) -> None:
+    s = _settings(client.get("/").text)
+    for url in s["examples"]["edge"]:
+        r = client.get(url.removeprefix("."))
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+        assert r.content == (REPO / "examples" / url.split("/example-views/")[1]).read_bytes()
+        assert "max-age" in r.headers["cache-control"]
+    for bad in ("/example-views/edge/s000003/v99.png",  # not a view of the set
+                "/example-views/nope/s000003/v00.png",  # not a set
+                "/example-views/edge/s000003/manifest.jsonl",
+                "/example-views/edge/%2e%2e/make_examples.py",  # out of the set's folder
+                "/example-views/edge/..%2F..%2Fweights/grasp_net.pt"):
+        r = client.get(bad)
+        assert r.status_code == 404, bad
+        assert "no example view" in r.text or r.status_code == 404
+
+
+def test_the_workbench_moved_to_app_and_old_links_follow_it(client) -> None:
+    r = client.get("/app")
+    assert r.status_code == 200 and "gradio" in r.text.lower()
+    r = client.get("/?tab=queue")
+    assert r.status_code == 307 and r.headers["location"] == "./app?tab=queue"
+    assert client.get("/?example=edge").status_code == 200  # answered on the front page
+
+
+def test_with_logins_the_front_page_sends_everyone_to_the_workbench(tmp_path) -> None:
+    users = {"ann": User("ann", "ann-pw", "annotator")}
+    url, _ = launch("front-auth", tmp_path / "data", make_checkpoint(tmp_path / "w.pt"), users)
+    r = httpx.get(url + "?example=edge", timeout=30)
+    assert r.status_code == 307 and r.headers["location"] == "./app?example=edge"
+    assert httpx.get(url + front.WORKBENCH, timeout=30).status_code == 200  # its login page
+
+
+# ---------------------------------------------------------------------------------- browser
+
+
+def _overflow(page) -> int:
+    return page.evaluate("document.scrollingElement.scrollWidth - window.innerWidth")
+
+
+@browser
+def test_an_example_answers_as_the_api_does_on_a_phone(client, server, tmp_path) -> None:
+    url = server[0]
+    want = _answer(client, front.handlers.example_files(server[1].grasp_ctx, "edge"))
+    with browser_page(390, 844) as page:
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url)
+        page.click("#example-edge")
+        page.wait_for_selector("#result:not([hidden])")
+        assert page.inner_text("#headline").startswith(want["strategy"])
+        steps = page.locator("#steps li code").all_inner_texts()
+        assert steps == want["sequence"]
+        rows = page.locator("#alternatives tbody tr").count()
+        assert rows == len(want["alternatives"])
+        assert page.locator("#thumbs img").count() == 6
+        assert page.get_attribute("#example-edge", "aria-pressed") == "true"
+        assert page.get_attribute("#explain", "href") == "./app?example=edge"
+        assert _overflow(page) <= 0  # nothing wider than a phone
+        page.screenshot(path=str(tmp_path / "front-phone.png"), full_page=True)
+        page.click("#explain")  # the workbench opens the same example, without Gradio's bar
+        page.wait_for_selector("#save-btn")
+        assert page.url.endswith("/app?example=edge")
+        assert not page.locator(".nav-holder").is_visible()
+        assert errors == []
+
+
+@browser
+def test_uploaded_views_and_bad_files_in_a_real_browser(client, server, tmp_path) -> None:
+    url = server[0]
+    want = _answer(client, EXAMPLE_VIEWS)
+    bad = tmp_path / "notes.png"
+    bad.write_text("not an image")
+    with browser_page(1280, 900) as page:
+        page.goto(url)
+        page.set_input_files("#files", EXAMPLE_VIEWS)
+        assert page.locator("#thumbs img").count() == len(EXAMPLE_VIEWS)
+        page.click("#predict")
+        page.wait_for_selector("#result:not([hidden])")
+        assert page.locator("#steps li code").all_inner_texts() == want["sequence"]
+        assert "Open the workbench" in page.inner_text("#explain")
+        page.set_input_files("#files", [str(bad)])
+        assert page.is_hidden("#result")  # an answer never stays beside other views
+        page.click("#predict")
+        page.wait_for_selector("#error:not([hidden])")
+        assert "notes.png" in page.inner_text("#error")  # the API's message, naming the file
+        page.set_input_files("#files", [EXAMPLE_VIEWS[0]] * 13)
+        assert "choose 1 to 12" in page.inner_text("#error")
+        page.goto(url + "?example=nope")
+        assert "no example set" in page.inner_text("#error")
+
+
+@browser
+def test_a_late_answer_never_shows_beside_newer_views(client, server) -> None:
+    url, ctx = server[0], server[1].grasp_ctx
+    late, soon = (_answer(client, front.handlers.example_files(ctx, n)) for n in ("edge", "top"))
+    assert late["strategy"] != soon["strategy"]
+    with browser_page(1280, 900) as page:
+        # the first prediction's answer comes back 1.5 s late
+        page.add_init_script("""(() => { const real = window.fetch; let n = 0;
+          window.fetch = (u, o) => { const p = real(u, o);
+            if (String(u).includes('predict') && n++ === 0)
+              return p.then(r => new Promise(ok => setTimeout(() => ok(r), 1500)));
+            return p; }; })();""")
+        page.goto(url)
+        page.click("#example-edge")
+        page.wait_for_selector("#predict[aria-busy=true]")
+        page.click("#example-top")
+        page.wait_for_selector("#result:not([hidden])")
+        page.wait_for_timeout(2000)  # the late answer has arrived by now
+        assert page.inner_text("#headline").startswith(soon["strategy"])
+        assert page.get_attribute("#example-top", "aria-pressed") == "true"
+        assert page.get_attribute("#predict", "aria-busy") is None
