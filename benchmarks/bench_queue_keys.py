@@ -129,7 +129,7 @@ def run(args) -> dict:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         try:
             page = browser.new_page(viewport={"width": width, "height": height})
-            page.goto(f"{url}?tab=queue")
+            page.goto(f"{url}app?tab=queue")
             _field(page, "annotator").fill("bench")
             page.locator("#session input").first.click()
             page.get_by_role("option", name=f"{sid}: bench (0 of {args.n} done)").click()

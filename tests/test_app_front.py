@@ -20,6 +20,8 @@ from grasp_demo.app import front
 from grasp_demo.app.context import User
 
 SHIPPED = REPO / "weights" / "grasp_net.pt"
+# FRONT_SCREENSHOTS=docs saves docs/front.png (1280 px) and docs/front_phone.png (390 px)
+SHOTS = os.environ.get("FRONT_SCREENSHOTS")
 _one_chromium = one_chromium  # the module's Chromium, stopped after its last test
 browser = pytest.mark.skipif(not os.path.exists(CHROMIUM),
                              reason="Debian's chromium is not installed (.ci/run installs it)")
@@ -77,7 +79,7 @@ def test_the_example_views_are_served_and_nothing_else(client) -> None:
                 "/example-views/edge/..%2F..%2Fweights/grasp_net.pt"):
         r = client.get(bad)
         assert r.status_code == 404, bad
-        assert "no example view" in r.text or r.status_code == 404
+        assert "no example view" in r.text or "Not Found" in r.text
 
 
 def test_the_workbench_moved_to_app_and_old_links_follow_it(client) -> None:
@@ -122,7 +124,7 @@ def test_an_example_answers_as_the_api_does_on_a_phone(client, server, tmp_path)
         assert page.get_attribute("#example-edge", "aria-pressed") == "true"
         assert page.get_attribute("#explain", "href") == "./app?example=edge"
         assert _overflow(page) <= 0  # nothing wider than a phone
-        page.screenshot(path=str(tmp_path / "front-phone.png"), full_page=True)
+        page.screenshot(path=str(Path(SHOTS or tmp_path) / "front_phone.png"), full_page=True)
         page.click("#explain")  # the workbench opens the same example, without Gradio's bar
         page.wait_for_selector("#save-btn")
         assert page.url.endswith("/app?example=edge")
@@ -144,6 +146,7 @@ def test_uploaded_views_and_bad_files_in_a_real_browser(client, server, tmp_path
         page.wait_for_selector("#result:not([hidden])")
         assert page.locator("#steps li code").all_inner_texts() == want["sequence"]
         assert "Open the workbench" in page.inner_text("#explain")
+        page.screenshot(path=str(Path(SHOTS or tmp_path) / "front.png"))
         page.set_input_files("#files", [str(bad)])
         assert page.is_hidden("#result")  # an answer never stays beside other views
         page.click("#predict")

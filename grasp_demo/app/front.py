@@ -19,7 +19,6 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
-import gradio as gr
 from starlette.requests import Request
 from starlette.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from starlette.routing import Route
@@ -49,11 +48,11 @@ def _assets() -> tuple[str, str, str]:
                  for name in ("page.html", "page.css", "page.js"))
 
 
-def _examples(ctx: AppContext) -> dict[str, list[str]]:
-    """Each example set's view addresses on this server, in ring order."""
+def _example_views(ctx: AppContext) -> dict[str, dict[str, Path]]:
+    """Each example set's views, in ring order: their paths under VIEWS_PATH, and their files."""
     root = ctx.examples_dir
-    return {name: [f".{VIEWS_PATH}/{Path(f).relative_to(root).as_posix()}"
-                   for f in handlers.example_files(ctx, name)]
+    return {name: {Path(f).relative_to(root).as_posix(): Path(f)
+                   for f in handlers.example_files(ctx, name)}
             for name in handlers.examples(ctx)}
 
 
@@ -61,18 +60,16 @@ def render(ctx: AppContext) -> str:
     """The whole page, its script and styles inlined, the examples and limits filled in."""
     page, css, js = _assets()
     settings = {"api": f".{PREFIX}/predict", "workbench": workbench_url(),
-                "examples": _examples(ctx), "maxViews": MAX_VIEWS, "maxBeam": MAX_BEAM,
-                "maxBytes": MAX_FILE_BYTES, "strategies": {k: list(v) for k, v in
-                                                           STRATEGIES.items()},
-                "meanings": MEANINGS}
+                "examples": {name: [f".{VIEWS_PATH}/{path}" for path in views]
+                             for name, views in _example_views(ctx).items()},
+                "maxViews": MAX_VIEWS, "maxBytes": MAX_FILE_BYTES, "meanings": MEANINGS}
     beams = "".join(f'<option value="{b}"{" selected" if b == 3 else ""}>{b}</option>'
                     for b in range(1, MAX_BEAM + 1))
     strategies = "".join(
         f"<tr><th scope=row>{html.escape(name)}</th><td><code>{html.escape(' '.join(seq))}"
         f"</code></td></tr>" for name, seq in STRATEGIES.items())
-    fields = {"TITLE": html.escape(TITLE), "CSS": css,
-              "JS": js, "ACCEPT": ",".join(SUFFIXES), "MAX_VIEWS": str(MAX_VIEWS),
-              "MAX_MB": str(MAX_FILE_BYTES // 2 ** 20), "BEAMS": beams,
+    fields = {"TITLE": html.escape(TITLE), "CSS": css, "JS": js, "ACCEPT": ",".join(SUFFIXES),
+              "MAX_VIEWS": str(MAX_VIEWS), "MAX_MB": str(MAX_FILE_BYTES // 2 ** 20), "BEAMS": beams,
               "STRATEGIES": strategies, "WORKBENCH": workbench_url(),
               "DOCS": f".{PREFIX}/docs",
               # a JSON island: "</" is escaped so no value can end the script element
@@ -84,28 +81,22 @@ def render(ctx: AppContext) -> str:
 
 def routes(ctx: AppContext) -> list[Route]:
     """``/`` and the example views, to be put ahead of Gradio's own routes."""
-    built: list[str] = []  # the page, rendered on its first request
+    page = render(ctx)
+    served = {path: file for views in _example_views(ctx).values()
+              for path, file in views.items()}
 
     def front(request: Request) -> Response:
-        query = request.url.query
         if ctx.auth_on or "tab" in request.query_params:
-            return RedirectResponse(workbench_url(query), status_code=307)
-        if not built:
-            built.append(render(ctx))
-        return HTMLResponse(built[0], headers={"Cache-Control": "no-cache"})
+            return RedirectResponse(workbench_url(request.url.query), status_code=307)
+        return HTMLResponse(page, headers={"Cache-Control": "no-cache"})
 
     def example_view(request: Request) -> Response:
-        name, scene, file = (request.path_params[k] for k in ("name", "scene", "file"))
-        want = str(ctx.examples_dir / name / scene / file)
-        try:
-            files = handlers.example_files(ctx, name)
-        except gr.Error:  # an unknown set: the same 404 as an unknown view
-            files = []
-        if want not in files:
-            return Response(f"no example view {name}/{scene}/{file}", status_code=404,
-                            media_type="text/plain")
-        return FileResponse(want, media_type="image/png" if file.endswith(".png") else None,
-                            headers={"Cache-Control": CACHE})
+        path = served.get(request.path_params["path"])
+        if path is None:
+            return Response(f"no example view {request.path_params['path']}: the front page "
+                            "lists them",
+                            status_code=404, media_type="text/plain")
+        return FileResponse(path, headers={"Cache-Control": CACHE})
 
     return [Route("/", front, methods=["GET", "HEAD"]),
-            Route(VIEWS_PATH + "/{name}/{scene}/{file}", example_view, methods=["GET", "HEAD"])]
+            Route(VIEWS_PATH + "/{path:path}", example_view, methods=["GET", "HEAD"])]

@@ -10,9 +10,9 @@ TITLE = "GraspWorld: which grasp would a soft hand use?"
 INTRO = f"""
 # {TITLE}
 Views of **one object on a table** in, a grasp strategy out, with why. Annotators correct the
-answers, and the corrections retrain the model here. [The quick page](./) answers without the
-workbench.
+answers, and the corrections retrain the model here.
 """
+QUICK_LINK = "[The front page](./) answers in a moment, without the workbench."
 
 TABS = ("predict", "queue", "corrections", "retrain")  # tab ids, as ?tab= in the address
 TAB_LABELS = ("Predict", "Work queue", "Corrections", "Retraining and versions")

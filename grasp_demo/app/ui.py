@@ -36,10 +36,11 @@ PROGRESS_POLL_S = 0.05
 CONCURRENCY_LIMIT = 4  # events of one kind served at once
 
 
-def _header(w: SimpleNamespace) -> None:
+def _header(w: SimpleNamespace, quick_link: bool = True) -> None:
+    """``quick_link``: link to the front page (with logins it sends everyone here)."""
     with gr.Row(equal_height=False, elem_id="header"):
         with gr.Column(scale=4, min_width=300):
-            gr.Markdown(INTRO, elem_id="intro")
+            gr.Markdown(INTRO + (texts.QUICK_LINK if quick_link else ""), elem_id="intro")
             with gr.Accordion("How to read this", open=False, elem_id="how-to-read"):
                 gr.Markdown(HOW_TO_READ)
         with gr.Column(scale=1, min_width=220, elem_id="who-col"):
@@ -304,7 +305,7 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
     with demo.route("Workbench", front.WORKBENCH, show_in_navbar=False):
         gr.Navbar(visible=False)
         with gr.Column(elem_id="page"):
-            _header(w)
+            _header(w, quick_link=not ctx.auth_on)
             with gr.Tabs(elem_id="tabs", selected=TABS[0]) as w.tabs:
                 # Predict keeps its contents in the page while hidden: the views travel with
                 # the work in the workspace below. The other tabs are drawn when first opened
