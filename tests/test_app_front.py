@@ -124,6 +124,11 @@ def test_an_example_answers_as_the_api_does_on_a_phone(client, server, tmp_path)
         assert page.get_attribute("#example-edge", "aria-pressed") == "true"
         assert page.get_attribute("#explain", "href") == "./app?example=edge"
         assert _overflow(page) <= 0  # nothing wider than a phone
+        # the answer, below the views on a phone, is brought up
+        page.wait_for_function("(() => { const r = document.querySelector('#headline')"
+                               ".getBoundingClientRect(); return r.top >= 0 && "
+                               "r.bottom <= window.innerHeight; })()")
+        page.evaluate("window.scrollTo(0, 0)")
         page.screenshot(path=str(Path(SHOTS or tmp_path) / "front_phone.png"), full_page=True)
         page.click("#explain")  # the workbench opens the same example, without Gradio's bar
         page.wait_for_selector("#save-btn")

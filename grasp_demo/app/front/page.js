@@ -85,10 +85,12 @@
   }
 
   function render(a) {
-    const pct = (p) => `${(100 * p).toFixed(1)} %`;
+    // one decimal, never rounded to a certainty the model did not state
+    const pct = (p) => (p >= 0.9995 ? "> 99.9 %" : p < 0.0005 ? "< 0.1 %"
+      : `${(100 * p).toFixed(1)} %`);
     const head = $("headline");
     head.replaceChildren(el("strong", a.strategy || "no strategy"),
-      document.createTextNode(` with p = ${pct(a.prob)}`));
+      document.createTextNode(`, p ${/^[<>]/.test(pct(a.prob)) ? "" : "= "}${pct(a.prob)}`));
     $("steps").replaceChildren(...a.sequence.map((t) => {
       const li = el("li");
       li.append(el("code", t), el("span", ` ${S.meanings[t] || ""}`));
@@ -111,6 +113,10 @@
     $("meta").textContent = `${version}, ${a.ms.toFixed(0)} ms on the server`;
     $("empty").hidden = true;
     $("result").hidden = false;
+    // on a phone the answer is below the views: bring it up
+    if ($("answer").getBoundingClientRect().top > window.innerHeight - 120) {
+      $("answer").scrollIntoView({ behavior: "smooth", block: "start" });
+    }
   }
 
   async function predict() {
