@@ -151,6 +151,7 @@ def test_uploaded_views_and_bad_files_in_a_real_browser(client, server, tmp_path
         page.wait_for_selector("#result:not([hidden])")
         assert page.locator("#steps li code").all_inner_texts() == want["sequence"]
         assert "Open the workbench" in page.inner_text("#explain")
+        assert not page.is_visible("#warnings")  # a sure answer on usual views: no warning
         page.screenshot(path=str(Path(SHOTS or tmp_path) / "front.png"))
         page.set_input_files("#files", [str(bad)])
         assert page.is_hidden("#result")  # an answer never stays beside other views
@@ -184,3 +185,25 @@ def test_a_late_answer_never_shows_beside_newer_views(client, server) -> None:
         assert page.inner_text("#headline").startswith(soon["strategy"])
         assert page.get_attribute("#example-top", "aria-pressed") == "true"
         assert page.get_attribute("#predict", "aria-busy") is None
+
+
+@browser
+def test_unsure_answers_and_unusual_views_are_flagged(client, server, tmp_path) -> None:
+    import numpy as np
+    from PIL import Image
+
+    stripes = (np.indices((128, 128)).sum(0) % 16 < 8).astype(np.uint8) * 255  # no object
+    paths = []
+    for k in range(3):
+        paths.append(str(tmp_path / f"stripes{k}.png"))
+        Image.fromarray(stripes).save(paths[-1])
+    want = _answer(client, paths)
+    assert want["low_confidence"] and want["unusual"]  # the shipped model's reading of them
+    with browser_page(1280, 900) as page:
+        page.goto(server[0])
+        page.set_input_files("#files", paths)
+        page.click("#predict")
+        page.wait_for_selector("#result:not([hidden])")
+        warnings = page.inner_text("#warnings")
+        assert "Low confidence" in warnings and "unlike the world" in warnings
+        assert page.is_visible("#warnings")
