@@ -63,6 +63,9 @@ def test_the_front_page_is_one_small_request_holding_the_examples(client, server
     assert 'href="./app"' in r.text and 'href="./api/v1/docs"' in r.text
     assert ctx.examples_dir.name == "examples"
     assert client.head("/").status_code == 200
+    csp = r.headers["content-security-policy"]  # its own inline script and styles, no other
+    assert "default-src 'none'" in csp and "script-src 'sha256-" in csp
+    assert "unsafe-inline" not in csp and r.headers["x-content-type-options"] == "nosniff"
 
 
 def test_the_example_views_are_served_and_nothing_else(client) -> None:
@@ -112,7 +115,8 @@ def test_an_example_answers_as_the_api_does_on_a_phone(client, server, tmp_path)
     with browser_page(390, 844) as page:
         errors = []
         page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(url)
+        page.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+        page.goto(url)  # a script, style or picture the page's policy refuses is an error
         page.click("#example-edge")
         page.wait_for_selector("#result:not([hidden])")
         assert page.inner_text("#headline").startswith(want["strategy"])
@@ -125,9 +129,14 @@ def test_an_example_answers_as_the_api_does_on_a_phone(client, server, tmp_path)
         assert page.get_attribute("#explain", "href") == "./app?example=edge"
         assert _overflow(page) <= 0  # nothing wider than a phone
         # the answer, below the views on a phone, is brought up
-        page.wait_for_function("(() => { const r = document.querySelector('#headline')"
-                               ".getBoundingClientRect(); return r.top >= 0 && "
-                               "r.bottom <= window.innerHeight; })()")
+        for _ in range(50):  # (wait_for_function would need the eval the page's policy bars)
+            if page.evaluate("(() => { const r = document.querySelector('#headline')"
+                             ".getBoundingClientRect(); return r.top >= 0 && "
+                             "r.bottom <= window.innerHeight; })()"):
+                break
+            page.wait_for_timeout(100)
+        else:
+            raise AssertionError("the answer was not scrolled into view")
         page.evaluate("window.scrollTo(0, 0)")
         page.screenshot(path=str(Path(SHOTS or tmp_path) / "front_phone.png"), full_page=True)
         page.click("#explain")  # the workbench opens the same example, without Gradio's bar

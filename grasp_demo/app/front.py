@@ -14,6 +14,8 @@ deep link before it moved) goes there too; ``/?example=`` answers that example h
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import html
 import json
 from functools import lru_cache
@@ -79,16 +81,28 @@ def render(ctx: AppContext) -> str:
     return page
 
 
+def policy() -> str:
+    """The page's Content-Security-Policy: its own inline script and styles (by their hashes),
+    pictures from this server or the visitor's files, requests to this server only."""
+    _, css, js = _assets()
+    digest = lambda text: base64.b64encode(hashlib.sha256(text.encode()).digest()).decode()
+    return (f"default-src 'none'; script-src 'sha256-{digest(js)}'; "
+            f"style-src 'sha256-{digest(css)}'; img-src 'self' blob:; connect-src 'self'; "
+            "base-uri 'none'; form-action 'none'; frame-ancestors 'self'")
+
+
 def routes(ctx: AppContext) -> list[Route]:
     """``/`` and the example views, to be put ahead of Gradio's own routes."""
     page = render(ctx)
+    headers = {"Cache-Control": "no-cache", "Content-Security-Policy": policy(),
+               "X-Content-Type-Options": "nosniff"}
     served = {path: file for views in _example_views(ctx).values()
               for path, file in views.items()}
 
     def front(request: Request) -> Response:
         if ctx.auth_on or "tab" in request.query_params:
             return RedirectResponse(workbench_url(request.url.query), status_code=307)
-        return HTMLResponse(page, headers={"Cache-Control": "no-cache"})
+        return HTMLResponse(page, headers=headers)
 
     def example_view(request: Request) -> Response:
         path = served.get(request.path_params["path"])
