@@ -159,7 +159,6 @@ def test_uploaded_views_and_bad_files_in_a_real_browser(client, server, tmp_path
         page.click("#predict")
         page.wait_for_selector("#result:not([hidden])")
         assert page.locator("#steps li code").all_inner_texts() == want["sequence"]
-        assert "Open the workbench" in page.inner_text("#explain")
         assert not page.is_visible("#warnings")  # a sure answer on usual views: no warning
         page.screenshot(path=str(Path(SHOTS or tmp_path) / "front.png"))
         page.set_input_files("#files", [str(bad)])
@@ -216,3 +215,63 @@ def test_unsure_answers_and_unusual_views_are_flagged(client, server, tmp_path) 
         warnings = page.inner_text("#warnings")
         assert "Low confidence" in warnings and "unlike the world" in warnings
         assert page.is_visible("#warnings")
+
+
+# ---------------------------------------------------------------------------------- handoff
+
+
+def test_handoffs_expire_and_the_oldest_go_past_the_byte_limit() -> None:
+    from grasp_demo.app.handoff import Handed, Handoffs, safe_name
+
+    now = [0.0]
+    kept = Handoffs(ttl_s=60, max_bytes=10, clock=lambda: now[0])
+    a = kept.put([Handed("v01.png", b"12345")])
+    b = kept.put([Handed("v01.png", b"67890")])
+    assert kept.get(a)[0].data == b"12345" and kept.get(b)[0].data == b"67890"
+    assert kept.get(a) is not None  # a reload of the workbench opens them again
+    c = kept.put([Handed("v01.png", b"abc")])  # 13 bytes in all: the oldest goes
+    assert kept.get(a) is None and kept.get(b) is not None and kept.get(c) is not None
+    now[0] = 61.0
+    assert kept.get(b) is None and len(kept) == 0 and kept.get("unknown") is None
+    assert len(a) >= 40 and a != b
+    assert safe_name(0, "../../etc/pass wd.PNG", ".png") == "v01-pass_wd.png"
+    assert safe_name(11, "...", ".jpg") == "v12.jpg"
+
+
+def test_the_api_hands_views_over_checked_as_predict_checks_them(client, server) -> None:
+    ctx = server[1].grasp_ctx
+    files = [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in EXAMPLE_VIEWS]
+    r = client.post("/api/v1/handoff", files=files)
+    assert r.status_code == 200, r.text
+    got = r.json()
+    assert got["expires_in"] == 600
+    handed = ctx.handoffs.get(got["id"])
+    assert [v.data for v in handed] == [Path(p).read_bytes() for p in EXAMPLE_VIEWS]
+    assert [v.name for v in handed][:2] == ["v01-v00.png", "v02-v01.png"]
+    before = len(ctx.handoffs)
+    r = client.post("/api/v1/handoff", files=[("views", ("notes.png", b"not an image",
+                                                         "image/png"))])
+    assert r.status_code == 400 and "notes.png" in r.json()["detail"]
+    assert len(ctx.handoffs) == before  # nothing kept of a refused upload
+    assert "/handoff" in client.get("/api/v1/openapi.json").json()["paths"]
+
+
+@browser
+def test_own_views_open_in_the_workbench_with_their_answer(client, server) -> None:
+    from playwright.sync_api import expect
+
+    url = server[0]
+    want = _answer(client, EXAMPLE_VIEWS)
+    with browser_page(1280, 900) as page:
+        page.goto(url)
+        page.set_input_files("#files", EXAMPLE_VIEWS)
+        page.click("#predict")
+        page.wait_for_selector("#result:not([hidden])")
+        page.click("#explain")
+        page.wait_for_url(re.compile(r"/app\?views="))
+        expect(page.locator("#input-gallery img")).to_have_count(len(EXAMPLE_VIEWS),
+                                                                 timeout=30_000)
+        expect(page.locator("#steps")).to_contain_text(want["sequence"][-1], timeout=30_000)
+        expect(page.locator("#headline")).to_contain_text(want["strategy"])
+        page.goto(url + front.WORKBENCH + "?views=gone")  # expired, or from before a restart
+        expect(page.locator("#info")).to_contain_text("are gone", timeout=30_000)

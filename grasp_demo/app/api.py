@@ -39,6 +39,7 @@ from .auth import login_client
 from .batching import Batcher, Busy
 from .context import AppContext
 from .engine import MAX_BEAM, Engine
+from .handoff import Handed, safe_name
 from .images import (
     MAX_FILE_BYTES,
     DecodeBusy,
@@ -71,6 +72,11 @@ class PredictOut(BaseModel):
     unusual: bool | None = Field(None, description="views unlike the training world (null: "
                                  "the model has no out-of-distribution statistics)")
     ood_score: float | None = Field(None, description="the out-of-distribution score")
+
+
+class HandoffOut(BaseModel):
+    id: str = Field(description="open /app?views=<id> to see the views in the workbench")
+    expires_in: int = Field(description="seconds the views are kept")
 
 
 class TokenOut(BaseModel):
@@ -249,19 +255,7 @@ def build_api(ctx: AppContext) -> FastAPI:
         """The grasp sequence for 1 to 12 views of one object (multipart field `views`,
         repeated), its alternatives, and whether it needs checking. Nothing is stored."""
         t0 = time.perf_counter()
-        size = request.headers.get("content-length")
-        if size is None or not size.isdigit():  # a stream of unknown length is not spooled
-            raise HTTPException(411, "send the views with a Content-Length header (curl and "
-                                     "httpx do), not as a chunked stream")
-        if int(size) > MAX_BODY:
-            raise HTTPException(413, f"the request is {int(size) / 2 ** 20:.0f} MB, more than "
-                                     f"{MAX_VIEWS} views at {MAX_FILE_BYTES // 2 ** 20} MB; "
-                                     "compress or downscale the views")
-        try:
-            blobs, beam, n_best = await _read_form(request)
-        except ClientDisconnect:  # the client went away mid-upload: nobody to answer
-            raise HTTPException(400, "the upload was cut short: the client disconnected "
-                                     "before the views arrived; send them again") from None
+        blobs, beam, n_best = await _sized_form(request)
         try:
             batcher.check_room()  # refused before its views are decoded
             views, engine = await run_in_threadpool(_checked, blobs)
@@ -271,7 +265,37 @@ def build_api(ctx: AppContext) -> FastAPI:
         pred = await asyncio.wrap_future(future)
         return answer(Answered(pred, views=len(views), total_ms=1e3 * (time.perf_counter() - t0)))
 
+    @api.post("/handoff", response_model=HandoffOut, responses=ERRORS,
+              openapi_extra={"requestBody": VIEWS_BODY})
+    async def handoff(request: Request, _user: str | None = Depends(user)):
+        """Keep 1 to 12 views for the workbench (the front page's "Explain and correct it"):
+        checked as for /predict, kept in memory only, for `expires_in` seconds; open
+        `/app?views=<id>` to see them there with their answer, explained, and correct it."""
+        blobs, _, _ = await _sized_form(request)
+        views = await run_in_threadpool(_views, blobs)
+        key = ctx.handoffs.put([Handed(safe_name(k, v.name, v.ext), v.data)
+                                for k, v in enumerate(views)])
+        return HandoffOut(id=key, expires_in=int(ctx.handoffs.ttl))
+
     return api
+
+
+async def _sized_form(request: Request) -> tuple[list[tuple[bytes, str]], int, int]:
+    """``_read_form`` of a request whose declared size is within the API's limit; 411, 413 or
+    400 otherwise."""
+    size = request.headers.get("content-length")
+    if size is None or not size.isdigit():  # a stream of unknown length is not spooled
+        raise HTTPException(411, "send the views with a Content-Length header (curl and "
+                                 "httpx do), not as a chunked stream")
+    if int(size) > MAX_BODY:
+        raise HTTPException(413, f"the request is {int(size) / 2 ** 20:.0f} MB, more than "
+                                 f"{MAX_VIEWS} views at {MAX_FILE_BYTES // 2 ** 20} MB; "
+                                 "compress or downscale the views")
+    try:
+        return await _read_form(request)
+    except ClientDisconnect:  # the client went away mid-upload: nobody to answer
+        raise HTTPException(400, "the upload was cut short: the client disconnected "
+                                 "before the views arrived; send them again") from None
 
 
 async def _read_form(request: Request) -> tuple[list[tuple[bytes, str]], int, int]:

@@ -24,6 +24,7 @@ from .auth import (  # noqa: F401
 )
 from .checks import plain_name
 from .files import Outbox
+from .handoff import Handoffs
 from .jobs import Retrainer
 from .store import Store
 from .versions import Registry
@@ -46,6 +47,7 @@ class AppContext:
     throttle: LoginThrottle = field(default_factory=LoginThrottle)
     regression_n: int = REGRESSION_N  # scenes of the regression set a retraining is judged on
     outbox: Outbox = field(default_factory=Outbox)  # copies of stored files handed to users
+    handoffs: Handoffs = field(default_factory=Handoffs)  # views from the front page
     keep_warm: bool = False  # warm up again for each version made active (``warm_up``)
 
     @classmethod

@@ -40,15 +40,30 @@ class Outbox:
     def __init__(self) -> None:
         self._dir: tempfile.TemporaryDirectory | None = None
 
-    def hand(self, paths: list[Path]) -> list[str]:
-        """Copy regular files (never through a symlink) and return the copies' paths."""
+    def _folder(self) -> Path:
+        """A new folder for one answer's files, the expired ones removed."""
         if self._dir is None:
             self._dir = tempfile.TemporaryDirectory(prefix="grasp-outbox-")
         root = Path(self._dir.name)
         for old in root.iterdir():
             if old.stat().st_mtime < time.time() - OUTBOX_TTL_S:
                 shutil.rmtree(old, ignore_errors=True)
-        out = Path(tempfile.mkdtemp(dir=root))
+        return Path(tempfile.mkdtemp(dir=root))
+
+    def hand_bytes(self, named: list[tuple[str, bytes]]) -> list[str]:
+        """Write files of these plain names (no folders) and return their paths."""
+        out = self._folder()
+        paths = []
+        for name, data in named:
+            if Path(name).name != name or name in ("", ".", ".."):
+                raise ValueError(f"{name!r} is not a plain file name")
+            (out / name).write_bytes(data)
+            paths.append(str(out / name))
+        return paths
+
+    def hand(self, paths: list[Path]) -> list[str]:
+        """Copy regular files (never through a symlink) and return the copies' paths."""
+        out = self._folder()
         copies = []
         for p in paths:
             if not stat.S_ISREG(os.lstat(p).st_mode):

@@ -3,7 +3,7 @@
 Gradio's client needs about a second on two cores to build even a page of two buttons, and more
 than that for the workbench's 170 components (docs/app.md, "Where the page load goes"). The
 front page is what a visitor and a robot's operator open first: views or an example in, the
-answer out through ``POST /api/v1/predict``, in one request of about 20 kB with its script and
+answer out through ``POST /api/v1/predict``, in one request of about 17 kB with its script and
 styles inside. The workbench (explanations, corrections, the work queue, retraining) is the
 Gradio page at ``/app``; each answer links to it.
 
@@ -18,6 +18,7 @@ import base64
 import hashlib
 import html
 import json
+import re
 from functools import lru_cache
 from pathlib import Path
 
@@ -61,7 +62,8 @@ def _example_views(ctx: AppContext) -> dict[str, dict[str, Path]]:
 def render(ctx: AppContext) -> str:
     """The whole page, its script and styles inlined, the examples and limits filled in."""
     page, css, js = _assets()
-    settings = {"api": f".{PREFIX}/predict", "workbench": workbench_url(),
+    settings = {"api": f".{PREFIX}/predict", "handoff": f".{PREFIX}/handoff",
+                "workbench": workbench_url(),
                 "examples": {name: [f".{VIEWS_PATH}/{path}" for path in views]
                              for name, views in _example_views(ctx).items()},
                 "maxViews": MAX_VIEWS, "maxBytes": MAX_FILE_BYTES, "meanings": MEANINGS}
@@ -76,9 +78,8 @@ def render(ctx: AppContext) -> str:
               "DOCS": f".{PREFIX}/docs",
               # a JSON island: "</" is escaped so no value can end the script element
               "SETTINGS": json.dumps(settings).replace("</", "<\\/")}
-    for key, value in fields.items():
-        page = page.replace("{{" + key + "}}", value)
-    return page
+    # one pass over the template: a field's value is never searched for other fields
+    return re.sub(r"\{\{(\w+)\}\}", lambda m: fields[m.group(1)], page)
 
 
 def policy() -> str:
@@ -108,8 +109,7 @@ def routes(ctx: AppContext) -> list[Route]:
         path = served.get(request.path_params["path"])
         if path is None:
             return Response(f"no example view {request.path_params['path']}: the front page "
-                            "lists them",
-                            status_code=404, media_type="text/plain")
+                            "lists them", status_code=404, media_type="text/plain")
         return FileResponse(path, headers={"Cache-Control": CACHE})
 
     return [Route("/", front, methods=["GET", "HEAD"]),

@@ -233,6 +233,20 @@ def example_files(ctx: AppContext, name: str) -> list[str]:
     return [str(folder / v) for v in rec.views]
 
 
+def handed_views(ctx: AppContext, key: str | None) -> tuple[list[str] | None, str | None]:
+    """The files of the views the front page handed over under ``key`` (``?views=``), or the
+    note saying they are gone; (None, None) without a key."""
+    if not key:
+        return None, None
+    handed = ctx.handoffs.get(key)
+    if handed is None:
+        minutes = ctx.handoffs.ttl / 60
+        return None, (f"**The views handed over from the front page are gone**: they are kept "
+                      f"{minutes:.0f} minutes, and not after the app restarts. Add them here "
+                      "again, or answer them on the front page once more.")
+    return ctx.outbox.hand_bytes([(v.name, v.data) for v in handed]), None
+
+
 # --------------------------------------------------------------------------- correcting
 
 

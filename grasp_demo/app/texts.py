@@ -116,10 +116,11 @@ SHORTCUTS = """
 def load_gate_js(always: bool) -> str:
     """The page load's first step, in the browser: it stops the load there (its error ends
     the chain, and shows nowhere) unless the server has something to set: the user's name
-    and role when there are logins (``always``), a tab other than Predict, or an example."""
+    and role when there are logins (``always``), a tab other than Predict, an example, or
+    views handed over from the front page."""
     return """() => {
   const q = new URLSearchParams(window.location.search), tab = q.get("tab");
-  if (%s || q.has("example") || (tab && tab !== %s)) return [];
+  if (%s || q.has("example") || q.has("views") || (tab && tab !== %s)) return [];
   throw new Error("a plain load: nothing for the server to set");
 }""" % ("true" if always else "false", json.dumps(TABS[0]))
 

@@ -500,20 +500,23 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
             who = (gr.update(), gr.update(), gr.update())
         show_admin = not ctx.auth_on or (account is not None and account.admin)
         ctx.registry.refresh()
-        info = handlers.model_missing(ctx) or gr.update()
         query = dict(getattr(request, "query_params", {}) or {})
         tab = query.get("tab") if query.get("tab") in TABS else None
         example = query.get("example")
         linked = example in handlers.examples(ctx)
+        handed, gone = handlers.handed_views(ctx, query.get("views"))
+        info = handlers.model_missing(ctx) or gone or gr.update()
+        if handed:  # views from the front page, answered as an example's are
+            linked, example = True, f"views:{query['views']}"
         return (*who, info, handlers.list_corrections(ctx),
                 gr.update(choices=admin.session_choices(ctx)),
                 *_status(ctx), *(gr.update(visible=show_admin) for _ in _admin_only(w)),
                 gr.Tabs(selected=tab) if tab else gr.skip(),
                 gr.update(visible=tab in (None, *TABS[:2])),
-                *((handlers.example_files(ctx, example), example) if linked
+                *((handed or handlers.example_files(ctx, example), example) if linked
                   else (gr.skip(), gr.skip())))
 
-    # a plain load (no logins, no ?tab= or ?example=) has nothing for the server to do: the
+    # a plain load (no logins, no ?tab=, ?example= or ?views=) has nothing for the server to do: the
     # browser's step stops it there, so the page makes no queue call while it is drawn. Each
     # tab lists what it shows when it is opened (``_wire_tabs``)
     demo.load(None, None, None, js=load_gate_js(ctx.auth_on), queue=False).success(

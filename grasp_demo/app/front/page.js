@@ -48,8 +48,24 @@
     $("predict").disabled = list.length === 0;
     $("explain").href = name ? `${S.workbench}?example=${encodeURIComponent(name)}`
       : S.workbench;
-    $("explain").textContent = name ? "Explain and correct it in the workbench"
-      : "Open the workbench (add the same views there) to explain and correct it";
+  }
+
+  // The visitor's own views go to the workbench through the API's handoff (kept there for a
+  // few minutes); an example's link names the example.
+  async function explain(e) {
+    if (example !== null || views.length === 0) return;  // the link itself
+    e.preventDefault();
+    const form = new FormData();
+    for (const v of views) form.append("views", v.blob, v.name);
+    try {
+      const resp = await fetch(S.handoff, { method: "POST", body: form });
+      let body = null;
+      try { body = await resp.json(); } catch (err) { body = null; }
+      if (!resp.ok) { showError(errorText(resp, body)); return; }
+      location.href = `${S.workbench}?views=${encodeURIComponent(body.id)}`;
+    } catch (err) {
+      showError("The server did not answer: is the app still running? Try again.");
+    }
   }
 
   function checkFiles(files) {
@@ -179,6 +195,7 @@
     box.append(b);
   }
   $("predict").addEventListener("click", predict);
+  $("explain").addEventListener("click", explain);
   $("beam").addEventListener("change", () => { if (views.length) predict(); });
   $("files").addEventListener("change", (e) => {
     chooseFiles(e.target.files);
