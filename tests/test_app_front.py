@@ -193,6 +193,11 @@ def test_a_late_answer_never_shows_beside_newer_views(client, server) -> None:
         assert page.inner_text("#headline").startswith(soon["strategy"])
         assert page.get_attribute("#example-top", "aria-pressed") == "true"
         assert page.get_attribute("#predict", "aria-busy") is None
+    with browser_page(1280, 900) as page:  # a link to an example answers it on opening
+        page.goto(url + "?example=top")
+        page.wait_for_selector("#result:not([hidden])")
+        assert page.inner_text("#headline").startswith(soon["strategy"])
+        assert page.locator("#steps li code").all_inner_texts() == soon["sequence"]
 
 
 @browser
