@@ -503,22 +503,23 @@ def _wire_load(page: Page, demo: gr.Blocks, predict, outs, answer_then_pictures)
         query = dict(getattr(request, "query_params", {}) or {})
         tab = query.get("tab") if query.get("tab") in TABS else None
         example = query.get("example")
-        linked = example in handlers.examples(ctx)
         handed, gone = handlers.handed_views(ctx, query.get("views"))
         info = handlers.model_missing(ctx) or gone or gr.update()
         if handed:  # views from the front page, answered as an example's are
-            linked, example = True, f"views:{query['views']}"
+            opened = (handed, f"views:{query['views']}")
+        elif example in handlers.examples(ctx):
+            opened = (handlers.example_files(ctx, example), example)
+        else:
+            opened = (gr.skip(), gr.skip())
         return (*who, info, handlers.list_corrections(ctx),
                 gr.update(choices=admin.session_choices(ctx)),
                 *_status(ctx), *(gr.update(visible=show_admin) for _ in _admin_only(w)),
                 gr.Tabs(selected=tab) if tab else gr.skip(),
-                gr.update(visible=tab in (None, *TABS[:2])),
-                *((handed or handlers.example_files(ctx, example), example) if linked
-                  else (gr.skip(), gr.skip())))
+                gr.update(visible=tab in (None, *TABS[:2])), *opened)
 
-    # a plain load (no logins, no ?tab=, ?example= or ?views=) has nothing for the server to do: the
-    # browser's step stops it there, so the page makes no queue call while it is drawn. Each
-    # tab lists what it shows when it is opened (``_wire_tabs``)
+    # a plain load (no logins, no ?tab=, ?example= or ?views=) has nothing for the server to
+    # do: the browser's step stops it there, so the page makes no queue call while it is
+    # drawn. Each tab lists what it shows when it is opened (``_wire_tabs``)
     demo.load(None, None, None, js=load_gate_js(ctx.auth_on), queue=False).success(
         on_load, None, [w.annotator, w.who, w.logout, w.info, w.table, w.session,
                         *_status_outputs(w), *_admin_only(w), w.tabs, w.workspace, w.views,
