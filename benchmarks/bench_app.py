@@ -12,14 +12,16 @@ in one run: ``POST /api/v1/predict`` through one keep-alive ``httpx.Client``, th
 through ``gradio_client``; predictions/s with ``--clients`` concurrent clients of each kind (the
 API batches concurrent requests into one forward pass); the CPU an idle server uses, beside a
 Gradio page of two buttons with Gradio's own queue settings; and page load in Debian's Chromium when
-Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads): until the
-controls exist, and until a click on Predict is answered (the page's script is live and the
-queue answers), each in a new browser context, and on a return visit (the same context again,
-its cache warm), beside the floor: a Gradio page of two buttons alone (Predict writes a line),
-served and timed the same way.
+Playwright and ``/usr/bin/chromium`` are available (first load, then warm loads), each in a new
+browser context and on a return visit (the same context again, its cache warm), of three pages:
+the front page (``/``: until its controls exist, and until a click on an example shows its
+answer), the workbench (``/app``: until its controls exist, and until a click on Predict is
+answered: its script is live and the queue answers), and the floor, a Gradio page of two
+buttons alone (Predict writes a line), served and timed as the workbench is.
 Targets: API median <= 50 ms and >= 30 predictions/s under 8 clients (issue 33); gradio_client
-median <= 300 ms (issue 4); page load <= 1.0 s (issue 33). ``--beside OTHER_TREE`` times only
-the page load, of this app and of another checkout's (its own ``app.py``, same weights), in
+median <= 300 ms (issue 4); the front page's load <= 1.0 s (issue 33). ``--beside OTHER_TREE``
+times only the workbench's load, of this app and of another checkout's (its own ``app.py``,
+same weights; a checkout from before the front page has its workbench at ``/``), in
 alternating rounds, so that a drift of the machine hits both alike, and also until a deep link
 (``?example=edge``) shows its answer's steps.
 """
