@@ -163,6 +163,7 @@ def test_uploaded_views_and_bad_files_in_a_real_browser(client, server, tmp_path
         page.screenshot(path=str(Path(SHOTS or tmp_path) / "front.png"))
         page.set_input_files("#files", [str(bad)])
         assert page.is_hidden("#result")  # an answer never stays beside other views
+        page.wait_for_selector("#thumbs .no-preview")  # no broken picture for it
         page.click("#predict")
         page.wait_for_selector("#error:not([hidden])")
         assert "notes.png" in page.inner_text("#error")  # the API's message, naming the file

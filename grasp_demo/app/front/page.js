@@ -38,8 +38,11 @@
       const url = URL.createObjectURL(v.blob);
       shown.push(url);
       const li = el("li", undefined, { title: v.name });
-      li.append(el("img", undefined, { src: url, alt: `view ${i + 1}: ${v.name}` }),
-        document.createTextNode(`${i + 1}. ${v.name}`));
+      const img = el("img", undefined, { src: url, alt: `view ${i + 1}: ${v.name}` });
+      // a file the browser cannot show (TIFF, or no image at all): the server decides
+      img.addEventListener("error", () => img.replaceWith(el("span", "no preview",
+        { class: "no-preview" })));
+      li.append(img, document.createTextNode(`${i + 1}. ${v.name}`));
       return li;
     }));
     for (const b of document.querySelectorAll("#examples button")) {
