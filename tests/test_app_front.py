@@ -56,12 +56,11 @@ def test_the_front_page_is_one_small_request_holding_the_examples(client, server
     assert len(r.content) < 40_000  # script and styles inside: no second request to show it
     assert "<script src" not in r.text and "<link" not in r.text
     s = _settings(r.text)
-    ctx = server[1].grasp_ctx
+    assert sorted(s["examples"]) == front.handlers.examples(server[1].grasp_ctx)
     assert sorted(s["examples"]) == ["edge", "fail", "flip", "pinch", "side", "top", "wall"]
     assert len(s["examples"]["edge"]) == 6
     assert s["api"] == "./api/v1/predict" and s["workbench"] == "./app"
     assert 'href="./app"' in r.text and 'href="./api/v1/docs"' in r.text
-    assert ctx.examples_dir.name == "examples"
     assert client.head("/").status_code == 200
     csp = r.headers["content-security-policy"]  # its own inline script and styles, no other
     assert "default-src 'none'" in csp and "script-src 'sha256-" in csp
