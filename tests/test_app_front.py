@@ -280,3 +280,24 @@ def test_own_views_open_in_the_workbench_with_their_answer(client, server) -> No
         expect(page.locator("#headline")).to_contain_text(want["strategy"])
         page.goto(url + front.WORKBENCH + "?views=gone")  # expired, or from before a restart
         expect(page.locator("#info")).to_contain_text("are gone", timeout=30_000)
+
+
+@browser
+def test_a_busy_server_is_asked_again_once_after_its_retry_after(client, server) -> None:
+    want = _answer(client, front.handlers.example_files(server[1].grasp_ctx, "edge"))
+    with browser_page(1280, 900) as page:
+        # the first prediction gets the API's 503 for a full queue; then the server's answer
+        page.add_init_script("""(() => { const real = window.fetch; let n = 0;
+          window.fetch = (u, o) => {
+            if (String(u).includes('predict') && n++ === 0)
+              return Promise.resolve(new Response(JSON.stringify({detail: "busy: try again"}),
+                {status: 503, headers: {"Retry-After": "1"}}));
+            return real(u, o); }; })();""")
+        page.goto(server[0])
+        page.click("#example-edge")
+        page.wait_for_selector("#result:not([hidden])", timeout=10_000)
+        assert page.inner_text("#headline").startswith(want["strategy"])
+        assert page.is_hidden("#error")
+        calls = page.evaluate("performance.getEntriesByType('resource')"
+                              ".filter(e => e.name.includes('/api/v1/predict')).length")
+        assert calls == 1  # the 503 was the page's own stand-in; one real request

@@ -152,7 +152,14 @@
     form.append("beam", String(beam));
     form.append("n_best", String(Math.min(3, beam + 1)));
     try {
-      const resp = await fetch(S.api, { method: "POST", body: form });
+      let resp = await fetch(S.api, { method: "POST", body: form });
+      const wait = Number(resp.headers.get("Retry-After"));
+      if (resp.status === 503 && wait > 0 && wait <= 5 && mine === latest) {
+        // a busy server says when to come back: once, before telling the visitor
+        await new Promise((ok) => { setTimeout(ok, 1000 * wait); });
+        if (mine !== latest) return;
+        resp = await fetch(S.api, { method: "POST", body: form });
+      }
       let body = null;
       try { body = await resp.json(); } catch (e) { body = null; }
       if (mine !== latest) return;
