@@ -20,6 +20,7 @@
   function showError(msg) {
     $("error").textContent = msg;
     $("error").hidden = !msg;
+    if (msg) $("error").scrollIntoView({ block: "nearest" });  // on a phone it may be above
   }
 
   function clearAnswer(hint) {
