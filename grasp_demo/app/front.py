@@ -3,7 +3,7 @@
 Gradio's client needs about a second on two cores to build even a page of two buttons, and more
 than that for the workbench's 170 components (docs/app.md, "Where the page load goes"). The
 front page is what a visitor and a robot's operator open first: views or an example in, the
-answer out through ``POST /api/v1/predict``, in one request of about 17 kB with its script and
+answer out through ``POST /api/v1/predict``, in one request of about 19 kB with its script and
 styles inside. The workbench (explanations, corrections, the work queue, retraining) is the
 Gradio page at ``/app``; each answer links to it.
 
