@@ -294,8 +294,10 @@ class Kind:
     again: bool = True
 
 
-FLOOR = Kind("", ("#predict-btn", "#save-btn"), "#predict-btn", ANSWERED)
-WORKBENCH = Kind("app", ("#predict-btn", "#save-btn"), "#predict-btn", ANSWERED)
+# a Gradio page with Predict and Save at "/": the floor, the parts of bench_page_parts.py, and
+# the workbench of a checkout from before the front page
+GRADIO_AT_ROOT = Kind("", ("#predict-btn", "#save-btn"), "#predict-btn", ANSWERED)
+WORKBENCH = Kind("app", GRADIO_AT_ROOT.controls, GRADIO_AT_ROOT.click, ANSWERED)
 # the front page (not Gradio's): its controls, then a click on an example until its answer shows
 FRONT = Kind("", ("#predict", "#example-top"), "#example-top",
              "() => !document.querySelector('#result').hidden", again=False)
@@ -373,7 +375,8 @@ def workbench_of(url: str) -> Kind:
     """The workbench of a server: at ``/app`` since the front page took ``/``, else at ``/``
     (a checkout from before)."""
     import httpx
-    return WORKBENCH if httpx.get(url + WORKBENCH.path, timeout=10).status_code == 200 else FLOOR
+    return WORKBENCH if httpx.get(url + WORKBENCH.path, timeout=10).status_code == 200 \
+        else GRADIO_AT_ROOT
 
 
 def beside(other: Path, weights: Path, tmp: Path, threads: int, rounds: int) -> None:
@@ -469,7 +472,7 @@ def main() -> None:
                 workbench = bench_page(url, WORKBENCH)
                 floor_url, floor = start_floor_page()
                 try:
-                    least = bench_page(floor_url, FLOOR)
+                    least = bench_page(floor_url, GRADIO_AT_ROOT)
                 finally:
                     floor.terminate()
                     floor.wait(30)

@@ -27,7 +27,14 @@ os.environ["HF_HUB_OFFLINE"] = "1"
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-from bench_app import CHROMIUM_FLAGS, FLOOR, VIEWPORT, _port, cpu_ticks, until_controls  # noqa: E402
+from bench_app import (  # noqa: E402
+    CHROMIUM_FLAGS,
+    GRADIO_AT_ROOT,
+    VIEWPORT,
+    _port,
+    cpu_ticks,
+    until_controls,
+)
 
 PARTS = ("floor", "header", "inputs", "editor", "tables", "explanations", "gallery", "home",
          "full")
@@ -123,7 +130,7 @@ def main() -> None:
                     url, proc = servers[part]
                     before = cpu_ticks(proc.pid)
                     context = browser.new_context(viewport=VIEWPORT)
-                    page, t0 = until_controls(context, url, FLOOR)
+                    page, t0 = until_controls(context, url, GRADIO_AT_ROOT)
                     if r:  # the first round warms the servers up
                         times[part].append((time.perf_counter() - t0) * 1000)
                         ticks[part] += cpu_ticks(proc.pid) - before

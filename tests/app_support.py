@@ -57,6 +57,11 @@ def image_bytes(fmt: str = "PNG", mode: str = "L", size=(40, 30), **save) -> byt
     return buf.getvalue()
 
 
+def parts(paths) -> list[tuple]:
+    """The multipart ``views`` parts of these files, as httpx takes them."""
+    return [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in paths]
+
+
 def write(path: Path, data: bytes) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(data)

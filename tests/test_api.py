@@ -12,7 +12,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from app_support import EXAMPLE_VIEWS, image_bytes, launch, make_checkpoint
+from app_support import EXAMPLE_VIEWS, image_bytes, launch, make_checkpoint, parts
 from PIL import Image
 
 from grasp_demo.app import api as A
@@ -21,10 +21,6 @@ from grasp_demo.app.context import User
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 KEYS = ("sequence", "strategy", "prob", "alternatives", "low_confidence", "model_version")
-
-
-def parts(paths) -> list[tuple]:
-    return [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in paths]
 
 
 def batcher_of(demo):

@@ -13,8 +13,8 @@ from pathlib import Path
 
 import httpx
 import pytest
-from app_support import EXAMPLE_VIEWS, REPO, launch, make_checkpoint
-from browser_support import CHROMIUM, browser_page, one_chromium
+from app_support import EXAMPLE_VIEWS, REPO, launch, make_checkpoint, parts
+from browser_support import browser_page, needs_chromium, one_chromium
 
 from grasp_demo.app import front
 from grasp_demo.app.context import User
@@ -23,8 +23,7 @@ SHIPPED = REPO / "weights" / "grasp_net.pt"
 # FRONT_SCREENSHOTS=docs saves docs/front.png (1280 px) and docs/front_phone.png (390 px)
 SHOTS = os.environ.get("FRONT_SCREENSHOTS")
 _one_chromium = one_chromium  # the module's Chromium, stopped after its last test
-browser = pytest.mark.skipif(not os.path.exists(CHROMIUM),
-                             reason="Debian's chromium is not installed (.ci/run installs it)")
+browser = needs_chromium  # the browser tests; the HTTP ones run without Chromium
 
 
 @pytest.fixture(scope="module")
@@ -44,8 +43,7 @@ def _settings(page: str) -> dict:
 
 
 def _answer(client, paths) -> dict:
-    files = [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in paths]
-    r = client.post("/api/v1/predict", files=files, data={"beam": "3", "n_best": "3"})
+    r = client.post("/api/v1/predict", files=parts(paths), data={"beam": "3", "n_best": "3"})
     assert r.status_code == 200, r.text
     return r.json()
 
@@ -245,8 +243,7 @@ def test_handoffs_expire_and_the_oldest_go_past_the_byte_limit() -> None:
 
 def test_the_api_hands_views_over_checked_as_predict_checks_them(client, server) -> None:
     ctx = server[1].grasp_ctx
-    files = [("views", (Path(p).name, Path(p).read_bytes(), "image/png")) for p in EXAMPLE_VIEWS]
-    r = client.post("/api/v1/handoff", files=files)
+    r = client.post("/api/v1/handoff", files=parts(EXAMPLE_VIEWS))
     assert r.status_code == 200, r.text
     got = r.json()
     assert got["expires_in"] == 600

@@ -59,13 +59,14 @@ def _example_views(ctx: AppContext) -> dict[str, dict[str, Path]]:
             for name in handlers.examples(ctx)}
 
 
-def render(ctx: AppContext) -> str:
-    """The whole page, its script and styles inlined, the examples and limits filled in."""
+def render(examples: dict[str, dict[str, Path]]) -> str:
+    """The whole page, its script and styles inlined, the examples (``_example_views``) and
+    limits filled in."""
     page, css, js = _assets()
     settings = {"api": f".{PREFIX}/predict", "handoff": f".{PREFIX}/handoff",
                 "workbench": workbench_url(),
                 "examples": {name: [f".{VIEWS_PATH}/{path}" for path in views]
-                             for name, views in _example_views(ctx).items()},
+                             for name, views in examples.items()},
                 "maxViews": MAX_VIEWS, "maxBytes": MAX_FILE_BYTES, "meanings": MEANINGS}
     beams = "".join(f'<option value="{b}"{" selected" if b == 3 else ""}>{b}</option>'
                     for b in range(1, MAX_BEAM + 1))
@@ -94,11 +95,11 @@ def policy() -> str:
 
 def routes(ctx: AppContext) -> list[Route]:
     """``/`` and the example views, to be put ahead of Gradio's own routes."""
-    page = render(ctx)
+    examples = _example_views(ctx)
+    page = render(examples)
     headers = {"Cache-Control": "no-cache", "Content-Security-Policy": policy(),
                "X-Content-Type-Options": "nosniff"}
-    served = {path: file for views in _example_views(ctx).values()
-              for path, file in views.items()}
+    served = {path: file for views in examples.values() for path, file in views.items()}
 
     def front(request: Request) -> Response:
         if ctx.auth_on or "tab" in request.query_params:

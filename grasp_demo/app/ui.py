@@ -300,10 +300,9 @@ def build_demo(data_dir: str | os.PathLike = "data", *,
     from .wiring import wire
     ctx = AppContext.create(data_dir, weights, users, examples_dir)
     w = SimpleNamespace()
-    with gr.Blocks(title="GraspWorld: grasp strategies") as demo:
-        gr.Navbar(visible=False)  # Gradio's own "/" is the front page's (front.py)
+    # the Blocks' own page "/" stays empty: the front page's route (front.py) answers there
+    demo = gr.Blocks(title="GraspWorld: grasp strategies")
     with demo.route("Workbench", front.WORKBENCH, show_in_navbar=False):
-        gr.Navbar(visible=False)
         with gr.Column(elem_id="page"):
             _header(w, quick_link=not ctx.auth_on)
             with gr.Tabs(elem_id="tabs", selected=TABS[0]) as w.tabs:

@@ -54,21 +54,30 @@
       : S.workbench;
   }
 
+  const NO_ANSWER = "The server did not answer: is the app still running? Try again.";
+
+  // The views and ``fields`` as one multipart POST to the API: its response and JSON body.
+  async function send(url, fields = {}) {
+    const form = new FormData();
+    for (const v of views) form.append("views", v.blob, v.name);
+    for (const [k, value] of Object.entries(fields)) form.append(k, value);
+    const resp = await fetch(url, { method: "POST", body: form });
+    let body = null;
+    try { body = await resp.json(); } catch (e) { body = null; }
+    return { resp, body };
+  }
+
   // The visitor's own views go to the workbench through the API's handoff (kept there for a
   // few minutes); an example's link names the example.
   async function explain(e) {
     if (example !== null || views.length === 0) return;  // the link itself
     e.preventDefault();
-    const form = new FormData();
-    for (const v of views) form.append("views", v.blob, v.name);
     try {
-      const resp = await fetch(S.handoff, { method: "POST", body: form });
-      let body = null;
-      try { body = await resp.json(); } catch (err) { body = null; }
+      const { resp, body } = await send(S.handoff);
       if (!resp.ok) { showError(errorText(resp, body)); return; }
       location.href = `${S.workbench}?views=${encodeURIComponent(body.id)}`;
     } catch (err) {
-      showError("The server did not answer: is the app still running? Try again.");
+      showError(NO_ANSWER);
     }
   }
 
@@ -148,28 +157,21 @@
     btn.textContent = "Predicting…";
     showError("");
     const beam = Number($("beam").value);
-    const form = new FormData();
-    for (const v of views) form.append("views", v.blob, v.name);
-    form.append("beam", String(beam));
-    form.append("n_best", String(Math.min(3, beam + 1)));
+    const fields = { beam: String(beam), n_best: String(Math.min(3, beam + 1)) };
     try {
-      let resp = await fetch(S.api, { method: "POST", body: form });
+      let { resp, body } = await send(S.api, fields);
       const wait = Number(resp.headers.get("Retry-After"));
       if (resp.status === 503 && wait > 0 && wait <= 5 && mine === latest) {
         // a busy server says when to come back: once, before telling the visitor
         await new Promise((ok) => { setTimeout(ok, 1000 * wait); });
         if (mine !== latest) return;
-        resp = await fetch(S.api, { method: "POST", body: form });
+        ({ resp, body } = await send(S.api, fields));
       }
-      let body = null;
-      try { body = await resp.json(); } catch (e) { body = null; }
       if (mine !== latest) return;
       if (!resp.ok) { showError(errorText(resp, body)); return; }
       render(body);
     } catch (e) {
-      if (mine === latest) {
-        showError("The server did not answer: is the app still running? Try again.");
-      }
+      if (mine === latest) showError(NO_ANSWER);
     } finally {
       pending -= 1;
       if (pending === 0) {
